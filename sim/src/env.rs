@@ -1,0 +1,879 @@
+//! The episode loop: the ego car among the traffic, collisions, off-road, damage, and the
+//! per-frame record ([`FrameInfo`]) that metrics and demo statistics are computed from.
+//!
+//! Invariant: [`Env::step`] never allocates; every buffer is sized in [`Env::new`] / `reset`.
+//! Same config + same seed + same actions → bit-identical states.
+
+use crate::car::{self, CarParams, CarState, Surface};
+use crate::error::SimError;
+use crate::rng::Rng;
+use crate::track::{Projection, Track};
+use crate::traffic::{EGO_ASSUMED_IDM, Occupant, RAMP_LANE, Traffic, TrafficSpec};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// Frame length (s): the simulator and the policies run at 10 Hz.
+pub const FRAME_DT: f64 = 0.1;
+
+/// Everything that defines a simulated world, apart from the seed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// Track layout: `circuit`, `oval`, `technical` or `generated:SEED`.
+    pub layout: String,
+    pub lanes: usize,
+    pub lane_width: f64,
+    pub traffic_cars: usize,
+    /// How many of the traffic cars are kept on the merge ramp.
+    pub ramp_cars: usize,
+    /// Road speed limit (m/s); the expert styles' desired speeds are relative to it.
+    pub speed_limit: f64,
+    /// Traffic desired speeds, as fractions of the limit.
+    pub traffic_speed_min: f64,
+    pub traffic_speed_max: f64,
+    pub episode_frames: usize,
+    pub camera: CameraConfig,
+}
+
+/// Size and scale of the ego-centred camera raster.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraConfig {
+    pub width: usize,
+    pub height: usize,
+    /// Metres per pixel.
+    pub resolution: f64,
+    /// Rows of the image that lie behind the ego car.
+    pub rows_behind: usize,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig {
+            width: 32,
+            height: 32,
+            resolution: 1.5,
+            rows_behind: 6,
+        }
+    }
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            layout: "circuit".into(),
+            lanes: 3,
+            lane_width: 4.0,
+            traffic_cars: 20,
+            ramp_cars: 3,
+            speed_limit: 30.0,
+            traffic_speed_min: 0.6,
+            traffic_speed_max: 0.9,
+            episode_frames: 500,
+            camera: CameraConfig::default(),
+        }
+    }
+}
+
+impl SimConfig {
+    /// Checks every field, naming the first that is out of bounds.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let bad = |what: String| Err(SimError::BadConfig(what));
+        if self.lanes == 0 || self.lanes > 6 {
+            return bad(format!("lanes must be within 1..=6 (got {})", self.lanes));
+        }
+        if self.traffic_cars > 200 {
+            return bad(format!(
+                "traffic_cars must be at most 200 (got {})",
+                self.traffic_cars
+            ));
+        }
+        if self.ramp_cars > self.traffic_cars {
+            return bad(format!(
+                "ramp_cars ({}) cannot exceed traffic_cars ({})",
+                self.ramp_cars, self.traffic_cars
+            ));
+        }
+        if !(self.speed_limit.is_finite() && (5.0..=80.0).contains(&self.speed_limit)) {
+            return bad(format!(
+                "speed_limit must be within 5..=80 m/s (got {})",
+                self.speed_limit
+            ));
+        }
+        let (lo, hi) = (self.traffic_speed_min, self.traffic_speed_max);
+        if !(lo.is_finite() && hi.is_finite() && 0.1 <= lo && lo <= hi && hi <= 1.5) {
+            return bad(format!(
+                "traffic speed fractions must satisfy 0.1 <= min <= max <= 1.5 (got {lo}, {hi})"
+            ));
+        }
+        if self.episode_frames == 0 || self.episode_frames > 100_000 {
+            return bad(format!(
+                "episode_frames must be within 1..=100000 (got {})",
+                self.episode_frames
+            ));
+        }
+        let c = &self.camera;
+        if c.width == 0
+            || c.height == 0
+            || c.width > 256
+            || c.height > 256
+            || c.rows_behind >= c.height
+        {
+            return bad(format!(
+                "camera must be 1..=256 pixels a side with rows_behind < height (got {}x{}, {} behind)",
+                c.width, c.height, c.rows_behind
+            ));
+        }
+        if !(c.resolution.is_finite() && c.resolution > 0.05 && c.resolution < 20.0) {
+            return bad(format!(
+                "camera resolution must be within 0.05..20 m/px (got {})",
+                c.resolution
+            ));
+        }
+        Ok(())
+    }
+
+    /// Builds the track this config names.
+    pub fn build_track(&self) -> Result<Track, SimError> {
+        self.validate()?;
+        Track::named(&self.layout, self.lanes, self.lane_width)
+    }
+}
+
+/// A driving command: `steer ∈ [-1, 1]` (+1 full left), `accel ∈ [0, 1]`, `brake ∈ [0, 1]`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Action {
+    steer: f32,
+    accel: f32,
+    brake: f32,
+}
+
+pub const ACTION_NAMES: [&str; 3] = ["steer", "accel", "brake"];
+const ACTION_RANGES: [(f32, f32); 3] = [(-1.0, 1.0), (0.0, 1.0), (0.0, 1.0)];
+
+impl Action {
+    /// A validated action: non-finite or out-of-range components are an error.
+    pub fn new(steer: f32, accel: f32, brake: f32) -> Result<Action, SimError> {
+        let v = [steer, accel, brake];
+        for i in 0..3 {
+            let (lo, hi) = ACTION_RANGES[i];
+            if !v[i].is_finite() {
+                return Err(SimError::ActionNotFinite {
+                    name: ACTION_NAMES[i],
+                    value: v[i],
+                });
+            }
+            if v[i] < lo || v[i] > hi {
+                return Err(SimError::ActionOutOfRange {
+                    name: ACTION_NAMES[i],
+                    value: v[i],
+                    lo,
+                    hi,
+                });
+            }
+        }
+        Ok(Action {
+            steer,
+            accel,
+            brake,
+        })
+    }
+
+    /// Validates a slice `[steer, accel, brake]`.
+    pub fn from_slice(v: &[f32]) -> Result<Action, SimError> {
+        match v {
+            [s, a, b] => Action::new(*s, *a, *b),
+            _ => Err(SimError::ActionLength { got: v.len() }),
+        }
+    }
+
+    /// Clamps finite components into range (for samples of a Gaussian policy); a non-finite
+    /// component is still an error.
+    pub fn clamped(v: &[f32]) -> Result<Action, SimError> {
+        if v.len() != 3 {
+            return Err(SimError::ActionLength { got: v.len() });
+        }
+        let mut c = [0.0f32; 3];
+        for i in 0..3 {
+            if !v[i].is_finite() {
+                return Err(SimError::ActionNotFinite {
+                    name: ACTION_NAMES[i],
+                    value: v[i],
+                });
+            }
+            c[i] = v[i].clamp(ACTION_RANGES[i].0, ACTION_RANGES[i].1);
+        }
+        Ok(Action {
+            steer: c[0],
+            accel: c[1],
+            brake: c[2],
+        })
+    }
+
+    pub fn steer(&self) -> f32 {
+        self.steer
+    }
+    pub fn accel(&self) -> f32 {
+        self.accel
+    }
+    pub fn brake(&self) -> f32 {
+        self.brake
+    }
+    pub fn to_array(&self) -> [f32; 3] {
+        [self.steer, self.accel, self.brake]
+    }
+}
+
+/// What happened in one frame: the state the frame's action led to, and the frame's events.
+/// This is the record every driving metric is computed from.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FrameInfo {
+    /// Arc length along the track (wrapped) and lateral offset (m, + left).
+    pub s: f32,
+    pub d: f32,
+    pub x: f32,
+    pub y: f32,
+    pub yaw: f32,
+    pub speed: f32,
+    pub yaw_rate: f32,
+    /// Lane index with hysteresis (0 = rightmost, -1 = ramp side or beyond).
+    pub lane: f32,
+    /// 1 when the car's centre is more than 1 m outside the nearest outer marker.
+    pub offroad: f32,
+    /// Collisions that began in this frame.
+    pub collisions: f32,
+    pub damage: f32,
+    /// Bumper gap to the leader in the ego lane (m; negative when overlapping), 200 when there
+    /// is none within sensor range.
+    pub leader_gap: f32,
+    /// Leader speed minus ego speed (m/s), 0 when there is no leader within range.
+    pub leader_rel_speed: f32,
+    /// Traffic cars the ego car passed in this frame.
+    pub overtakes: f32,
+    /// Ramp cars that merged into lane 0 ahead of the ego car, within [`MERGE_YIELD_RANGE`],
+    /// while it was in lane 0 (the ego car let them in).
+    pub merge_yields: f32,
+    /// [`Section`] of the track (0 straight, 1 turn, 2 merge zone).
+    pub section: f32,
+    /// Distance travelled along the track since the episode start (m).
+    pub distance: f32,
+}
+
+pub const N_INFO: usize = 17;
+
+impl FrameInfo {
+    pub const NAMES: [&'static str; N_INFO] = [
+        "s",
+        "d",
+        "x",
+        "y",
+        "yaw",
+        "speed",
+        "yaw_rate",
+        "lane",
+        "offroad",
+        "collisions",
+        "damage",
+        "leader_gap",
+        "leader_rel_speed",
+        "overtakes",
+        "merge_yields",
+        "section",
+        "distance",
+    ];
+
+    pub fn to_array(&self) -> [f32; N_INFO] {
+        [
+            self.s,
+            self.d,
+            self.x,
+            self.y,
+            self.yaw,
+            self.speed,
+            self.yaw_rate,
+            self.lane,
+            self.offroad,
+            self.collisions,
+            self.damage,
+            self.leader_gap,
+            self.leader_rel_speed,
+            self.overtakes,
+            self.merge_yields,
+            self.section,
+            self.distance,
+        ]
+    }
+
+    pub fn from_array(a: &[f32; N_INFO]) -> FrameInfo {
+        FrameInfo {
+            s: a[0],
+            d: a[1],
+            x: a[2],
+            y: a[3],
+            yaw: a[4],
+            speed: a[5],
+            yaw_rate: a[6],
+            lane: a[7],
+            offroad: a[8],
+            collisions: a[9],
+            damage: a[10],
+            leader_gap: a[11],
+            leader_rel_speed: a[12],
+            overtakes: a[13],
+            merge_yields: a[14],
+            section: a[15],
+            distance: a[16],
+        }
+    }
+}
+
+/// How far off the road (beyond the outer marker) the car may go before the episode ends.
+const LOST_DISTANCE: f64 = 40.0;
+/// Damage per m/s of impact speed, and per metre driven on grass.
+const IMPACT_DAMAGE: f64 = 50.0;
+const SCRAPE_DAMAGE: f64 = 1.0;
+/// How far ahead of the ego car a merging ramp car counts as let in (m).
+pub const MERGE_YIELD_RANGE: f64 = 100.0;
+
+/// One simulated world with an ego car.
+#[derive(Clone, Debug)]
+pub struct Env {
+    pub(crate) cfg: SimConfig,
+    pub(crate) track: Arc<Track>,
+    pub(crate) car_params: CarParams,
+    pub(crate) car: CarState,
+    pub(crate) traffic: Traffic,
+    pub(crate) proj: Projection,
+    pub(crate) lane: i32,
+    pub(crate) frame: usize,
+    pub(crate) damage: f64,
+    pub(crate) prev_actions: [[f32; 3]; 2],
+    pub(crate) contacts: Vec<bool>,
+    pub(crate) ahead: Vec<bool>,
+    pub(crate) distance: f64,
+    pub(crate) info: FrameInfo,
+    pub(crate) done: bool,
+    pub(crate) near_segments: Vec<usize>,
+    pub(crate) seed: u64,
+}
+
+impl Env {
+    /// A world for `cfg`, reset with `seed`.
+    pub fn new(cfg: SimConfig, seed: u64) -> Result<Env, SimError> {
+        let track = Arc::new(cfg.build_track()?);
+        Env::with_track(cfg, track, seed)
+    }
+
+    /// Like [`Env::new`] but sharing an already built track.
+    pub fn with_track(cfg: SimConfig, track: Arc<Track>, seed: u64) -> Result<Env, SimError> {
+        cfg.validate()?;
+        let placeholder = Traffic::spawn(
+            &track,
+            TrafficSpec {
+                cars: 0,
+                ramp_cars: 0,
+                speed_limit: cfg.speed_limit,
+                speed_range: (0.6, 0.9),
+            },
+            &mut Rng::new(0),
+            0.0,
+        );
+        let mut env = Env {
+            proj: track.project(0.0, 0.0, 0),
+            near_segments: Vec::with_capacity(track.segments.len()),
+            cfg,
+            track,
+            car_params: CarParams::default(),
+            car: CarState::default(),
+            traffic: placeholder,
+            lane: 0,
+            frame: 0,
+            damage: 0.0,
+            prev_actions: [[0.0; 3]; 2],
+            contacts: Vec::new(),
+            ahead: Vec::new(),
+            distance: 0.0,
+            info: FrameInfo::default(),
+            done: false,
+            seed,
+        };
+        env.reset(seed);
+        Ok(env)
+    }
+
+    /// Starts a new episode. The ego car starts 40–80 m before the merge zone, so every
+    /// episode drives through the merge and the turn after it.
+    pub fn reset(&mut self, seed: u64) {
+        let mut rng = Rng::new(seed);
+        let track = Arc::clone(&self.track);
+        let s0 = track.wrap(track.merge.start - rng.range(40.0, 80.0));
+        let lane = rng.below(track.lanes) as i32;
+        let d0 = track.lane_centre(lane);
+        let (x, y, h) = track.pose(s0, d0, 0);
+        self.car = CarState {
+            x,
+            y,
+            yaw: h,
+            vx: 20.0,
+            ..Default::default()
+        };
+        self.proj = track.project(x, y, track.segment_at(s0, 0));
+        let spec = TrafficSpec {
+            cars: self.cfg.traffic_cars,
+            ramp_cars: self.cfg.ramp_cars,
+            speed_limit: self.cfg.speed_limit,
+            speed_range: (self.cfg.traffic_speed_min, self.cfg.traffic_speed_max),
+        };
+        let mut traffic_rng = rng.fork(1);
+        self.traffic = Traffic::spawn(&track, spec, &mut traffic_rng, s0);
+        let n = self.traffic.cars.len();
+        self.contacts.clear();
+        self.contacts.resize(n, false);
+        self.ahead.clear();
+        self.ahead
+            .extend(self.traffic.cars.iter().map(|c| track.delta(s0, c.s) > 0.0));
+        self.lane = lane;
+        self.frame = 0;
+        self.damage = 0.0;
+        self.prev_actions = [[0.0; 3]; 2];
+        self.distance = 0.0;
+        self.done = false;
+        self.seed = seed;
+        self.traffic.update_poses(&track, s0, 210.0);
+        self.info = self.frame_info(0.0, 0.0, 0.0);
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+    pub fn track(&self) -> &Arc<Track> {
+        &self.track
+    }
+    pub fn car(&self) -> &CarState {
+        &self.car
+    }
+    pub fn car_params(&self) -> &CarParams {
+        &self.car_params
+    }
+    pub fn traffic(&self) -> &Traffic {
+        &self.traffic
+    }
+    /// The ego car's projection onto the track.
+    pub fn projection(&self) -> Projection {
+        self.proj
+    }
+    /// The ego lane (with hysteresis).
+    pub fn lane(&self) -> i32 {
+        self.lane
+    }
+    pub fn frame(&self) -> usize {
+        self.frame
+    }
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+    pub fn done(&self) -> bool {
+        self.done
+    }
+    /// The record of the last frame (or of the start state after a reset).
+    pub fn info(&self) -> &FrameInfo {
+        &self.info
+    }
+
+    /// Lanes the ego car's body overlaps, as an occupant of the traffic's neighbour queries.
+    pub(crate) fn ego_occupant(&self) -> Occupant {
+        let t = &self.track;
+        let half_w = self.car_params.width / 2.0;
+        let lo = t.lane_of(self.proj.d - half_w);
+        let hi = t.lane_of(self.proj.d + half_w);
+        Occupant {
+            s: self.proj.s,
+            v: self.car.vx,
+            lane_lo: lo,
+            lane_hi: hi,
+            half_len: self.car_params.length / 2.0,
+            idm: EGO_ASSUMED_IDM,
+        }
+    }
+
+    /// Applies one action for one frame.
+    pub fn step(&mut self, action: Action) -> Result<&FrameInfo, SimError> {
+        if self.done {
+            return Err(SimError::EpisodeOver { frame: self.frame });
+        }
+        let action = Action::new(action.steer, action.accel, action.brake)?;
+        let track = Arc::clone(&self.track);
+        let (right, left) = track.edges_at(self.proj.s, self.proj.segment);
+        let outside = (self.proj.d - left).max(right - self.proj.d);
+        let surface = if outside > track.shoulder {
+            Surface::GRASS
+        } else {
+            Surface::ROAD
+        };
+        car::step(
+            &self.car_params,
+            &mut self.car,
+            action.steer as f64,
+            action.accel as f64,
+            action.brake as f64,
+            surface,
+            FRAME_DT,
+        );
+        let s_before = self.proj.s;
+        self.proj = track.project(self.car.x, self.car.y, self.proj.segment);
+        self.traffic
+            .step(&track, self.frame, FRAME_DT, self.ego_occupant());
+        self.traffic.update_poses(&track, self.proj.s, 210.0);
+        let (collisions, impact) = self.resolve_collisions();
+        if collisions > 0 || impact > 0.0 {
+            self.proj = track.project(self.car.x, self.car.y, self.proj.segment);
+        }
+        self.damage += IMPACT_DAMAGE * impact;
+        if surface == Surface::GRASS {
+            self.damage += SCRAPE_DAMAGE * self.car.speed() * FRAME_DT;
+        }
+        self.distance += track.delta(s_before, self.proj.s);
+
+        // Lane with hysteresis, so a car riding a lane line does not count as changing lanes.
+        let w = track.lane_width;
+        let centre = track.lane_centre(self.lane);
+        if (self.proj.d - centre).abs() > w / 2.0 + 0.3 {
+            self.lane = track.lane_of(self.proj.d);
+        }
+
+        let mut overtakes = 0.0;
+        for (i, c) in self.traffic.cars.iter().enumerate() {
+            let ds = track.delta(self.proj.s, c.s);
+            let ahead = ds > 0.0;
+            if self.ahead[i] && !ahead && ds > -30.0 && c.lane != RAMP_LANE {
+                overtakes += 1.0;
+            }
+            self.ahead[i] = ahead;
+        }
+        let mut merge_yields = 0.0;
+        if self.lane == 0 {
+            for &i in &self.traffic.merges {
+                let ds = track.delta(self.proj.s, self.traffic.cars[i].s);
+                if ds > 0.0 && ds <= MERGE_YIELD_RANGE {
+                    merge_yields += 1.0;
+                }
+            }
+        }
+        self.prev_actions[1] = self.prev_actions[0];
+        self.prev_actions[0] = action.to_array();
+        self.frame += 1;
+        self.info = self.frame_info(collisions as f64, overtakes, merge_yields);
+        if self.frame >= self.cfg.episode_frames || outside > LOST_DISTANCE {
+            self.done = true;
+        }
+        Ok(&self.info)
+    }
+
+    fn frame_info(&self, collisions: f64, overtakes: f64, merge_yields: f64) -> FrameInfo {
+        let t = &self.track;
+        let (right, left) = t.edges_at(self.proj.s, self.proj.segment);
+        let offroad = self.proj.d > left + 1.0 || self.proj.d < right - 1.0;
+        let nb =
+            self.traffic
+                .neighbours_of(t, self.proj.s, self.car_params.length / 2.0, self.lane);
+        let range = crate::obs::SENSOR_RANGE;
+        let (gap, rel) = match nb.leader {
+            Some((j, gap)) if gap < range => (gap, self.traffic.cars[j].v - self.car.vx),
+            _ => (range, 0.0),
+        };
+        FrameInfo {
+            s: self.proj.s as f32,
+            d: self.proj.d as f32,
+            x: self.car.x as f32,
+            y: self.car.y as f32,
+            yaw: crate::track::wrap_angle(self.car.yaw) as f32,
+            speed: self.car.speed() as f32,
+            yaw_rate: self.car.yaw_rate as f32,
+            lane: self.lane as f32,
+            offroad: if offroad { 1.0 } else { 0.0 },
+            collisions: collisions as f32,
+            damage: self.damage as f32,
+            leader_gap: gap as f32,
+            leader_rel_speed: rel as f32,
+            overtakes: overtakes as f32,
+            merge_yields: merge_yields as f32,
+            section: t.section_at(self.proj.s, self.proj.segment) as u8 as f32,
+            distance: self.distance as f32,
+        }
+    }
+
+    /// Separates the ego car from every traffic car it overlaps, exchanging momentum along the
+    /// contact normal. Returns the collisions that began this frame and the summed impact speed.
+    fn resolve_collisions(&mut self) -> (usize, f64) {
+        let p = self.car_params;
+        let mut began = 0;
+        let mut impact = 0.0;
+        for i in 0..self.traffic.cars.len() {
+            let c = &self.traffic.cars[i];
+            let near = c.pose_valid
+                && self.track.delta(self.proj.s, c.s).abs() < 8.0
+                && (c.d - self.proj.d).abs() < 4.0;
+            let (ex, ey) = self.car.world_velocity();
+            let (hs, hc) = c.heading.sin_cos();
+            let (cx, cy) = (c.v * hc, c.v * hs);
+            let hit = if near {
+                box_overlap(
+                    (
+                        self.car.x,
+                        self.car.y,
+                        self.car.yaw,
+                        p.length / 2.0,
+                        p.width / 2.0,
+                    ),
+                    (c.x, c.y, c.heading, c.length / 2.0, c.width / 2.0),
+                    (ex - cx, ey - cy),
+                )
+            } else {
+                None
+            };
+            let Some((nx, ny, depth)) = hit else {
+                self.contacts[i] = false;
+                continue;
+            };
+            if !self.contacts[i] {
+                began += 1;
+            }
+            self.contacts[i] = true;
+            let vn = (ex - cx) * nx + (ey - cy) * ny;
+            if vn < 0.0 {
+                let restitution = 0.2;
+                let j = -(1.0 + restitution) * vn / 2.0;
+                self.car.set_world_velocity(ex + j * nx, ey + j * ny);
+                let (cvx, cvy) = (cx - j * nx, cy - j * ny);
+                self.traffic.cars[i].v = (cvx * hc + cvy * hs).max(0.0);
+                impact += -vn;
+            }
+            self.car.x += nx * (depth + 0.01);
+            self.car.y += ny * (depth + 0.01);
+        }
+        (began, impact)
+    }
+}
+
+/// Separating-axis test of two oriented boxes `(x, y, heading, half_length, half_width)`.
+/// Returns the unit normal pointing from `b` to `a` and the penetration depth on overlap.
+/// The contact axis is the one along which the boxes came together most recently given their
+/// relative velocity `rel` (a fast car can cross most of a box in one frame, so the axis of
+/// least overlap would be the side); with `rel = 0` it is the axis of least overlap.
+pub fn box_overlap(
+    a: (f64, f64, f64, f64, f64),
+    b: (f64, f64, f64, f64, f64),
+    rel: (f64, f64),
+) -> Option<(f64, f64, f64)> {
+    let (sa, ca) = a.2.sin_cos();
+    let (sb, cb) = b.2.sin_cos();
+    let axes = [(ca, sa), (-sa, ca), (cb, sb), (-sb, cb)];
+    let (dx, dy) = (a.0 - b.0, a.1 - b.1);
+    let mut best = (0.0, 0.0, f64::INFINITY);
+    let mut best_time = f64::INFINITY;
+    for (ux, uy) in axes {
+        let ra = a.3 * (ca * ux + sa * uy).abs() + a.4 * (-sa * ux + ca * uy).abs();
+        let rb = b.3 * (cb * ux + sb * uy).abs() + b.4 * (-sb * ux + cb * uy).abs();
+        let dist = dx * ux + dy * uy;
+        let overlap = ra + rb - dist.abs();
+        if overlap <= 0.0 {
+            return None;
+        }
+        let closing = (rel.0 * ux + rel.1 * uy).abs().max(1e-3);
+        let time = overlap / closing;
+        if time < best_time {
+            best_time = time;
+            let sign = if dist >= 0.0 { 1.0 } else { -1.0 };
+            best = (ux * sign, uy * sign, overlap);
+        }
+    }
+    Some(best)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn actions_are_validated_at_the_boundary() {
+        assert!(Action::new(0.0, 0.5, 0.0).is_ok());
+        let e = Action::new(f32::NAN, 0.0, 0.0).expect_err("nan");
+        assert!(
+            e.to_string().contains("steer") && e.to_string().contains("NaN"),
+            "{e}"
+        );
+        let e = Action::new(0.0, 1.5, 0.0).expect_err("range");
+        assert!(
+            e.to_string().contains("accel") && e.to_string().contains("1.5"),
+            "{e}"
+        );
+        let e = Action::new(0.0, 0.0, -0.1).expect_err("range");
+        assert!(e.to_string().contains("brake"), "{e}");
+        let e = Action::from_slice(&[0.0, 0.0]).expect_err("length");
+        assert!(e.to_string().contains("2 components"), "{e}");
+        let c = Action::clamped(&[3.0, -1.0, 0.5]).expect("finite");
+        assert_eq!(c.to_array(), [1.0, 0.0, 0.5]);
+        assert!(Action::clamped(&[0.0, f32::INFINITY, 0.0]).is_err());
+    }
+
+    #[test]
+    fn stepping_past_the_end_is_an_error() {
+        let cfg = SimConfig {
+            episode_frames: 3,
+            ..SimConfig::default()
+        };
+        let mut env = Env::new(cfg, 1).expect("env");
+        let a = Action::new(0.0, 0.3, 0.0).expect("action");
+        for _ in 0..3 {
+            env.step(a).expect("step");
+        }
+        assert!(env.done());
+        let e = env.step(a).expect_err("over");
+        assert!(e.to_string().contains("reset"), "{e}");
+    }
+
+    #[test]
+    fn bad_configs_name_the_field() {
+        for (cfg, what) in [
+            (
+                SimConfig {
+                    lanes: 0,
+                    ..SimConfig::default()
+                },
+                "lanes",
+            ),
+            (
+                SimConfig {
+                    ramp_cars: 30,
+                    ..SimConfig::default()
+                },
+                "ramp_cars",
+            ),
+            (
+                SimConfig {
+                    speed_limit: f64::NAN,
+                    ..SimConfig::default()
+                },
+                "speed_limit",
+            ),
+            (
+                SimConfig {
+                    episode_frames: 0,
+                    ..SimConfig::default()
+                },
+                "episode_frames",
+            ),
+            (
+                SimConfig {
+                    layout: "nowhere".into(),
+                    ..SimConfig::default()
+                },
+                "nowhere",
+            ),
+        ] {
+            let e = Env::new(cfg, 0).expect_err(what);
+            assert!(e.to_string().contains(what), "{e} should mention {what}");
+        }
+    }
+
+    #[test]
+    fn same_seed_same_episode_different_seed_different_episode() {
+        let run = |seed| {
+            let mut env = Env::new(SimConfig::default(), seed).expect("env");
+            let mut out = Vec::new();
+            for t in 0..200 {
+                let steer = 0.02 * ((t as f32) * 0.05).sin();
+                let info = env
+                    .step(Action::new(steer, 0.25, 0.0).expect("a"))
+                    .expect("step");
+                out.push(info.to_array());
+            }
+            out
+        };
+        let a = run(5);
+        assert_eq!(a, run(5));
+        assert_ne!(a, run(6));
+    }
+
+    #[test]
+    fn box_overlap_closed_form() {
+        // Two axis-aligned 4.6 x 1.9 boxes 4.0 m apart lengthwise overlap by 0.6 m.
+        let (nx, ny, depth) = box_overlap(
+            (4.0, 0.0, 0.0, 2.3, 0.95),
+            (0.0, 0.0, 0.0, 2.3, 0.95),
+            (0.0, 0.0),
+        )
+        .expect("overlap");
+        assert!((depth - 0.6).abs() < 1e-12 && (nx - 1.0).abs() < 1e-12 && ny.abs() < 1e-12);
+        assert!(
+            box_overlap(
+                (4.7, 0.0, 0.0, 2.3, 0.95),
+                (0.0, 0.0, 0.0, 2.3, 0.95),
+                (0.0, 0.0)
+            )
+            .is_none()
+        );
+        // Rotated by 90°, the second box's half length lies across: separated at 3.3 m.
+        assert!(
+            box_overlap(
+                (3.3, 0.0, 0.0, 2.3, 0.95),
+                (0.0, 0.0, std::f64::consts::FRAC_PI_2, 2.3, 0.95),
+                (0.0, 0.0)
+            )
+            .is_none()
+        );
+        assert!(
+            box_overlap(
+                (3.1, 0.0, 0.0, 2.3, 0.95),
+                (0.0, 0.0, std::f64::consts::FRAC_PI_2, 2.3, 0.95),
+                (0.0, 0.0)
+            )
+            .is_some()
+        );
+        // A deep overlap entered at speed along x resolves along x, not along the shallower y.
+        let (nx, _, _) = box_overlap(
+            (2.8, 0.3, 0.0, 2.3, 0.95),
+            (0.0, 0.0, 0.0, 2.3, 0.95),
+            (-20.0, 0.0),
+        )
+        .expect("hit");
+        assert!((nx - 1.0).abs() < 1e-12, "normal x {nx}");
+    }
+
+    #[test]
+    fn driving_into_a_stopped_car_is_a_collision_with_damage() {
+        let mut env = Env::new(
+            SimConfig {
+                traffic_cars: 1,
+                ramp_cars: 0,
+                ..SimConfig::default()
+            },
+            3,
+        )
+        .expect("env");
+        // Put the only traffic car, stopped, 30 m ahead in the ego lane.
+        let s = env.track.wrap(env.proj.s + 30.0);
+        let lane = env.lane;
+        {
+            let c = &mut env.traffic.cars[0];
+            c.s = s;
+            c.lane = lane;
+            c.from_lane = lane;
+            c.d = env.track.lane_centre(lane);
+            c.v = 0.0;
+            c.idm.desired_speed = 0.1;
+        }
+        let mut collisions = 0.0;
+        for _ in 0..40 {
+            let info = *env
+                .step(Action::new(0.0, 0.5, 0.0).expect("a"))
+                .expect("step");
+            collisions += info.collisions;
+        }
+        assert!(collisions >= 1.0, "no collision recorded");
+        assert!(env.info().damage > 0.0);
+        // The impact took the ego car's speed: it ends behind the stopped car, not past it.
+        let ds = env.track.delta(env.proj.s, env.traffic.cars[0].s);
+        assert!(ds > 0.0, "ego passed through the car: {ds}");
+    }
+}

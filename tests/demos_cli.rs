@@ -1,0 +1,170 @@
+//! Black-box tests of `magail demos` and `magail launch`, running the built binary.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn magail(args: &[&str], dir: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_magail"))
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("the magail binary runs")
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+#[test]
+fn generate_then_inspect_prints_every_style() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = magail(
+        &[
+            "demos",
+            "generate",
+            "--per-style",
+            "3",
+            "--frames",
+            "120",
+            "--out",
+            "d.bin",
+        ],
+        dir.path(),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let out = magail(&["demos", "inspect", "d.bin"], dir.path());
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    for style in ["cautious", "normal", "aggressive"] {
+        assert!(t.contains(style), "missing {style}: {t}");
+    }
+    let out = magail(&["demos", "inspect", "d.bin", "--json"], dir.path());
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(v.as_array().map(|a| a.len()), Some(3));
+    assert_eq!(v[0]["demos"], 3);
+    assert_eq!(v[2]["frames"], 360);
+}
+
+#[test]
+fn same_seed_gives_identical_files_and_another_seed_does_not() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let args = |out: &'static str, seed: &'static str| {
+        vec![
+            "demos",
+            "generate",
+            "--per-style",
+            "2",
+            "--frames",
+            "80",
+            "--seed",
+            seed,
+            "--out",
+            out,
+        ]
+    };
+    for (out, seed) in [("a.bin", "5"), ("b.bin", "5"), ("c.bin", "6")] {
+        let o = magail(&args(out, seed), dir.path());
+        assert!(o.status.success(), "{}", text(&o));
+    }
+    let read = |f: &str| std::fs::read(dir.path().join(f)).expect("read");
+    assert_eq!(read("a.bin"), read("b.bin"));
+    assert_ne!(read("a.bin"), read("c.bin"));
+}
+
+#[test]
+fn corrupt_and_truncated_files_name_the_file_and_offset() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let o = magail(
+        &[
+            "demos",
+            "generate",
+            "--per-style",
+            "1",
+            "--frames",
+            "50",
+            "--out",
+            "d.bin",
+        ],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let bytes = std::fs::read(dir.path().join("d.bin")).expect("read");
+    std::fs::write(dir.path().join("cut.bin"), &bytes[..bytes.len() - 100]).expect("write");
+    let mut flipped = bytes.clone();
+    let mid = bytes.len() / 2;
+    flipped[mid] ^= 1;
+    std::fs::write(dir.path().join("flip.bin"), &flipped).expect("write");
+    for (file, expect) in [
+        ("cut.bin", "file ends inside episode"),
+        ("flip.bin", "checksum mismatch"),
+    ] {
+        let o = magail(&["demos", "inspect", file], dir.path());
+        let t = text(&o);
+        assert!(!o.status.success(), "{file} was accepted");
+        assert!(
+            t.contains(file) && t.contains("byte ") && t.contains(expect),
+            "{t}"
+        );
+        assert!(!t.contains("panicked"), "{t}");
+    }
+    let o = magail(&["demos", "inspect", "missing.bin"], dir.path());
+    assert!(!o.status.success() && text(&o).contains("missing.bin"));
+}
+
+#[test]
+fn bad_layout_and_bad_config_are_clear_errors() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let o = magail(
+        &["demos", "generate", "--layout", "monza", "--out", "x.bin"],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(
+        !o.status.success() && t.contains("monza") && t.contains("circuit"),
+        "{t}"
+    );
+    std::fs::write(dir.path().join("bad.toml"), "[sim]\nlanes = 0\n").expect("write");
+    let o = magail(
+        &[
+            "demos", "generate", "--config", "bad.toml", "--out", "x.bin",
+        ],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("lanes"), "{t}");
+    assert!(
+        !dir.path().join("x.bin").exists(),
+        "nothing written on error"
+    );
+}
+
+#[test]
+fn launch_runs_the_built_stages_into_the_run_directory() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let o = magail(
+        &["launch", "--preset", "tiny", "--run-dir", "run"],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(dir.path().join("run/demos.bin").exists());
+    assert!(dir.path().join("run/config.toml").exists());
+    assert!(
+        t.contains("not built yet"),
+        "launch says honestly what it skipped: {t}"
+    );
+}
+
+#[test]
+fn unbuilt_subcommands_fail_loudly() {
+    let dir = tempfile::tempdir().expect("tmp");
+    for cmd in ["train", "learner", "actor", "eval", "report"] {
+        let o = magail(&[cmd], dir.path());
+        assert!(!o.status.success(), "{cmd} pretended to work");
+        assert!(text(&o).contains("not built yet"), "{cmd}: {}", text(&o));
+    }
+}
