@@ -296,5 +296,25 @@ mod tests {
         assert_eq!(img[under], 1.0);
         let mut small = vec![0.0f32; 10];
         assert!(env.render_camera(&mut small).is_err());
+
+        // A traffic car placed 10 m straight ahead appears as a blob ahead of the car.
+        let s = env.track.wrap(env.proj.s + 10.0);
+        let d = env.proj.d;
+        {
+            let c = &mut env.traffic.cars[0];
+            c.s = s;
+            c.d = d;
+        }
+        let ego_s = env.proj.s;
+        env.traffic.update_poses(&env.track.clone(), ego_s, 210.0);
+        env.render_camera(&mut img).expect("render");
+        let cars = &img[2 * plane..];
+        // 10 m ahead at 1.5 m/px is ~7 rows above the car's row (25), around the centre column.
+        let ahead_rows = (14..22).flat_map(|r| (13..19).map(move |c| r * 32 + c));
+        let hits = ahead_rows.filter(|&i| cars[i] == 1.0).count();
+        assert!(hits >= 4, "car pixels ahead: {hits}");
+        let total: f32 = cars.iter().sum();
+        // A 4.6 m x 1.9 m car covers about 4 pixels at 1.5 m/px (plus any other car in view).
+        assert!(total >= 4.0, "{total}");
     }
 }
