@@ -142,29 +142,55 @@ fn bad_layout_and_bad_config_are_clear_errors() {
     );
 }
 
-#[test]
-fn launch_runs_the_built_stages_into_the_run_directory() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let o = magail(
-        &["launch", "--preset", "tiny", "--run-dir", "run"],
-        dir.path(),
-    );
-    let t = text(&o);
-    assert!(o.status.success(), "{t}");
-    assert!(dir.path().join("run/demos.bin").exists());
-    assert!(dir.path().join("run/config.toml").exists());
-    assert!(
-        t.contains("not built yet"),
-        "launch says honestly what it skipped: {t}"
-    );
-}
+// `magail launch` (learner + actors) is tested in service_e2e.rs.
 
 #[test]
 fn unbuilt_subcommands_fail_loudly() {
     let dir = tempfile::tempdir().expect("tmp");
-    for cmd in ["train", "learner", "actor", "eval", "report"] {
+    for cmd in ["eval", "report"] {
         let o = magail(&[cmd], dir.path());
         assert!(!o.status.success(), "{cmd} pretended to work");
         assert!(text(&o).contains("not built yet"), "{cmd}: {}", text(&o));
     }
+}
+
+#[test]
+fn train_tiny_writes_the_run_directory_and_reports() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let o = magail(
+        &[
+            "train",
+            "--algo",
+            "ma-gail",
+            "--preset",
+            "tiny",
+            "--run-dir",
+            "run",
+        ],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    for f in [
+        "config.json",
+        "demos.bin",
+        "bc.json",
+        "metrics.jsonl",
+        "eval.json",
+    ] {
+        assert!(dir.path().join("run").join(f).exists(), "missing {f}: {t}");
+    }
+    assert!(
+        t.contains("held-out evaluation") && t.contains("experts"),
+        "{t}"
+    );
+    let o = magail(
+        &["train", "--algo", "dagger", "--preset", "tiny"],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(
+        !o.status.success() && t.contains("dagger") && t.contains("ma-gail"),
+        "{t}"
+    );
 }

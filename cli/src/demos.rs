@@ -53,9 +53,9 @@ pub fn run(cmd: DemosCommand) -> Result<()> {
             layout,
             seed,
         } => {
-            let mut cfg = RunConfig::load(&preset, config.as_deref())?;
+            let mut cfg = crate::config::load(&preset, config.as_deref())?;
             if let Some(n) = per_style {
-                cfg.demos.per_style = n;
+                cfg.demos_per_style = n;
             }
             if let Some(n) = frames {
                 cfg.sim.episode_frames = n;
@@ -83,7 +83,7 @@ pub fn generate_to(cfg: &RunConfig, seed: u64, out: &Path) -> Result<()> {
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let total = cfg.demos.per_style * Style::ALL.len();
+    let total = cfg.demos_per_style * Style::ALL.len();
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
         ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} demos ({elapsed})")
@@ -92,7 +92,7 @@ pub fn generate_to(cfg: &RunConfig, seed: u64, out: &Path) -> Result<()> {
     );
     bar.set_message("recording expert demos");
     let started = std::time::Instant::now();
-    let set = generate(&cfg.sim, &Style::ALL, cfg.demos.per_style, seed, |n| {
+    let set = generate(&cfg.sim, &Style::ALL, cfg.demos_per_style, seed, |n| {
         bar.set_position(n as u64)
     })?;
     bar.finish_and_clear();

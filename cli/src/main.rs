@@ -3,6 +3,7 @@
 mod bench;
 mod config;
 mod demos;
+mod train;
 
 use anyhow::{Result, bail};
 use clap::{Parser, Subcommand};
@@ -31,8 +32,8 @@ enum Command {
     },
     /// Start a learner and N actors locally and run the main job end to end.
     Launch(LaunchArgs),
-    /// Train one algorithm in a single process (issue #4).
-    Train(NotYet),
+    /// Train one algorithm in a single process (SG, MR, BC, GAIL-GRU, InfoGAIL, MA-GAIL).
+    Train(train::TrainArgs),
     /// Run the learner's gRPC service (issue #5).
     Learner(NotYet),
     /// Run an actor that connects to a learner (issue #5).
@@ -97,7 +98,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Demos { command } => demos::run(command),
         Command::Bench { command } => bench::run(command),
         Command::Launch(args) => launch(args),
-        Command::Train(_) => not_built("train", 4),
+        Command::Train(args) => train::run(args),
         Command::Learner(_) => not_built("learner", 5),
         Command::Actor(_) => not_built("actor", 5),
         Command::Eval(_) => not_built("eval", 6),
@@ -112,7 +113,7 @@ fn not_built(what: &str, issue: u32) -> Result<()> {
 /// The main job. Until the learner and actors exist (issues #4, #5) it runs the stages that
 /// do: demonstration generation and inspection into the run directory.
 fn launch(args: LaunchArgs) -> Result<()> {
-    let cfg = config::RunConfig::load(&args.preset, args.config.as_deref())?;
+    let cfg = config::load(&args.preset, args.config.as_deref())?;
     std::fs::create_dir_all(&args.run_dir)?;
     let demo_path = args.run_dir.join("demos.bin");
     tracing::info!(run_dir = %args.run_dir.display(), preset = %args.preset, "launch: generating expert demonstrations");
@@ -124,8 +125,9 @@ fn launch(args: LaunchArgs) -> Result<()> {
         toml::to_string_pretty(&cfg)?,
     )?;
     eprintln!(
-        "\nlaunch: demonstrations are in {}. Training with {} actors is not built yet \
-         (issues #4 and #5): this run stops after the demo stage.",
+        "\nlaunch: demonstrations are in {}. The distributed learner with {} actors is not built \
+         yet (issue #5): this run stops after the demo stage. Single-process training works: \
+         `magail train --algo ma-gail`.",
         demo_path.display(),
         args.actors
     );

@@ -1,9 +1,18 @@
-//! Training (BC, WGAN critic, GAE, TRPO, InfoGAIL, baselines) and the learner's gRPC service.
+//! Training (BC, WGAN critic, GAE, TRPO, InfoGAIL, baselines) and, with issue #5, the
+//! learner's gRPC service.
 //!
-//! The optimisation pieces here are independent of the networks: [`cg`] and [`trpo`] work on
-//! flat parameter vectors through closures, [`gae`] on reward and value sequences. The training
-//! loop over the model crate's policies lands with issue #4 and the service with issue #5.
+//! The optimisation pieces are independent of the networks: [`cg`] and [`trpo`] work on flat
+//! parameter vectors through closures, [`gae`] on reward and value sequences. [`bc`] and
+//! [`gail`] drive the model crate's policies; [`train`] runs a whole algorithm into a run
+//! directory; [`eval`] scores any agent against the experts on held-out seeds; [`service`] is
+//! the gRPC learner that trains with remote actors.
 
+pub mod bc;
 pub mod cg;
+pub mod config;
+pub mod data;
+pub mod eval;
 pub mod gae;
+pub mod gail;
+pub mod train;
 pub mod trpo;

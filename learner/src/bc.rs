@@ -1,0 +1,247 @@
+//! Behavioural cloning with a held-out validation split and early stopping.
+
+use crate::config::BcConfig;
+use crate::data::{ExpertData, shuffle};
+use magail_model::Rng;
+use magail_model::nets::Policy;
+use magail_model::optim::{Adam, clip_grad_norm};
+use magail_model::params::ModuleExt;
+use magail_model::policy::{SeqBatch, bc_nll};
+use nalgebra::DMatrix;
+use serde::Serialize;
+
+/// What BC did.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct BcReport {
+    pub epochs: usize,
+    pub best_epoch: usize,
+    pub train_nll: Vec<f64>,
+    pub val_nll: Vec<f64>,
+    pub seconds: f64,
+}
+
+/// Episodes `idx` as one lockstep batch (all episodes must have the same length), with a
+/// one-hot code per sequence when the policy takes one.
+pub fn episode_batch(
+    data: &ExpertData,
+    idx: &[usize],
+    code_dim: usize,
+    codes: &[usize],
+) -> (SeqBatch<f64>, DMatrix<f64>) {
+    let steps = data.episodes[idx[0]].obs.ncols();
+    let batch = idx.len();
+    let dim = data.episodes[idx[0]].obs.nrows();
+    let mut obs = DMatrix::zeros(dim, steps * batch);
+    let mut act = DMatrix::zeros(3, steps * batch);
+    for (b, &i) in idx.iter().enumerate() {
+        let e = &data.episodes[i];
+        for t in 0..steps.min(e.obs.ncols()) {
+            obs.column_mut(t * batch + b).copy_from(&e.obs.column(t));
+            act.column_mut(t * batch + b)
+                .copy_from(&e.actions.column(t));
+        }
+    }
+    let mut sb = SeqBatch::new(obs, steps, batch);
+    if code_dim > 0 {
+        let code = DMatrix::from_fn(code_dim, batch, |k, b| {
+            if codes.get(b) == Some(&k) { 1.0 } else { 0.0 }
+        });
+        sb = sb.with_code(code);
+    }
+    (sb, act)
+}
+
+fn mean_nll(
+    policy: &mut Policy<f64>,
+    data: &ExpertData,
+    idx: &[usize],
+    batch: usize,
+    code_dim: usize,
+    rng: &mut Rng,
+) -> f64 {
+    if idx.is_empty() {
+        return f64::NAN;
+    }
+    let mut total = 0.0;
+    let mut frames = 0.0;
+    for chunk in idx.chunks(batch.max(1)) {
+        let codes: Vec<usize> = chunk
+            .iter()
+            .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
+            .collect();
+        let (sb, act) = episode_batch(data, chunk, code_dim, &codes);
+        let (nll, _) = bc_nll(policy, &sb, &act);
+        total += nll * sb.len() as f64;
+        frames += sb.len() as f64;
+    }
+    total / frames
+}
+
+/// Trains `policy` to maximise the likelihood of the expert actions; keeps the parameters of
+/// the epoch with the best validation loss. InfoGAIL policies get a random code per episode.
+pub fn behavioural_cloning(
+    policy: &mut Policy<f64>,
+    data: &ExpertData,
+    cfg: &BcConfig,
+    seed: u64,
+    mut on_epoch: impl FnMut(usize, f64, f64),
+) -> BcReport {
+    let started = std::time::Instant::now();
+    let (train, val) = data.split(cfg.val_fraction, seed);
+    let code_dim = policy.config().code_dim;
+    let mut rng = Rng::new(seed ^ 0xBC);
+    let mut opt = Adam::new(policy.num_params(), cfg.lr);
+    let mut report = BcReport::default();
+    let mut best = (f64::INFINITY, policy.flat_params(), 0);
+    let mut order = train.clone();
+    let global = policy.config().use_global
+        && policy.config().kind == magail_model::config::PolicyKind::Magail;
+    for epoch in 0..cfg.epochs {
+        shuffle(&mut order, &mut rng);
+        let mut epoch_loss = 0.0;
+        let mut frames = 0.0;
+        for chunk in order.chunks(cfg.batch_episodes.max(1)) {
+            let codes: Vec<usize> = chunk
+                .iter()
+                .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
+                .collect();
+            let (sb, act) = episode_batch(data, chunk, code_dim, &codes);
+            let (loss, mut grad) = match (global, &mut *policy) {
+                (true, Policy::Magail(p)) => {
+                    // Train the global write controller too: rebuild M^G with gradient over a
+                    // truncated window of its last writes.
+                    let (gobs, n) = data.global_batch(p.cfg.global_slots, &mut rng);
+                    let window = p.cfg.bptt_window.min(8);
+                    p.bc_nll_with_build(&sb, &act, &gobs, n, window)
+                }
+                (_, p) => bc_nll(p, &sb, &act),
+            };
+            if !loss.is_finite() {
+                continue;
+            }
+            clip_grad_norm(&mut grad, cfg.grad_clip);
+            let mut theta = policy.flat_params();
+            opt.step(&mut theta, &grad);
+            let _ = policy.set_flat_params(&theta);
+            epoch_loss += loss * sb.len() as f64;
+            frames += sb.len() as f64;
+        }
+        if global {
+            let (gobs, n) = data.global_batch(policy.config().global_slots, &mut rng);
+            policy.rebuild_global(&gobs, n);
+        }
+        let train_nll = epoch_loss / frames.max(1.0);
+        let val_nll = if val.is_empty() {
+            train_nll
+        } else {
+            mean_nll(policy, data, &val, cfg.batch_episodes, code_dim, &mut rng)
+        };
+        report.train_nll.push(train_nll);
+        report.val_nll.push(val_nll);
+        report.epochs = epoch + 1;
+        on_epoch(epoch, train_nll, val_nll);
+        if val_nll < best.0 {
+            best = (val_nll, policy.flat_params(), epoch);
+        } else if epoch >= best.2 + cfg.patience {
+            break;
+        }
+    }
+    if best.0.is_finite() {
+        let _ = policy.set_flat_params(&best.1);
+    }
+    report.best_epoch = best.2;
+    report.seconds = started.elapsed().as_secs_f64();
+    report
+}
+
+/// Columns of `m` at `idx`.
+pub fn select_columns(m: &DMatrix<f64>, idx: &[usize]) -> DMatrix<f64> {
+    let mut out = DMatrix::zeros(m.nrows(), idx.len());
+    for (k, &j) in idx.iter().enumerate() {
+        out.column_mut(k).copy_from(&m.column(j));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::ExpertEpisode;
+    use magail_model::config::{ModelConfig, PolicyKind};
+    use magail_model::normalizer::Normalizer;
+
+    /// A linear expert a = W x + b (plus tiny noise) on random features: BC must recover it.
+    #[test]
+    fn bc_recovers_a_linear_expert() {
+        let mut cfg = ModelConfig::tiny();
+        cfg.kind = PolicyKind::Mlp;
+        cfg.head_hidden = vec![];
+        cfg.init_log_std = -1.0;
+        let mut rng = Rng::new(1);
+        let w = DMatrix::from_fn(3, 73, |i, j| {
+            if j < 3 {
+                [0.5, -0.3, 0.2][i] * (j as f64 + 1.0) / 3.0
+            } else {
+                0.0
+            }
+        });
+        let b = [0.1, 0.4, 0.05];
+        let episodes = (0..200)
+            .map(|_| {
+                let obs = DMatrix::from_fn(73, 16, |_, _| rng.normal());
+                let mut act = &w * &obs;
+                for j in 0..16 {
+                    for i in 0..3 {
+                        act[(i, j)] += b[i] + 0.01 * rng.normal();
+                    }
+                }
+                ExpertEpisode {
+                    obs,
+                    actions: act,
+                    style: 0,
+                }
+            })
+            .collect();
+        let data = ExpertData { episodes };
+        let mut policy = Policy::<f64>::new(&cfg);
+        policy.set_normalizer(Normalizer::identity(73));
+        let bc = BcConfig {
+            epochs: 400,
+            lr: 3e-3,
+            batch_episodes: 20,
+            val_fraction: 0.1,
+            patience: 40,
+            grad_clip: 10.0,
+        };
+        let report = behavioural_cloning(&mut policy, &data, &bc, 3, |_, _, _| {});
+        let best = report.val_nll[report.best_epoch];
+        assert!(
+            best < report.val_nll[0] - 3.0,
+            "validation NLL {} → {best}",
+            report.val_nll[0]
+        );
+        assert!(
+            report.val_nll.iter().all(|v| *v >= best),
+            "kept the best epoch"
+        );
+        // Predicted means on fresh inputs match the linear expert.
+        let x = DMatrix::from_fn(73, 50, |_, _| rng.normal());
+        let sb = SeqBatch::episode(x.clone());
+        let (means, _) = magail_model::policy::GaussianPolicy::forward(&policy, &sb);
+        let truth = &w * &x;
+        let mut sq = 0.0f64;
+        for j in 0..50 {
+            for i in 0..3 {
+                sq += (means[(i, j)] - truth[(i, j)] - b[i]).powi(2);
+            }
+        }
+        // The expert's outputs have a spread of ~0.6; the clone is within a few percent.
+        let err = (sq / 150.0).sqrt();
+        assert!(
+            err < 0.05,
+            "RMS error of the cloned linear map: {err} (best epoch {} of {})",
+            report.best_epoch,
+            report.epochs
+        );
+    }
+}

@@ -1,0 +1,319 @@
+//! Training configuration: one struct for every algorithm, with named presets.
+
+use crate::trpo::TrpoConfig;
+use magail_model::config::{ModelConfig, PolicyKind};
+use magail_sim::SimConfig;
+use serde::{Deserialize, Serialize};
+
+/// The algorithms of the paper's comparison.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algo {
+    /// Static Gaussian over actions (maximum likelihood).
+    Sg,
+    /// Mixture regression: GMM over [features; action], actions by GMR.
+    Mr,
+    /// Behavioural cloning of an MLP Gaussian policy.
+    Bc,
+    /// GAIL with a GRU policy.
+    GailGru,
+    /// InfoGAIL: latent code per episode, posterior Q(c|s,a), λ1 log Q reward.
+    InfoGail,
+    /// MA-GAIL: local + global memory, memory-smoothness reward.
+    MaGail,
+}
+
+impl Algo {
+    pub const ALL: [Algo; 6] = [
+        Algo::Sg,
+        Algo::Mr,
+        Algo::Bc,
+        Algo::GailGru,
+        Algo::InfoGail,
+        Algo::MaGail,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Sg => "sg",
+            Algo::Mr => "mr",
+            Algo::Bc => "bc",
+            Algo::GailGru => "gail-gru",
+            Algo::InfoGail => "info-gail",
+            Algo::MaGail => "ma-gail",
+        }
+    }
+
+    pub fn is_gail(self) -> bool {
+        matches!(self, Algo::GailGru | Algo::InfoGail | Algo::MaGail)
+    }
+
+    pub fn policy_kind(self) -> Option<PolicyKind> {
+        match self {
+            Algo::Sg | Algo::Mr => None,
+            Algo::Bc | Algo::InfoGail => Some(PolicyKind::Mlp),
+            Algo::GailGru => Some(PolicyKind::Gru),
+            Algo::MaGail => Some(PolicyKind::Magail),
+        }
+    }
+}
+
+impl std::str::FromStr for Algo {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Algo, String> {
+        Algo::ALL
+            .into_iter()
+            .find(|a| a.name() == s)
+            .ok_or_else(|| {
+                format!(
+                    "unknown algorithm {s:?}; expected one of {}",
+                    Algo::ALL.map(|a| a.name()).join(", ")
+                )
+            })
+    }
+}
+
+/// Behavioural cloning.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BcConfig {
+    pub epochs: usize,
+    pub lr: f64,
+    /// Episodes per minibatch.
+    pub batch_episodes: usize,
+    /// Share of the demos held out for validation (by episode).
+    pub val_fraction: f64,
+    /// Stop after this many epochs without a better validation loss.
+    pub patience: usize,
+    pub grad_clip: f64,
+}
+
+impl Default for BcConfig {
+    fn default() -> Self {
+        BcConfig {
+            epochs: 30,
+            lr: 1e-3,
+            batch_episodes: 8,
+            val_fraction: 0.1,
+            patience: 5,
+            grad_clip: 5.0,
+        }
+    }
+}
+
+/// The adversarial stage.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GailConfig {
+    pub iterations: usize,
+    /// On-policy episodes per iteration.
+    pub batch_episodes: usize,
+    /// RMSprop steps of the critic per iteration.
+    pub n_critic: usize,
+    pub critic_lr: f64,
+    /// Frames per side in each critic minibatch.
+    pub critic_batch: usize,
+    /// WGAN weight clipping (±c).
+    pub weight_clip: f64,
+    /// Gradient-penalty weight; 0 = weight clipping only.
+    pub grad_penalty: f64,
+    /// λ0: weight of the memory-smoothness reward (0 = the /RA ablation).
+    pub lambda_ra: f64,
+    /// λ1: weight of the InfoGAIL log Q(c|s,a) reward.
+    pub lambda_info: f64,
+    pub gamma: f64,
+    pub gae_lambda: f64,
+    pub value_epochs: usize,
+    pub value_lr: f64,
+    /// Rebuild the global memory every this many iterations.
+    pub global_refresh: usize,
+    /// Expert demos whose augmented states the critic sees per iteration.
+    pub expert_episodes: usize,
+    /// Environments stepped in lockstep per rollout thread.
+    pub lockstep: usize,
+    /// Number of InfoGAIL latent codes.
+    pub codes: usize,
+    /// Episodes per shard of parallel work (forward, surrogate, Fisher-vector products).
+    pub shard_episodes: usize,
+    /// Share of the shards the Fisher-vector products use (1 = all; 0.5 = every other).
+    pub fvp_fraction: f64,
+}
+
+impl Default for GailConfig {
+    fn default() -> Self {
+        GailConfig {
+            iterations: 20,
+            batch_episodes: 8,
+            n_critic: 20,
+            critic_lr: 5e-5,
+            critic_batch: 512,
+            weight_clip: 0.01,
+            grad_penalty: 0.0,
+            lambda_ra: 0.1,
+            lambda_info: 0.1,
+            gamma: 0.99,
+            gae_lambda: 0.97,
+            value_epochs: 20,
+            value_lr: 1e-3,
+            global_refresh: 5,
+            expert_episodes: 8,
+            lockstep: 4,
+            codes: 3,
+            shard_episodes: 2,
+            fvp_fraction: 0.5,
+        }
+    }
+}
+
+/// Everything one training run is configured by.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub sim: SimConfig,
+    pub model: ModelConfig,
+    /// Demos per expert style.
+    pub demos_per_style: usize,
+    pub bc: BcConfig,
+    pub gail: GailConfig,
+    pub trpo: TrpoConfig,
+    /// Held-out evaluation episodes at the end of training.
+    pub eval_episodes: usize,
+    /// Write a checkpoint every this many GAIL iterations (and at the end).
+    pub checkpoint_every: usize,
+    /// Checkpoints kept on disk.
+    pub keep_checkpoints: usize,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig::preset("quick").unwrap_or_else(|| TrainConfig::base(ModelConfig::quick()))
+    }
+}
+
+pub const PRESETS: [&str; 3] = ["tiny", "quick", "paper"];
+
+impl TrainConfig {
+    fn base(model: ModelConfig) -> TrainConfig {
+        TrainConfig {
+            sim: SimConfig::default(),
+            model,
+            demos_per_style: 50,
+            bc: BcConfig::default(),
+            gail: GailConfig::default(),
+            trpo: TrpoConfig::default(),
+            eval_episodes: 20,
+            checkpoint_every: 5,
+            keep_checkpoints: 3,
+            seed: 0,
+        }
+    }
+
+    /// `tiny` (tests: seconds), `quick` (the default run: minutes on 2 cores), `paper`.
+    pub fn preset(name: &str) -> Option<TrainConfig> {
+        let model = ModelConfig::preset(name)?;
+        let mut c = TrainConfig::base(model);
+        match name {
+            "tiny" => {
+                c.sim.episode_frames = c.model.local_slots;
+                c.demos_per_style = 4;
+                c.bc = BcConfig {
+                    epochs: 3,
+                    batch_episodes: 4,
+                    patience: 2,
+                    ..BcConfig::default()
+                };
+                c.gail = GailConfig {
+                    iterations: 2,
+                    batch_episodes: 4,
+                    n_critic: 3,
+                    critic_batch: 32,
+                    value_epochs: 3,
+                    global_refresh: 1,
+                    expert_episodes: 4,
+                    lockstep: 2,
+                    fvp_fraction: 1.0,
+                    ..GailConfig::default()
+                };
+                c.eval_episodes = 3;
+                c.checkpoint_every = 1;
+            }
+            "quick" => {
+                // Sized to finish on 2 cores in well under 20 minutes (BENCHMARKS.md).
+                c.bc.epochs = 8;
+                c.bc.patience = 2;
+                c.gail.fvp_fraction = 0.25;
+                c.gail.value_epochs = 10;
+            }
+            "paper" => {
+                c.gail.iterations = 300;
+                c.gail.batch_episodes = 16;
+                c.gail.expert_episodes = 16;
+            }
+            _ => return None,
+        }
+        Some(c)
+    }
+
+    /// Applies the algorithm's requirements and the ablation switches to the model config.
+    pub fn for_algo(
+        mut self,
+        algo: Algo,
+        no_reward_aug: bool,
+        no_local: bool,
+        no_global: bool,
+    ) -> TrainConfig {
+        if let Some(kind) = algo.policy_kind() {
+            self.model.kind = kind;
+        }
+        self.model.code_dim = if algo == Algo::InfoGail {
+            self.gail.codes
+        } else {
+            0
+        };
+        if algo != Algo::MaGail || no_reward_aug {
+            self.gail.lambda_ra = 0.0;
+        }
+        if algo != Algo::InfoGail {
+            self.gail.lambda_info = 0.0;
+        }
+        self.model.use_local = !no_local;
+        self.model.use_global = !no_global;
+        if self.model.kind == PolicyKind::Magail && self.model.use_local {
+            // The local memory holds one slot per frame of the episode.
+            self.model.local_slots = self.sim.episode_frames;
+        }
+        self
+    }
+
+    /// Checks the combination of values, naming the first bad one.
+    pub fn validate(&self) -> Result<(), String> {
+        self.sim.validate().map_err(|e| e.to_string())?;
+        let g = &self.gail;
+        if g.batch_episodes == 0 || g.iterations > 1_000_000 {
+            return Err("gail.batch_episodes must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&g.gamma) || !(0.0..=1.0).contains(&g.gae_lambda) {
+            return Err(format!(
+                "gail.gamma and gail.gae_lambda must be within [0, 1] (got {}, {})",
+                g.gamma, g.gae_lambda
+            ));
+        }
+        if !(self.trpo.max_kl > 0.0 && self.trpo.max_kl.is_finite()) {
+            return Err(format!(
+                "trpo.max_kl must be positive (got {})",
+                self.trpo.max_kl
+            ));
+        }
+        if !(0.0..0.9).contains(&self.bc.val_fraction) {
+            return Err(format!(
+                "bc.val_fraction must be within [0, 0.9) (got {})",
+                self.bc.val_fraction
+            ));
+        }
+        if self.demos_per_style == 0 {
+            return Err("demos_per_style must be positive".into());
+        }
+        Ok(())
+    }
+}

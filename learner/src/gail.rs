@@ -1,0 +1,582 @@
+//! One iteration of (MA-/Info-)GAIL: on-policy rollouts, WGAN critic (RMSprop, weight
+//! clipping), rewards (critic score + memory smoothness + InfoGAIL term), GAE with a fitted
+//! value net, and a TRPO step (DESIGN.md §5).
+
+use crate::bc::select_columns;
+use crate::config::TrainConfig;
+use crate::data::{ExpertData, shuffle};
+use crate::gae::{gae, standardise};
+use crate::trpo::{TrpoStats, trpo_step};
+use magail_actor::{Agent, RolloutError, RolloutOptions, Trajectory, rollout_parallel};
+use magail_model::Rng;
+use magail_model::config::PolicyKind;
+use magail_model::gaussian;
+use magail_model::nets::{Critic, Policy, PolicyCache, Posterior, ValueNet};
+use magail_model::optim::{Adam, RmsProp, clip_weights};
+use magail_model::params::ModuleExt;
+use magail_model::policy::{GaussianPolicy, SeqBatch, fisher_vector_product, surrogate};
+use magail_sim::Track;
+use nalgebra::DMatrix;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Everything the adversarial stage trains, plus its counters.
+#[derive(Clone, Debug)]
+pub struct GailState {
+    pub policy: Policy<f64>,
+    pub critic: Critic<f64>,
+    pub critic_opt: RmsProp,
+    pub value: ValueNet<f64>,
+    pub value_opt: Adam,
+    pub posterior: Option<(Posterior<f64>, Adam)>,
+    /// Policy version: bumped by every TRPO iteration.
+    pub version: u64,
+    pub iteration: usize,
+    pub rng: Rng,
+}
+
+impl GailState {
+    pub fn new(policy: Policy<f64>, cfg: &TrainConfig) -> GailState {
+        let m = policy.config().clone();
+        let state_dim = critic_state_dim(&policy);
+        let critic = Critic::new(state_dim, m.act_dim, &m.critic_hidden, m.act, m.seed ^ 0xC1);
+        let value = ValueNet::new(state_dim, &m.value_hidden, m.act, m.seed ^ 0xA1);
+        let posterior = (m.code_dim > 0).then(|| {
+            let q = Posterior::new(
+                m.obs_dim(),
+                m.act_dim,
+                m.code_dim,
+                &m.posterior_hidden,
+                m.act,
+                m.seed ^ 0x90,
+            );
+            let opt = Adam::new(q.num_params(), 1e-3);
+            (q, opt)
+        });
+        GailState {
+            critic_opt: RmsProp::new(critic.num_params(), cfg.gail.critic_lr),
+            value_opt: Adam::new(value.num_params(), cfg.gail.value_lr),
+            critic,
+            value,
+            posterior,
+            policy,
+            version: 1,
+            iteration: 0,
+            rng: Rng::new(cfg.seed ^ 0x6A11),
+        }
+    }
+}
+
+/// Width of what the critic and the value net see: s̀ for MA-GAIL, the normalised
+/// observation for the other policies.
+pub fn critic_state_dim(policy: &Policy<f64>) -> usize {
+    let c = policy.config();
+    if c.kind == PolicyKind::Magail {
+        c.aug_dim
+    } else {
+        c.obs_dim()
+    }
+}
+
+/// Figures of one iteration, logged as one JSON line.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct IterationStats {
+    pub iteration: usize,
+    pub version: u64,
+    pub critic_loss: f64,
+    pub expert_score: f64,
+    pub policy_score: f64,
+    pub mean_reward: f64,
+    pub smoothness_reward: f64,
+    pub info_reward: f64,
+    pub value_loss: f64,
+    pub trpo: TrpoStats,
+    pub episodes: usize,
+    pub mean_episode_frames: f64,
+    pub mean_speed: f64,
+    pub distance_km: f64,
+    pub collisions: f64,
+    pub offroad_frames: f64,
+    pub rollout_seconds: f64,
+    pub critic_seconds: f64,
+    pub policy_seconds: f64,
+    pub global_refresh_seconds: f64,
+}
+
+/// Seeds of the training rollouts of `iteration`: top bit clear, so never an evaluation seed.
+pub fn train_seeds(base: u64, iteration: usize, n: usize) -> Vec<u64> {
+    (0..n)
+        .map(|k| {
+            let mut z = base ^ ((iteration as u64) << 24) ^ (k as u64) ^ 0x7EA1_0000_0000;
+            z = (z ^ (z >> 31)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            (z ^ (z >> 29)) & !(1 << 63)
+        })
+        .collect()
+}
+
+/// Episodes of equal length batched in lockstep, with everything TRPO needs at the old θ.
+struct Group {
+    batch: SeqBatch<f64>,
+    /// Actions as sampled (the log-probabilities refer to these).
+    actions: DMatrix<f64>,
+    /// Actions as executed (clamped into range): what the critic sees.
+    executed: DMatrix<f64>,
+    codes: Vec<usize>,
+    old_means: DMatrix<f64>,
+    old_logp: Vec<f64>,
+    cache: PolicyCache<f64>,
+    critic_states: DMatrix<f64>,
+    local_reads: Option<DMatrix<f64>>,
+}
+
+/// Trajectory indices grouped by episode length, with the length.
+fn group_trajectories(trajs: &[Trajectory]) -> Vec<(Vec<usize>, usize)> {
+    let mut by_len: Vec<(usize, Vec<usize>)> = Vec::new();
+    for (i, t) in trajs.iter().enumerate() {
+        match by_len.iter_mut().find(|(l, _)| *l == t.frames()) {
+            Some((_, v)) => v.push(i),
+            None => by_len.push((t.frames(), vec![i])),
+        }
+    }
+    by_len
+        .into_iter()
+        .filter(|(l, _)| *l > 0)
+        .map(|(l, v)| (v, l))
+        .collect()
+}
+
+fn build_group(
+    policy: &Policy<f64>,
+    trajs: &[Trajectory],
+    members: Vec<usize>,
+    steps: usize,
+) -> Group {
+    let batch = members.len();
+    let dim = trajs[members[0]].obs_dim;
+    let code_dim = policy.config().code_dim;
+    let mut obs = DMatrix::zeros(dim, steps * batch);
+    let mut actions = DMatrix::zeros(3, steps * batch);
+    let mut executed = DMatrix::zeros(3, steps * batch);
+    let ranges = [(-1.0, 1.0), (0.0, 1.0), (0.0, 1.0)];
+    for (b, &i) in members.iter().enumerate() {
+        let t = &trajs[i];
+        for f in 0..steps {
+            let col = f * batch + b;
+            for k in 0..dim {
+                obs[(k, col)] = t.obs[f * dim + k] as f64;
+            }
+            for k in 0..3 {
+                let a = t.actions[f * 3 + k] as f64;
+                actions[(k, col)] = a;
+                executed[(k, col)] = a.clamp(ranges[k].0, ranges[k].1);
+            }
+        }
+    }
+    let codes: Vec<usize> = members
+        .iter()
+        .map(|&i| trajs[i].code.unwrap_or(0))
+        .collect();
+    let mut sb = SeqBatch::new(obs, steps, batch);
+    if code_dim > 0 {
+        sb = sb.with_code(DMatrix::from_fn(code_dim, batch, |k, b| {
+            if codes[b] == k { 1.0 } else { 0.0 }
+        }));
+    }
+    let (old_means, cache) = policy.forward(&sb);
+    let old_logp = gaussian::log_prob(&old_means, policy.log_std(), &actions);
+    let critic_states = critic_states(policy, &sb, &cache);
+    let local_reads = cache.local_reads();
+    Group {
+        batch: sb,
+        actions,
+        executed,
+        codes,
+        old_means,
+        old_logp,
+        cache,
+        critic_states,
+        local_reads,
+    }
+}
+
+fn critic_states(
+    policy: &Policy<f64>,
+    sb: &SeqBatch<f64>,
+    cache: &PolicyCache<f64>,
+) -> DMatrix<f64> {
+    match cache.augmented() {
+        Some(aug) => aug.clone(),
+        None => {
+            let mut x = sb.obs.clone();
+            if policy.normalizer().dim() == x.nrows() {
+                policy.normalizer().apply(&mut x);
+            }
+            x
+        }
+    }
+}
+
+fn cosine(a: nalgebra::DVectorView<'_, f64>, b: nalgebra::DVectorView<'_, f64>) -> f64 {
+    let (na, nb) = (a.norm(), b.norm());
+    if na < 1e-12 || nb < 1e-12 {
+        1.0
+    } else {
+        a.dot(&b) / (na * nb)
+    }
+}
+
+/// The rollout options of the current iteration (in-process actors and remote actors alike).
+pub fn rollout_options(state: &GailState, cfg: &TrainConfig) -> RolloutOptions {
+    RolloutOptions {
+        lockstep: cfg.gail.lockstep,
+        stochastic: true,
+        noise_seed: cfg.seed ^ (state.iteration as u64).wrapping_mul(0x9E37),
+        version: state.version,
+        codes: state.policy.config().code_dim,
+    }
+}
+
+/// Runs one GAIL iteration with in-process actors (rayon), updating `state` in place.
+pub fn gail_iteration(
+    state: &mut GailState,
+    data: &ExpertData,
+    cfg: &TrainConfig,
+    track: &Arc<Track>,
+) -> Result<IterationStats, RolloutError> {
+    let t0 = Instant::now();
+    let seeds = train_seeds(cfg.seed, state.iteration, cfg.gail.batch_episodes);
+    let opts = rollout_options(state, cfg);
+    let trajs = rollout_parallel(Agent::Policy(&state.policy), &cfg.sim, track, &seeds, &opts)?;
+    let rollout_seconds = t0.elapsed().as_secs_f64();
+    let mut stats = gail_update(state, data, cfg, &trajs);
+    stats.rollout_seconds = rollout_seconds;
+    Ok(stats)
+}
+
+/// The learner's half of an iteration: critic, rewards, GAE, TRPO and the global-memory
+/// refresh, from on-policy trajectories of the current version (however they were collected).
+pub fn gail_update(
+    state: &mut GailState,
+    data: &ExpertData,
+    cfg: &TrainConfig,
+    trajs: &[Trajectory],
+) -> IterationStats {
+    let g = &cfg.gail;
+    let mut stats = IterationStats {
+        iteration: state.iteration,
+        version: state.version,
+        ..IterationStats::default()
+    };
+    if trajs.iter().all(|t| t.frames() == 0) {
+        return stats;
+    }
+    stats.episodes = trajs.len();
+    let n_frames: usize = trajs.iter().map(|t| t.frames()).sum();
+    stats.mean_episode_frames = n_frames as f64 / trajs.len().max(1) as f64;
+    let all_info = trajs.iter().flat_map(|t| t.info.iter());
+    stats.mean_speed =
+        all_info.clone().map(|f| f.speed as f64).sum::<f64>() / n_frames.max(1) as f64;
+    stats.collisions =
+        all_info.clone().map(|f| f.collisions as f64).sum::<f64>() / trajs.len().max(1) as f64;
+    stats.offroad_frames =
+        all_info.map(|f| f.offroad as f64).sum::<f64>() / trajs.len().max(1) as f64;
+    stats.distance_km = trajs
+        .iter()
+        .map(|t| t.info.last().map_or(0.0, |f| f.distance as f64))
+        .sum::<f64>()
+        / 1000.0
+        / trajs.len().max(1) as f64;
+
+    // 2. Forward passes at the old θ.
+    let t1 = Instant::now();
+    let code_dim = state.policy.config().code_dim;
+    // Shards of a few equal-length episodes: the unit of parallel work on the rayon pool.
+    let shards: Vec<(Vec<usize>, usize)> = group_trajectories(trajs)
+        .into_iter()
+        .flat_map(|(members, steps)| {
+            members
+                .chunks(g.shard_episodes.max(1))
+                .map(|c| (c.to_vec(), steps))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let policy = &state.policy;
+    let groups: Vec<Group> = shards
+        .into_par_iter()
+        .map(|(members, steps)| build_group(policy, trajs, members, steps))
+        .collect();
+    let mut expert_idx: Vec<usize> = (0..data.episodes.len()).collect();
+    shuffle(&mut expert_idx, &mut state.rng);
+    expert_idx.truncate(g.expert_episodes.max(1));
+    let (esb, eact) =
+        crate::bc::episode_batch(data, &expert_idx, code_dim, &vec![0; expert_idx.len()]);
+    let (_, ecache) = state.policy.forward(&esb);
+    let expert_states = critic_states(&state.policy, &esb, &ecache);
+    let policy_states = crate::data::hcat(groups.iter().map(|gr| &gr.critic_states));
+    let policy_actions = crate::data::hcat(groups.iter().map(|gr| &gr.executed));
+
+    // 3. WGAN critic.
+    let mut last_loss = 0.0;
+    for _ in 0..g.n_critic {
+        let pi: Vec<usize> = (0..g.critic_batch)
+            .map(|_| state.rng.below(policy_states.ncols()))
+            .collect();
+        let ei: Vec<usize> = (0..g.critic_batch)
+            .map(|_| state.rng.below(expert_states.ncols()))
+            .collect();
+        last_loss = state.critic.wgan_loss_grad(
+            &select_columns(&policy_states, &pi),
+            &select_columns(&policy_actions, &pi),
+            &select_columns(&expert_states, &ei),
+            &select_columns(&eact, &ei),
+        );
+        state.critic_opt.step_module(&mut state.critic);
+        if g.weight_clip > 0.0 {
+            clip_weights(&mut state.critic, g.weight_clip);
+        }
+    }
+    stats.critic_loss = last_loss;
+    stats.expert_score = state.critic.score(&expert_states, &eact).0.mean();
+    stats.critic_seconds = t1.elapsed().as_secs_f64();
+
+    // 4. Rewards, values, advantages.
+    let t2 = Instant::now();
+    let mut scores: Vec<f64> = state
+        .critic
+        .score(&policy_states, &policy_actions)
+        .0
+        .iter()
+        .copied()
+        .collect();
+    stats.policy_score = scores.iter().sum::<f64>() / scores.len().max(1) as f64;
+    standardise(&mut scores);
+    let values_all = state.value.predict(&policy_states);
+    let mut advantages = vec![0.0; scores.len()];
+    let mut returns = vec![0.0; scores.len()];
+    let (mut ra_total, mut info_total) = (0.0, 0.0);
+    let mut offset = 0;
+    for gr in &groups {
+        let (steps, batch) = (gr.batch.steps, gr.batch.batch);
+        let info_logq = match (&state.posterior, g.lambda_info > 0.0) {
+            (Some((q, _)), true) => {
+                let mut x = gr.batch.obs.clone();
+                if state.policy.normalizer().dim() == x.nrows() {
+                    state.policy.normalizer().apply(&mut x);
+                }
+                Some(q.log_probs(&x, &gr.executed))
+            }
+            _ => None,
+        };
+        for b in 0..batch {
+            let mut r = vec![0.0; steps];
+            let mut v = vec![0.0; steps];
+            for t in 0..steps {
+                let col = t * batch + b;
+                r[t] = scores[offset + col];
+                v[t] = values_all[offset + col];
+                if let (Some(m), true, true) = (&gr.local_reads, g.lambda_ra > 0.0, t > 0) {
+                    let ra = -g.lambda_ra * (1.0 - cosine(m.column(col), m.column(col - batch)));
+                    r[t] += ra;
+                    ra_total += ra;
+                }
+                if let Some(lq) = &info_logq {
+                    let term = g.lambda_info * lq[(gr.codes[b], col)];
+                    r[t] += term;
+                    info_total += term;
+                }
+            }
+            let truncated = steps >= cfg.sim.episode_frames;
+            let bootstrap = if truncated { v[steps - 1] } else { 0.0 };
+            let (a, ret) = gae(&r, &v, bootstrap, g.gamma, g.gae_lambda);
+            for t in 0..steps {
+                advantages[offset + t * batch + b] = a[t];
+                returns[offset + t * batch + b] = ret[t];
+            }
+            stats.mean_reward += r.iter().sum::<f64>();
+        }
+        offset += steps * batch;
+    }
+    let nf = scores.len().max(1) as f64;
+    stats.mean_reward /= nf;
+    stats.smoothness_reward = ra_total / nf;
+    stats.info_reward = info_total / nf;
+    standardise(&mut advantages);
+    for _ in 0..g.value_epochs {
+        stats.value_loss = state.value.mse_grad(&policy_states, &returns);
+        state.value_opt.step_module(&mut state.value);
+    }
+    if let Some((q, opt)) = &mut state.posterior {
+        for gr in &groups {
+            let mut x = gr.batch.obs.clone();
+            if state.policy.normalizer().dim() == x.nrows() {
+                state.policy.normalizer().apply(&mut x);
+            }
+            let codes: Vec<usize> = (0..gr.batch.len())
+                .map(|col| gr.codes[col % gr.batch.batch])
+                .collect();
+            for _ in 0..5 {
+                q.nll_grad(&x, &gr.executed, &codes);
+                opt.step_module(q);
+            }
+        }
+    }
+
+    // 5. TRPO on the surrogate, summed over the shards with frame weights; Fisher-vector
+    // products on every k-th shard (k = 1 / fvp_fraction), all on the rayon pool.
+    let theta = state.policy.flat_params();
+    let weights: Vec<f64> = groups.iter().map(|gr| gr.batch.len() as f64 / nf).collect();
+    let mut offsets = Vec::with_capacity(groups.len());
+    let mut acc = 0;
+    for gr in &groups {
+        offsets.push(acc);
+        acc += gr.batch.len();
+    }
+    let base = &state.policy;
+    let parts: Vec<(f64, Vec<f64>)> = groups
+        .par_iter()
+        .zip(offsets.par_iter())
+        .map(|(gr, &off)| {
+            let mut p = base.clone();
+            surrogate(
+                &mut p,
+                &gr.batch,
+                &gr.actions,
+                &advantages[off..off + gr.batch.len()],
+                &gr.old_logp,
+            )
+        })
+        .collect();
+    let mut grad = vec![0.0; theta.len()];
+    let mut surr_before = 0.0;
+    for ((s, gs), w) in parts.into_iter().zip(&weights) {
+        surr_before += w * s;
+        for (a, b) in grad.iter_mut().zip(gs) {
+            *a += w * b;
+        }
+    }
+    let stride = (1.0 / g.fvp_fraction.clamp(1e-3, 1.0)).round().max(1.0) as usize;
+    let fvp_groups: Vec<&Group> = groups.iter().step_by(stride).collect();
+    let fvp_frames: f64 = fvp_groups.iter().map(|gr| gr.batch.len() as f64).sum();
+    let fvp = |v: &[f64]| {
+        let parts: Vec<Vec<f64>> = fvp_groups
+            .par_iter()
+            .map(|gr| {
+                let mut p = base.clone();
+                let w = gr.batch.len() as f64 / fvp_frames;
+                fisher_vector_product(&mut p, &gr.batch, &gr.cache, v, 0.0)
+                    .into_iter()
+                    .map(|x| w * x)
+                    .collect()
+            })
+            .collect();
+        let mut out = vec![0.0; v.len()];
+        for part in parts {
+            for (o, x) in out.iter_mut().zip(part) {
+                *o += x;
+            }
+        }
+        out
+    };
+    let old_log_std = state.policy.log_std().clone();
+    let eval = |t: &[f64]| {
+        let parts: Vec<(f64, f64)> = groups
+            .par_iter()
+            .zip(offsets.par_iter())
+            .zip(weights.par_iter())
+            .map(|((gr, &off), &w)| {
+                let mut candidate = base.clone();
+                if candidate.set_flat_params(t).is_err() {
+                    return (f64::NAN, f64::NAN);
+                }
+                let (means, _) = candidate.forward(&gr.batch);
+                let lp = gaussian::log_prob(&means, candidate.log_std(), &gr.actions);
+                let adv = &advantages[off..off + gr.batch.len()];
+                let n = lp.len().max(1) as f64;
+                let s = lp
+                    .iter()
+                    .zip(&gr.old_logp)
+                    .zip(adv)
+                    .map(|((l, o), a)| (l - o).exp() * a)
+                    .sum::<f64>()
+                    / n;
+                let k = gaussian::kl(&gr.old_means, &old_log_std, &means, candidate.log_std());
+                let kl = k.iter().sum::<f64>() / k.len().max(1) as f64;
+                (w * s, w * kl)
+            })
+            .collect();
+        parts
+            .into_iter()
+            .fold((0.0, 0.0), |(a, b), (s, k)| (a + s, b + k))
+    };
+    let (next, trpo) = trpo_step(&theta, &grad, fvp, eval, surr_before, &cfg.trpo);
+    if trpo.accepted {
+        let _ = state.policy.set_flat_params(&next);
+    }
+    stats.trpo = trpo;
+    stats.policy_seconds = t2.elapsed().as_secs_f64();
+
+    // 6. Refresh the global memory, bump the version.
+    state.iteration += 1;
+    state.version += 1;
+    if state.policy.config().kind == PolicyKind::Magail
+        && state.policy.config().use_global
+        && g.global_refresh > 0
+        && state.iteration.is_multiple_of(g.global_refresh)
+    {
+        let t3 = Instant::now();
+        let (gobs, n) = data.global_batch(state.policy.config().global_slots, &mut state.rng);
+        state.policy.rebuild_global(&gobs, n);
+        stats.global_refresh_seconds = t3.elapsed().as_secs_f64();
+    }
+    stats
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use magail_model::layers::Act;
+
+    /// The WGAN critic, trained with RMSprop and weight clipping, scores samples of the
+    /// "expert" distribution above those of a shifted "policy" distribution.
+    #[test]
+    fn critic_separates_two_distributions() {
+        let mut rng = Rng::new(5);
+        let mut critic = Critic::<f64>::new(4, 3, &[32, 32], Act::Tanh, 7);
+        let mut opt = RmsProp::new(critic.num_params(), 5e-3);
+        let sample = |shift: f64, rng: &mut Rng| {
+            (
+                DMatrix::from_fn(4, 256, |_, _| rng.normal() + shift),
+                DMatrix::from_fn(3, 256, |_, _| rng.normal() * 0.5 + shift),
+            )
+        };
+        for _ in 0..300 {
+            let (ps, pa) = sample(0.0, &mut rng);
+            let (es, ea) = sample(1.0, &mut rng);
+            critic.wgan_loss_grad(&ps, &pa, &es, &ea);
+            opt.step_module(&mut critic);
+            clip_weights(&mut critic, 0.05);
+        }
+        let (ps, pa) = sample(0.0, &mut rng);
+        let (es, ea) = sample(1.0, &mut rng);
+        let (dp, de) = (
+            critic.score(&ps, &pa).0.mean(),
+            critic.score(&es, &ea).0.mean(),
+        );
+        assert!(de > dp, "expert {de} vs policy {dp}");
+        // Clipping held: every weight within ±0.05.
+        assert!(critic.flat_params().iter().all(|w| w.abs() <= 0.05 + 1e-15));
+    }
+
+    #[test]
+    fn training_seeds_never_collide_with_evaluation_seeds() {
+        for it in 0..50 {
+            for s in train_seeds(3, it, 16) {
+                assert_eq!(s >> 63, 0);
+            }
+        }
+        assert!(crate::eval::eval_seeds(3, 100).iter().all(|s| s >> 63 == 1));
+        assert_ne!(train_seeds(3, 0, 4), train_seeds(3, 1, 4));
+    }
+}

@@ -1,0 +1,515 @@
+//! One algorithm trained end to end into a run directory:
+//!
+//! ```text
+//! RUN_DIR/config.json      the resolved TrainConfig
+//! RUN_DIR/demos.bin        the demonstrations used (generated if not given)
+//! RUN_DIR/bc.json          behavioural-cloning curve (neural methods)
+//! RUN_DIR/metrics.jsonl    one JSON line per GAIL iteration
+//! RUN_DIR/checkpoints/     ckpt-NNNNNN.safetensors, the last few kept, written atomically
+//! RUN_DIR/eval.json        held-out evaluation of the result and of the experts
+//! ```
+
+use crate::bc::{BcReport, behavioural_cloning};
+use crate::config::{Algo, TrainConfig};
+use crate::data::ExpertData;
+use crate::eval::{EvalReport, eval_seeds, evaluate, expert_frames, score};
+use crate::gail::{GailState, IterationStats, gail_iteration};
+use magail_actor::{Agent, RolloutError};
+use magail_model::baselines::{EmConfig, MixtureRegression, StaticGaussian};
+use magail_model::nets::Policy;
+use magail_model::normalizer::Normalizer;
+use magail_model::snapshot::Snapshot;
+use magail_sim::Style;
+use magail_sim::demo::{DemoError, DemoSet, generate};
+use serde::Serialize;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum TrainError {
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Demo(#[from] DemoError),
+    #[error(transparent)]
+    Sim(#[from] magail_sim::SimError),
+    #[error(transparent)]
+    Rollout(#[from] RolloutError),
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("fitting {what} failed: {why}")]
+    Fit { what: &'static str, why: String },
+    #[error("demo file {path} was recorded with another simulator config than this run's")]
+    DemoMismatch { path: String },
+}
+
+/// What to train and where.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub algo: Algo,
+    pub run_dir: PathBuf,
+    /// Use this demo file instead of generating demos.
+    pub demos: Option<PathBuf>,
+    pub no_reward_aug: bool,
+    pub no_local_memory: bool,
+    pub no_global_memory: bool,
+}
+
+/// Progress events for a progress bar.
+#[derive(Clone, Debug)]
+pub enum Progress {
+    Stage(&'static str),
+    BcEpoch {
+        epoch: usize,
+        epochs: usize,
+        train_nll: f64,
+        val_nll: f64,
+    },
+    Iteration {
+        stats: Box<IterationStats>,
+        of: usize,
+    },
+}
+
+/// The outcome of a run.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainSummary {
+    pub algo: String,
+    pub variant: String,
+    pub bc: Option<BcReport>,
+    pub iterations: usize,
+    pub eval: EvalReport,
+    pub experts: EvalReport,
+    pub seconds: f64,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// Writes `bytes` to `path` atomically: temporary file, fsync, rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
+    let tmp = path.with_extension("tmp");
+    let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
+    f.write_all(bytes).map_err(io_err(&tmp))?;
+    f.sync_all().map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+/// The variant's name: the algorithm plus any ablation.
+pub fn variant_name(opts: &TrainOptions) -> String {
+    let mut s = opts.algo.name().to_string();
+    for (on, tag) in [
+        (opts.no_reward_aug, "no-ra"),
+        (opts.no_local_memory, "no-local"),
+        (opts.no_global_memory, "no-global"),
+    ] {
+        if on {
+            s.push('-');
+            s.push_str(tag);
+        }
+    }
+    s
+}
+
+/// What every run needs before its algorithm starts: the resolved config, the expert data, the
+/// track, and the held-out evaluation seeds with the experts' own frames on them. Shared by
+/// [`train`] and the learner service, so both set a run up identically.
+#[derive(Debug)]
+pub struct Setup {
+    pub cfg: TrainConfig,
+    pub data: ExpertData,
+    pub track: Arc<magail_sim::Track>,
+    /// Held-out evaluation seeds (disjoint from demo and training seeds).
+    pub seeds: Vec<u64>,
+    /// The experts' frames on `seeds` (all styles).
+    pub reference: Vec<Vec<magail_sim::FrameInfo>>,
+    /// The experts scored against themselves (the "human" row).
+    pub experts: EvalReport,
+    pub started: std::time::Instant,
+}
+
+/// Resolves the config for the algorithm, prepares the run directory (config.json,
+/// checkpoints/, demos.bin) and computes the expert reference.
+pub fn setup(
+    cfg: TrainConfig,
+    opts: &TrainOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Setup, TrainError> {
+    let started = std::time::Instant::now();
+    let cfg = cfg.for_algo(
+        opts.algo,
+        opts.no_reward_aug,
+        opts.no_local_memory,
+        opts.no_global_memory,
+    );
+    cfg.validate().map_err(TrainError::Config)?;
+    let dir = &opts.run_dir;
+    std::fs::create_dir_all(dir.join("checkpoints")).map_err(io_err(dir))?;
+    write_atomic(
+        &dir.join("config.json"),
+        &serde_json::to_vec_pretty(&cfg).unwrap_or_default(),
+    )?;
+
+    progress(Progress::Stage("demonstrations"));
+    let demos = match &opts.demos {
+        Some(path) => {
+            let set = DemoSet::load(path)?;
+            if set.meta.sim != cfg.sim {
+                return Err(TrainError::DemoMismatch {
+                    path: path.display().to_string(),
+                });
+            }
+            set
+        }
+        None => generate(&cfg.sim, &Style::ALL, cfg.demos_per_style, cfg.seed, |_| {})?,
+    };
+    demos.save(&dir.join("demos.bin"))?;
+    let data = ExpertData::from_demos(&demos);
+    let track = Arc::new(cfg.sim.build_track()?);
+
+    progress(Progress::Stage("expert reference"));
+    let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
+    let reference = expert_frames(&cfg.sim, &track, &seeds)?;
+    let experts = score("experts", &reference, &reference);
+    Ok(Setup {
+        cfg,
+        data,
+        track,
+        seeds,
+        reference,
+        experts,
+        started,
+    })
+}
+
+/// A neural policy initialised for the run (normaliser fitted on the demos, global memory
+/// built from them) and pretrained by behavioural cloning; writes `bc.json`.
+pub fn pretrain(
+    setup: &Setup,
+    run_dir: &Path,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(Policy<f64>, BcReport), TrainError> {
+    let (cfg, data) = (&setup.cfg, &setup.data);
+    let mut policy = Policy::<f64>::new(&cfg.model);
+    policy.set_normalizer(Normalizer::fit(&data.all_obs()));
+    let mut rng = magail_model::Rng::new(cfg.seed ^ 0x61);
+    let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut rng);
+    policy.rebuild_global(&gobs, n);
+    progress(Progress::Stage("behavioural cloning"));
+    let epochs = cfg.bc.epochs;
+    let report = behavioural_cloning(
+        &mut policy,
+        data,
+        &cfg.bc,
+        cfg.seed,
+        |epoch, train_nll, val_nll| {
+            progress(Progress::BcEpoch {
+                epoch,
+                epochs,
+                train_nll,
+                val_nll,
+            })
+        },
+    );
+    write_atomic(
+        &run_dir.join("bc.json"),
+        &serde_json::to_vec_pretty(&report).unwrap_or_default(),
+    )?;
+    Ok((policy, report))
+}
+
+/// Writes `eval.json` and returns the summary.
+pub fn finish(
+    setup: &Setup,
+    opts: &TrainOptions,
+    bc: Option<BcReport>,
+    iterations: usize,
+    eval: EvalReport,
+) -> Result<TrainSummary, TrainError> {
+    let summary = TrainSummary {
+        algo: opts.algo.name().to_string(),
+        variant: variant_name(opts),
+        bc,
+        iterations,
+        eval,
+        experts: setup.experts.clone(),
+        seconds: setup.started.elapsed().as_secs_f64(),
+    };
+    write_atomic(
+        &opts.run_dir.join("eval.json"),
+        &serde_json::to_vec_pretty(&summary).unwrap_or_default(),
+    )?;
+    Ok(summary)
+}
+
+/// Opens `RUN_DIR/metrics.jsonl` for appending.
+pub fn open_metrics_log(dir: &Path) -> Result<std::fs::File, TrainError> {
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("metrics.jsonl"))
+        .map_err(io_err(dir))
+}
+
+/// Appends one iteration's figures to the metrics log.
+pub fn log_iteration(
+    log: &mut std::fs::File,
+    dir: &Path,
+    stats: &IterationStats,
+) -> Result<(), TrainError> {
+    writeln!(log, "{}", serde_json::to_string(stats).unwrap_or_default()).map_err(io_err(dir))
+}
+
+/// Whether a checkpoint is due after `iterations` completed iterations.
+pub fn checkpoint_due(cfg: &TrainConfig, iterations: usize) -> bool {
+    cfg.checkpoint_every > 0
+        && (iterations.is_multiple_of(cfg.checkpoint_every) || iterations == cfg.gail.iterations)
+}
+
+/// Trains `opts.algo` with `cfg` and evaluates the result on held-out seeds.
+pub fn train(
+    cfg: TrainConfig,
+    opts: &TrainOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<TrainSummary, TrainError> {
+    let setup = setup(cfg, opts, progress)?;
+    let (cfg, data, track, seeds, reference) = (
+        &setup.cfg,
+        &setup.data,
+        &setup.track,
+        &setup.seeds,
+        &setup.reference,
+    );
+    let dir = &opts.run_dir;
+    let mut bc_report = None;
+    let mut iterations = 0;
+    let eval = match opts.algo {
+        Algo::Sg => {
+            progress(Progress::Stage("fitting the static Gaussian"));
+            let sg =
+                StaticGaussian::fit(&data.all_actions(), 1e-6).map_err(|e| TrainError::Fit {
+                    what: "SG",
+                    why: e.to_string(),
+                })?;
+            let model = serde_json::json!({ "mean": sg.mean.as_slice(), "cov": sg.cov.as_slice() });
+            write_atomic(&dir.join("sg.json"), model.to_string().as_bytes())?;
+            progress(Progress::Stage("evaluating"));
+            evaluate::<f64>(
+                &variant_name(opts),
+                Agent::StaticGaussian(&sg),
+                &cfg.sim,
+                track,
+                seeds,
+                reference,
+            )?
+        }
+        Algo::Mr => {
+            progress(Progress::Stage("fitting the mixture regression (EM)"));
+            // EM over the joint [features; action] on a thinned set of frames.
+            let (x, a) = (data.all_obs(), data.all_actions());
+            let stride = (x.ncols() / 8_000).max(1);
+            let keep: Vec<usize> = (0..x.ncols()).step_by(stride).collect();
+            let em = EmConfig {
+                components: 5,
+                max_iters: 60,
+                seed: cfg.seed,
+                ..EmConfig::default()
+            };
+            let mr = MixtureRegression::fit(
+                &crate::bc::select_columns(&x, &keep),
+                &crate::bc::select_columns(&a, &keep),
+                &em,
+            )
+            .map_err(|e| TrainError::Fit {
+                what: "MR",
+                why: e.to_string(),
+            })?;
+            progress(Progress::Stage("evaluating"));
+            evaluate::<f64>(
+                &variant_name(opts),
+                Agent::Mixture(&mr),
+                &cfg.sim,
+                track,
+                seeds,
+                reference,
+            )?
+        }
+        _ => {
+            let (mut policy, report) = pretrain(&setup, dir, progress)?;
+            bc_report = Some(report);
+            if opts.algo.is_gail() {
+                let mut state = GailState::new(policy, cfg);
+                let mut log = open_metrics_log(dir)?;
+                for it in 0..cfg.gail.iterations {
+                    let stats = gail_iteration(&mut state, data, cfg, track)?;
+                    log_iteration(&mut log, dir, &stats)?;
+                    tracing::debug!(iteration = it, kl = stats.trpo.kl, "iteration done");
+                    progress(Progress::Iteration {
+                        stats: Box::new(stats),
+                        of: cfg.gail.iterations,
+                    });
+                    iterations = it + 1;
+                    if checkpoint_due(cfg, iterations) {
+                        checkpoint(dir, &state, iterations, cfg.keep_checkpoints)?;
+                    }
+                }
+                policy = state.policy;
+            } else {
+                let snap = Snapshot::from_policy(&policy, 0);
+                let bytes = snap.to_bytes().map_err(|e| TrainError::Fit {
+                    what: "snapshot",
+                    why: e.to_string(),
+                })?;
+                write_atomic(
+                    &dir.join("checkpoints").join("ckpt-000000.safetensors"),
+                    &bytes,
+                )?;
+            }
+            progress(Progress::Stage("evaluating"));
+            evaluate(
+                &variant_name(opts),
+                Agent::Policy(&policy),
+                &cfg.sim,
+                track,
+                seeds,
+                reference,
+            )?
+        }
+    };
+    finish(&setup, opts, bc_report, iterations, eval)
+}
+
+/// Writes a checkpoint of the policy, critic and value net and keeps the newest `keep`.
+pub fn checkpoint(
+    dir: &Path,
+    state: &GailState,
+    iteration: usize,
+    keep: usize,
+) -> Result<(), TrainError> {
+    let mut snap = Snapshot::from_policy(&state.policy, state.version);
+    snap.add_module("critic", &state.critic);
+    snap.add_module("value", &state.value);
+    snap.extra = serde_json::json!({ "iteration": iteration }).to_string();
+    let bytes = snap.to_bytes().map_err(|e| TrainError::Fit {
+        what: "checkpoint",
+        why: e.to_string(),
+    })?;
+    let ckpts = dir.join("checkpoints");
+    write_atomic(
+        &ckpts.join(format!("ckpt-{iteration:06}.safetensors")),
+        &bytes,
+    )?;
+    let mut existing: Vec<PathBuf> = std::fs::read_dir(&ckpts)
+        .map_err(io_err(&ckpts))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .collect();
+    existing.sort();
+    while existing.len() > keep.max(1) {
+        let old = existing.remove(0);
+        std::fs::remove_file(&old).map_err(io_err(&old))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn opts(algo: Algo, dir: &Path) -> TrainOptions {
+        TrainOptions {
+            algo,
+            run_dir: dir.to_path_buf(),
+            demos: None,
+            no_reward_aug: false,
+            no_local_memory: false,
+            no_global_memory: false,
+        }
+    }
+
+    #[test]
+    fn every_algorithm_and_ablation_trains_on_the_tiny_preset() {
+        let base = tempfile::tempdir().expect("tmp");
+        let mut cases: Vec<TrainOptions> = Algo::ALL
+            .iter()
+            .map(|&a| opts(a, &base.path().join(a.name())))
+            .collect();
+        for (k, (ra, l, g)) in [
+            (true, false, false),
+            (false, true, false),
+            (false, false, true),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let mut o = opts(Algo::MaGail, &base.path().join(format!("ablation{k}")));
+            o.no_reward_aug = ra;
+            o.no_local_memory = l;
+            o.no_global_memory = g;
+            cases.push(o);
+        }
+        for o in &cases {
+            let cfg = TrainConfig::preset("tiny").expect("tiny");
+            let mut events = 0;
+            let summary = train(cfg, o, &mut |_| events += 1)
+                .unwrap_or_else(|e| panic!("{}: {e}", variant_name(o)));
+            assert!(events > 0);
+            assert_eq!(summary.eval.episodes, 3, "{}", summary.variant);
+            for (q, v) in &summary.eval.kl {
+                assert!(
+                    v.is_finite() && *v >= 0.0,
+                    "{} KL {q} = {v}",
+                    summary.variant
+                );
+            }
+            assert!(o.run_dir.join("eval.json").exists() && o.run_dir.join("demos.bin").exists());
+            if o.algo.is_gail() {
+                assert_eq!(summary.iterations, 2);
+                let log =
+                    std::fs::read_to_string(o.run_dir.join("metrics.jsonl")).expect("metrics");
+                assert_eq!(log.lines().count(), 2);
+                for line in log.lines() {
+                    let v: serde_json::Value = serde_json::from_str(line).expect("json line");
+                    assert!(
+                        v["critic_loss"].as_f64().is_some_and(f64::is_finite),
+                        "{line}"
+                    );
+                    let kl = v["trpo"]["kl"].as_f64().unwrap_or(f64::NAN);
+                    assert!(kl <= 1.5 * 0.01 + 1e-12, "accepted KL {kl}");
+                }
+                let ckpts = std::fs::read_dir(o.run_dir.join("checkpoints"))
+                    .expect("dir")
+                    .count();
+                assert!((1..=3).contains(&ckpts), "{ckpts} checkpoints");
+            }
+        }
+    }
+
+    #[test]
+    fn a_demo_file_from_another_world_is_refused() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let other = magail_sim::SimConfig {
+            traffic_cars: 3,
+            episode_frames: 16,
+            ..magail_sim::SimConfig::default()
+        };
+        let set = generate(&other, &Style::ALL, 1, 0, |_| {}).expect("demos");
+        let path = dir.path().join("other.bin");
+        set.save(&path).expect("save");
+        let mut o = opts(Algo::Bc, &dir.path().join("run"));
+        o.demos = Some(path);
+        let e = train(TrainConfig::preset("tiny").expect("tiny"), &o, &mut |_| {})
+            .expect_err("mismatch");
+        assert!(e.to_string().contains("another simulator config"), "{e}");
+    }
+}

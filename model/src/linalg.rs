@@ -1,0 +1,339 @@
+//! Matrix products routed to nalgebra's `gemm` (which calls matrixmultiply for f32/f64).
+//!
+//! Transposed operands are expressed as strided views (row stride = leading dimension), so
+//! matrixmultiply packs them directly: no copy and never nalgebra's slow `tr_mul`/`gemm_tr`.
+//! All matrices are column-major; batches are stored one sample per column.
+
+use crate::real::Real;
+use nalgebra::{DMatrix, DMatrixViewMut, Dyn, MatrixView};
+
+/// Whether an operand is used as is or transposed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Tr {
+    /// As stored.
+    N,
+    /// Transposed.
+    T,
+}
+
+type StridedView<'a, T> = MatrixView<'a, T, Dyn, Dyn, Dyn, Dyn>;
+
+fn view<T: Real>(data: &[T], rows: usize, cols: usize, t: Tr) -> StridedView<'_, T> {
+    let ld = rows.max(1);
+    match t {
+        Tr::N => StridedView::from_slice_with_strides_generic(
+            data,
+            Dyn(rows),
+            Dyn(cols),
+            Dyn(1),
+            Dyn(ld),
+        ),
+        Tr::T => StridedView::from_slice_with_strides_generic(
+            data,
+            Dyn(cols),
+            Dyn(rows),
+            Dyn(ld),
+            Dyn(1),
+        ),
+    }
+}
+
+/// `C = beta*C + alpha * op(A) op(B)` on raw column-major slices; `(ar, ac)` are A's stored
+/// dimensions, likewise for B; C is `m x n`.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_slices<T: Real>(
+    beta: T,
+    c: &mut [T],
+    m: usize,
+    n: usize,
+    alpha: T,
+    a: &[T],
+    ar: usize,
+    ac: usize,
+    ta: Tr,
+    b: &[T],
+    br: usize,
+    bc: usize,
+    tb: Tr,
+) {
+    let av = view(a, ar, ac, ta);
+    let bv = view(b, br, bc, tb);
+    assert_eq!(av.nrows(), m, "gemm: rows of op(A)");
+    assert_eq!(bv.ncols(), n, "gemm: cols of op(B)");
+    assert_eq!(av.ncols(), bv.nrows(), "gemm: inner dimension");
+    if m == 0 || n == 0 {
+        return;
+    }
+    let k = av.ncols();
+    // nalgebra only hands shapes with every dimension > 5 to matrixmultiply; its fallback
+    // for smaller shapes mis-handles strided (transposed) views, so small shapes use the
+    // loops below instead.
+    if m > 5 && n > 5 && k > 5 {
+        let mut cv = DMatrixViewMut::from_slice(c, m, n);
+        cv.gemm(alpha, &av, &bv, beta);
+        return;
+    }
+    if m > 5 && k > 5 && n <= 5 {
+        // Few columns (a batch of ≤ 5 sequences): pad B and C to 6 columns so the product
+        // still runs in matrixmultiply's kernel (≈10× the plain loops); A, the large operand,
+        // is not copied.
+        const NP: usize = 6;
+        let mut bp = vec![T::c(0.0); k * NP];
+        for j in 0..n {
+            for p in 0..k {
+                bp[p + j * k] = if tb == Tr::N {
+                    b[p + j * br]
+                } else {
+                    b[j + p * br]
+                };
+            }
+        }
+        let mut cp = vec![T::c(0.0); m * NP];
+        if beta != T::c(0.0) {
+            cp[..m * n].copy_from_slice(&c[..m * n]);
+        }
+        let bv = view(&bp, k, NP, Tr::N);
+        let mut cv = DMatrixViewMut::from_slice(&mut cp, m, NP);
+        cv.gemm(alpha, &av, &bv, beta);
+        c[..m * n].copy_from_slice(&cp[..m * n]);
+        return;
+    }
+    small_gemm(beta, c, m, n, k, alpha, a, ar, ta, b, br, tb);
+}
+
+/// Loops for shapes with a dimension ≤ 5 (batch-of-few steps, 3-wide action heads), ordered so
+/// every inner loop runs over contiguous memory and each column of A is loaded once.
+#[allow(clippy::too_many_arguments)]
+fn small_gemm<T: Real>(
+    beta: T,
+    c: &mut [T],
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: T,
+    a: &[T],
+    ar: usize,
+    ta: Tr,
+    b: &[T],
+    br: usize,
+    tb: Tr,
+) {
+    let zero = T::c(0.0);
+    if beta == zero {
+        c.fill(zero);
+    } else if beta != T::c(1.0) {
+        c.iter_mut().for_each(|v| *v *= beta);
+    }
+    let bval = |p: usize, j: usize| {
+        if tb == Tr::N {
+            b[p + j * br]
+        } else {
+            b[j + p * br]
+        }
+    };
+    match ta {
+        // C[:, j] += Σ_p A[:, p] B[p, j]: column p of A is contiguous; reuse it for every j.
+        Tr::N => {
+            for p in 0..k {
+                let ap = &a[p * ar..p * ar + m];
+                for j in 0..n {
+                    let bpj = alpha * bval(p, j);
+                    if bpj != zero {
+                        axpy(bpj, ap, &mut c[j * m..(j + 1) * m]);
+                    }
+                }
+            }
+        }
+        // C[i, j] += A[:, i] · B[:, j]: both contiguous when B is untransposed.
+        Tr::T => {
+            for i in 0..m {
+                let ai = &a[i * ar..i * ar + k];
+                for j in 0..n {
+                    let d = match tb {
+                        Tr::N => dot(ai, &b[j * br..j * br + k]),
+                        Tr::T => ai
+                            .iter()
+                            .enumerate()
+                            .fold(zero, |s, (p, &x)| s + x * b[j + p * br]),
+                    };
+                    c[i + j * m] += alpha * d;
+                }
+            }
+        }
+    }
+}
+
+/// `C = beta*C + alpha * op(A) op(B)` on matrices.
+pub fn gemm<T: Real>(
+    beta: T,
+    c: &mut DMatrix<T>,
+    alpha: T,
+    a: &DMatrix<T>,
+    ta: Tr,
+    b: &DMatrix<T>,
+    tb: Tr,
+) {
+    let (m, n) = c.shape();
+    let (ar, ac) = a.shape();
+    let (br, bc) = b.shape();
+    gemm_slices(
+        beta,
+        c.as_mut_slice(),
+        m,
+        n,
+        alpha,
+        a.as_slice(),
+        ar,
+        ac,
+        ta,
+        b.as_slice(),
+        br,
+        bc,
+        tb,
+    );
+}
+
+/// Allocating product `op(A) op(B)`.
+pub fn matmul<T: Real>(a: &DMatrix<T>, ta: Tr, b: &DMatrix<T>, tb: Tr) -> DMatrix<T> {
+    let m = if ta == Tr::N { a.nrows() } else { a.ncols() };
+    let n = if tb == Tr::N { b.ncols() } else { b.nrows() };
+    let mut c = DMatrix::zeros(m, n);
+    gemm(T::c(0.0), &mut c, T::c(1.0), a, ta, b, tb);
+    c
+}
+
+/// Dot product with 8 independent accumulators so the compiler can vectorise the reduction.
+#[inline]
+pub fn dot<T: Real>(a: &[T], b: &[T]) -> T {
+    let n = a.len().min(b.len());
+    let mut acc = [T::c(0.0); 8];
+    let chunks = n / 8;
+    for i in 0..chunks {
+        let (x, y) = (&a[i * 8..i * 8 + 8], &b[i * 8..i * 8 + 8]);
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let mut s = T::c(0.0);
+    for v in acc {
+        s += v;
+    }
+    for i in chunks * 8..n {
+        s += a[i] * b[i];
+    }
+    s
+}
+
+/// `y += alpha * x`.
+#[inline]
+pub fn axpy<T: Real>(alpha: T, x: &[T], y: &mut [T]) {
+    for (yi, &xi) in y.iter_mut().zip(x) {
+        *yi += alpha * xi;
+    }
+}
+
+/// Sum of each row (`rows x 1`), accumulated into `out`.
+pub fn add_row_sums<T: Real>(m: &DMatrix<T>, out: &mut DMatrix<T>) {
+    let r = m.nrows();
+    let o = out.as_mut_slice();
+    for col in m.as_slice().chunks_exact(r.max(1)) {
+        for (oi, &v) in o.iter_mut().zip(col) {
+            *oi += v;
+        }
+    }
+}
+
+/// Add a column vector (`rows x 1`) to every column of `m`.
+pub fn add_col_bias<T: Real>(m: &mut DMatrix<T>, b: &DMatrix<T>) {
+    let r = m.nrows();
+    let bs = b.as_slice();
+    for col in m.as_mut_slice().chunks_exact_mut(r.max(1)) {
+        for (ci, &v) in col.iter_mut().zip(bs) {
+            *ci += v;
+        }
+    }
+}
+
+/// Stack matrices with equal column counts vertically.
+pub fn vstack<T: Real>(parts: &[&DMatrix<T>]) -> DMatrix<T> {
+    let n = parts.first().map_or(0, |p| p.ncols());
+    let rows: usize = parts.iter().map(|p| p.nrows()).sum();
+    let mut out = DMatrix::zeros(rows, n);
+    vstack_into(parts, &mut out);
+    out
+}
+
+/// Vertical stack into a preallocated matrix.
+pub fn vstack_into<T: Real>(parts: &[&DMatrix<T>], out: &mut DMatrix<T>) {
+    let mut r0 = 0;
+    for p in parts {
+        out.view_mut((r0, 0), (p.nrows(), p.ncols())).copy_from(*p);
+        r0 += p.nrows();
+    }
+}
+
+/// Split rows `[r0, r0+n)` out of `m`.
+pub fn rows<T: Real>(m: &DMatrix<T>, r0: usize, n: usize) -> DMatrix<T> {
+    m.rows(r0, n).into_owned()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    fn rand(r: usize, c: usize, rng: &mut Rng) -> DMatrix<f64> {
+        DMatrix::from_fn(r, c, |_, _| rng.normal())
+    }
+
+    #[test]
+    fn gemm_all_transpose_combinations_match_naive() {
+        let mut rng = Rng::new(1);
+        for &(m, k, n) in &[
+            (7, 9, 11),
+            (3, 2, 1),
+            (16, 33, 8),
+            (1, 6, 6),
+            (9, 7, 3),
+            (12, 40, 1),
+        ] {
+            for (ta, tb) in [
+                (Tr::N, Tr::N),
+                (Tr::T, Tr::N),
+                (Tr::N, Tr::T),
+                (Tr::T, Tr::T),
+            ] {
+                let a = if ta == Tr::N {
+                    rand(m, k, &mut rng)
+                } else {
+                    rand(k, m, &mut rng)
+                };
+                let b = if tb == Tr::N {
+                    rand(k, n, &mut rng)
+                } else {
+                    rand(n, k, &mut rng)
+                };
+                let c0 = rand(m, n, &mut rng);
+                let mut c = c0.clone();
+                gemm(0.5, &mut c, 2.0, &a, ta, &b, tb);
+                let ea = if ta == Tr::N {
+                    a.clone()
+                } else {
+                    a.transpose()
+                };
+                let eb = if tb == Tr::N {
+                    b.clone()
+                } else {
+                    b.transpose()
+                };
+                let expect = &c0 * 0.5 + (&ea * &eb) * 2.0;
+                let err = (&c - &expect).abs().max();
+                assert!(err < 1e-12, "{m}x{k}x{n} {ta:?}{tb:?}: err {err}");
+            }
+        }
+        let a: Vec<f64> = (0..37).map(|i| i as f64 * 0.1).collect();
+        let b: Vec<f64> = (0..37).map(|i| 1.0 - i as f64 * 0.05).collect();
+        let naive: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+        assert!((dot(&a, &b) - naive).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,1145 @@
+//! The neural memory module (paper §4.1, DESIGN.md §4) with truncated BPTT.
+//!
+//! A memory is `l × k`, one slot per column. Per step, for a batch of B sequences in lockstep:
+//! `q = f_r(s)` (LSTM hidden output), `a_j = q · M_j`, `α = softmax(a)`, `m = Σ_j α_j M_j`,
+//! `m̀ = f_w(m)` (LSTM hidden output), `M_j ← (1 − α_j) M_j + α_j m̀`.
+//!
+//! Two modes: [`MemMode::Write`] (each sequence owns a memory that it reads and writes: the
+//! local memory, or the global memory while it is being built) and [`MemMode::Shared`]
+//! (one memory read by the whole batch, never written: the global memory in a snapshot).
+//!
+//! Truncated BPTT: the forward pass is always exact; the backward pass treats the recurrent
+//! state (controller h, c and the memory contents) entering each window `[nW, (n+1)W)` as a
+//! constant. `W ≥ T` is exact BPTT. Memory contents are checkpointed every
+//! `min(W, ⌈√T⌉)` steps and recomputed segment by segment from the stored α and m̀, so the
+//! backward pass holds O(T/C + C) memories instead of T (paper sizes: 1 MB each in f64).
+
+use crate::attention::{attend_backward, attend_into, softmax_slice};
+use crate::linalg::{Tr, axpy, dot, gemm};
+use crate::lstm::{Lstm, LstmCache};
+use crate::params::{Module, Param, visit_child, visit_child_mut};
+use crate::real::Real;
+use crate::rng::Rng;
+use nalgebra::DMatrix;
+
+/// Read and write controllers of one memory module.
+#[derive(Clone, Debug)]
+pub struct MemoryModule<T: Real> {
+    /// f_r: s_t → q_t.
+    pub read: Lstm<T>,
+    /// f_w: m_t → m̀_t.
+    pub write: Lstm<T>,
+}
+
+/// Recurrent controller state (each `l × B`).
+#[derive(Clone, Debug)]
+pub struct Ctrl<T: Real> {
+    /// Read controller hidden.
+    pub h_r: DMatrix<T>,
+    /// Read controller cell.
+    pub c_r: DMatrix<T>,
+    /// Write controller hidden.
+    pub h_w: DMatrix<T>,
+    /// Write controller cell.
+    pub c_w: DMatrix<T>,
+}
+
+impl<T: Real> Ctrl<T> {
+    /// All-zero state for `batch` sequences (episode start).
+    pub fn zeros(l: usize, batch: usize) -> Self {
+        let z = DMatrix::zeros(l, batch);
+        Ctrl {
+            h_r: z.clone(),
+            c_r: z.clone(),
+            h_w: z.clone(),
+            c_w: z,
+        }
+    }
+}
+
+/// How the memory is used over a sequence.
+#[derive(Debug)]
+pub enum MemMode<'a, T: Real> {
+    /// Every sequence reads and writes its own memory, starting from these (one per sequence).
+    Write(Vec<DMatrix<T>>),
+    /// One memory shared by the batch, read-only.
+    Shared(&'a DMatrix<T>),
+}
+
+#[derive(Clone, Debug)]
+struct StepCache<T: Real> {
+    read: LstmCache<T>,
+    q: DMatrix<T>,
+    // write mode only
+    write: Option<LstmCache<T>>,
+    alpha: Option<DMatrix<T>>,
+    mw: Option<DMatrix<T>>,
+}
+
+/// Everything the backward pass needs from a forward pass over a sequence.
+#[derive(Clone, Debug)]
+pub struct MemTrace<T: Real> {
+    steps: Vec<StepCache<T>>,
+    /// (t, memories before step t), write mode only.
+    checkpoints: Vec<(usize, Vec<DMatrix<T>>)>,
+    window: usize,
+    /// Memory outputs m_t (l × B), one per step.
+    pub outputs: Vec<DMatrix<T>>,
+    /// Controller state after the last step.
+    pub ctrl: Ctrl<T>,
+    /// Memories after the last step (write mode).
+    pub final_mems: Vec<DMatrix<T>>,
+}
+
+/// Gradients returned by [`MemoryModule::backward_seq`].
+#[derive(Clone, Debug)]
+pub struct MemGrads<T: Real> {
+    /// dL/ds_t for every step (l × B).
+    pub dxs: Vec<DMatrix<T>>,
+    /// dL/d(initial memory) per sequence (write mode; zero unless step 0 is in a window
+    /// that reaches it, which it always is: window 0 starts at t = 0).
+    pub dmem0: Vec<DMatrix<T>>,
+}
+
+/// `out_j = M_j · q` for every slot.
+pub fn slot_scores<T: Real>(mem: &[T], l: usize, q: &[T], out: &mut [T]) {
+    for (j, o) in out.iter_mut().enumerate() {
+        *o = dot(&mem[j * l..(j + 1) * l], q);
+    }
+}
+
+/// `out = Σ_j α_j M_j`.
+pub fn slot_read<T: Real>(mem: &[T], l: usize, alpha: &[T], out: &mut [T]) {
+    out.fill(T::c(0.0));
+    for (j, &a) in alpha.iter().enumerate() {
+        axpy(a, &mem[j * l..(j + 1) * l], out);
+    }
+}
+
+/// `M_j ← (1 − α_j) M_j + α_j m̀`.
+pub fn slot_write<T: Real>(mem: &mut [T], l: usize, alpha: &[T], mw: &[T]) {
+    for (j, &a) in alpha.iter().enumerate() {
+        for (x, &w) in mem[j * l..(j + 1) * l].iter_mut().zip(mw) {
+            *x += a * (w - *x);
+        }
+    }
+}
+
+/// Fused `M_j ← (1 − α_j) M_j + α_j m̀` then `α_j ← M_j · q` (the pending write of the
+/// previous step and the scores of this one in one pass over the slots). `alpha` holds the
+/// old weights on entry and the new scores on return.
+pub fn slot_write_then_scores<T: Real>(
+    mem: &mut [T],
+    l: usize,
+    alpha: &mut [T],
+    mw: &[T],
+    q: &[T],
+) {
+    for (j, a) in alpha.iter_mut().enumerate() {
+        let slot = &mut mem[j * l..(j + 1) * l];
+        let w = *a;
+        for (x, &m) in slot.iter_mut().zip(mw) {
+            *x += w * (m - *x);
+        }
+        *a = dot(slot, q);
+    }
+}
+
+fn col<T: Real>(m: &DMatrix<T>, b: usize) -> &[T] {
+    let r = m.nrows();
+    &m.as_slice()[b * r..(b + 1) * r]
+}
+
+fn col_mut<T: Real>(m: &mut DMatrix<T>, b: usize) -> &mut [T] {
+    let r = m.nrows();
+    &mut m.as_mut_slice()[b * r..(b + 1) * r]
+}
+
+impl<T: Real> MemoryModule<T> {
+    /// Seeded controllers for embedding width `l`.
+    pub fn new(l: usize, rng: &mut Rng) -> Self {
+        MemoryModule {
+            read: Lstm::new(l, l, rng),
+            write: Lstm::new(l, l, rng),
+        }
+    }
+    /// Embedding width l.
+    pub fn dim(&self) -> usize {
+        self.read.hidden()
+    }
+
+    /// Exact forward over `xs` (T steps of l × B); caches for a backward with window `window`.
+    pub fn forward_seq(
+        &self,
+        xs: &[DMatrix<T>],
+        ctrl0: &Ctrl<T>,
+        mode: MemMode<'_, T>,
+        window: usize,
+    ) -> MemTrace<T> {
+        let l = self.dim();
+        let n = xs.len();
+        let window = window.max(1);
+        let ck = window.min(((n as f64).sqrt().ceil() as usize).max(1));
+        let Ctrl {
+            mut h_r,
+            mut c_r,
+            mut h_w,
+            mut c_w,
+        } = ctrl0.clone();
+        let (mut mems, shared) = match mode {
+            MemMode::Write(m) => (m, None),
+            MemMode::Shared(m) => (Vec::new(), Some(m)),
+        };
+        let mut steps = Vec::with_capacity(n);
+        let mut outputs = Vec::with_capacity(n);
+        let mut checkpoints = Vec::new();
+        // The read controller's inputs are known up front: one input-projection gemm.
+        let bcols = xs.first().map_or(0, |x| x.ncols());
+        let zx_all = if xs.is_empty() {
+            DMatrix::zeros(0, 0)
+        } else {
+            self.read
+                .input_proj(&crate::lstm::hcat(&xs.iter().collect::<Vec<_>>()))
+        };
+        for (t, x) in xs.iter().enumerate() {
+            let bsz = x.ncols();
+            let zx = zx_all.columns(t * bcols, bsz).into_owned();
+            let (hn, cn, rc) = self.read.step_pre(zx, x, &h_r, &c_r);
+            h_r = hn;
+            c_r = cn;
+            let q = h_r.clone();
+            let mut m = DMatrix::zeros(l, bsz);
+            if shared.is_some() {
+                // reads are done for all steps at once after the loop (no feedback into f_r)
+                steps.push(StepCache {
+                    read: rc,
+                    q,
+                    write: None,
+                    alpha: None,
+                    mw: None,
+                });
+                continue;
+            }
+            if t % ck == 0 {
+                checkpoints.push((t, mems.clone()));
+            }
+            let k = mems.first().map_or(0, |mm| mm.ncols());
+            let mut alpha = DMatrix::zeros(k, bsz);
+            for (b, mem) in mems.iter().enumerate() {
+                let ab = col_mut(&mut alpha, b);
+                slot_scores(mem.as_slice(), l, col(&q, b), ab);
+                softmax_slice(ab);
+                slot_read(mem.as_slice(), l, col(&alpha, b), col_mut(&mut m, b));
+            }
+            let (hn, cn, wc) = self.write.step(&m, &h_w, &c_w);
+            h_w = hn;
+            c_w = cn;
+            let mw = h_w.clone();
+            for (b, mem) in mems.iter_mut().enumerate() {
+                slot_write(mem.as_mut_slice(), l, col(&alpha, b), col(&mw, b));
+            }
+            outputs.push(m);
+            steps.push(StepCache {
+                read: rc,
+                q,
+                write: Some(wc),
+                alpha: Some(alpha),
+                mw: Some(mw),
+            });
+        }
+        if let (Some(sm), false) = (shared, steps.is_empty()) {
+            let q_all = crate::lstm::hcat(&steps.iter().map(|st| &st.q).collect::<Vec<_>>());
+            let bcols = steps[0].q.ncols();
+            outputs = crate::policy::split_steps(
+                &crate::attention::attend_many(sm, &q_all),
+                steps.len(),
+                bcols,
+            );
+        }
+        MemTrace {
+            steps,
+            checkpoints,
+            window,
+            outputs,
+            ctrl: Ctrl { h_r, c_r, h_w, c_w },
+            final_mems: mems,
+        }
+    }
+
+    /// Backward over a trace. `dms[t]` = dL/dm_t. `shared` must be the memory used in shared
+    /// mode (α is recomputed from it rather than stored: k_G × B per step is too big to keep).
+    /// `d_final_mem` = dL/d(memory after the last step) (write mode, e.g. a built global
+    /// memory), `dshared` accumulates dL/d(shared memory) when given.
+    pub fn backward_seq(
+        &mut self,
+        trace: &MemTrace<T>,
+        shared: Option<&DMatrix<T>>,
+        dms: &[DMatrix<T>],
+        d_final_mem: Option<&[DMatrix<T>]>,
+        dshared: Option<&mut DMatrix<T>>,
+    ) -> MemGrads<T> {
+        let l = self.dim();
+        let n = trace.steps.len();
+        let w = trace.window;
+        let bsz = trace.steps.first().map_or(0, |s| s.q.ncols());
+        let zero = || DMatrix::<T>::zeros(l, bsz);
+        let (mut dh_r, mut dc_r, mut dh_w, mut dc_w) = (zero(), zero(), zero(), zero());
+        let write_mode = !trace.checkpoints.is_empty();
+        let k = trace.final_mems.first().map_or(0, |m| m.ncols());
+        let mut dmem: Vec<DMatrix<T>> = match d_final_mem {
+            Some(d) if write_mode => d.to_vec(),
+            _ => (0..if write_mode { bsz } else { 0 })
+                .map(|_| DMatrix::zeros(l, k))
+                .collect(),
+        };
+        let mut dxs = vec![DMatrix::zeros(0, 0); n];
+        let mut dzs_r: Vec<(usize, DMatrix<T>)> = Vec::with_capacity(n);
+        // Shared (read-only) memory: the attention has no recurrence, so dL/dq for every step is
+        // computed up front with blocked gemms; only the read controller's BPTT is sequential.
+        let dq_shared: Vec<DMatrix<T>> = match shared {
+            Some(sm) if !write_mode && n > 0 => {
+                let q_all =
+                    crate::lstm::hcat(&trace.steps.iter().map(|st| &st.q).collect::<Vec<_>>());
+                let dm_all = crate::lstm::hcat(&dms.iter().collect::<Vec<_>>());
+                let dq = crate::attention::attend_many_backward(sm, &q_all, &dm_all, dshared);
+                crate::policy::split_steps(&dq, n, bsz)
+            }
+            _ => Vec::new(),
+        };
+        let mut dzs_w: Vec<(usize, DMatrix<T>)> = Vec::new();
+        // Segments [s0, s1) between checkpoints (one segment in shared mode).
+        let mut bounds: Vec<usize> = if write_mode {
+            trace.checkpoints.iter().map(|c| c.0).collect()
+        } else {
+            vec![0]
+        };
+        bounds.push(n);
+        for si in (0..bounds.len() - 1).rev() {
+            let (s0, s1) = (bounds[si], bounds[si + 1]);
+            // Recompute memories before each step of the segment.
+            let mut seg_mems: Vec<Vec<DMatrix<T>>> = Vec::new();
+            if write_mode {
+                let mut cur = trace.checkpoints[si].1.clone();
+                for t in s0..s1 {
+                    let next = if t + 1 < s1 {
+                        let mut nx = cur.clone();
+                        let st = &trace.steps[t];
+                        if let (Some(a), Some(mw)) = (&st.alpha, &st.mw) {
+                            for (b, mem) in nx.iter_mut().enumerate() {
+                                slot_write(mem.as_mut_slice(), l, col(a, b), col(mw, b));
+                            }
+                        }
+                        Some(nx)
+                    } else {
+                        None
+                    };
+                    seg_mems.push(cur);
+                    match next {
+                        Some(nx) => cur = nx,
+                        None => break,
+                    }
+                }
+            }
+            for t in (s0..s1).rev() {
+                // Window boundary: the state entering window [t+1, …) is a constant.
+                if t + 1 < n && (t + 1) % w == 0 {
+                    for d in [&mut dh_r, &mut dc_r, &mut dh_w, &mut dc_w] {
+                        d.fill(T::c(0.0));
+                    }
+                    for d in dmem.iter_mut() {
+                        d.fill(T::c(0.0));
+                    }
+                }
+                let st = &trace.steps[t];
+                let dq = if let (Some(alpha), Some(mw), Some(wc)) = (&st.alpha, &st.mw, &st.write) {
+                    let mems = &seg_mems[t - s0];
+                    // Backward of the slot update, per sequence.
+                    let mut dalpha = DMatrix::zeros(k, bsz);
+                    let mut dmw = DMatrix::zeros(l, bsz);
+                    for b in 0..bsz {
+                        let (ab, mwb) = (col(alpha, b), col(mw, b));
+                        let mem = mems[b].as_slice();
+                        let dm = dmem[b].as_mut_slice();
+                        let dmwb = col_mut(&mut dmw, b);
+                        let dab = col_mut(&mut dalpha, b);
+                        for j in 0..k {
+                            let dmj = &mut dm[j * l..(j + 1) * l];
+                            dab[j] = dot(mwb, dmj) - dot(&mem[j * l..(j + 1) * l], dmj);
+                            axpy(ab[j], dmj, dmwb);
+                            let s = T::c(1.0) - ab[j];
+                            dmj.iter_mut().for_each(|v| *v *= s);
+                        }
+                    }
+                    dh_w += &dmw;
+                    let (dzw, dhw, dcw) = self.write.step_backward_gates(wc, &dh_w, &dc_w);
+                    let dm_in = self.write.input_grad(&dzw);
+                    dzs_w.push((t, dzw));
+                    dh_w = dhw;
+                    dc_w = dcw;
+                    let dm_tot = &dms[t] + dm_in;
+                    // Backward of the read (attention), per sequence.
+                    let mut dq = DMatrix::zeros(l, bsz);
+                    for b in 0..bsz {
+                        let (ab, qb, dmb) = (col(alpha, b), col(&st.q, b), col(&dm_tot, b));
+                        let mem = mems[b].as_slice();
+                        let dab = col_mut(&mut dalpha, b);
+                        for j in 0..k {
+                            dab[j] += dot(&mem[j * l..(j + 1) * l], dmb);
+                        }
+                        let s = dot(ab, dab);
+                        for j in 0..k {
+                            dab[j] = ab[j] * (dab[j] - s);
+                        }
+                        let dqb = col_mut(&mut dq, b);
+                        let dm = dmem[b].as_mut_slice();
+                        for j in 0..k {
+                            axpy(dab[j], &mem[j * l..(j + 1) * l], dqb);
+                            let dmj = &mut dm[j * l..(j + 1) * l];
+                            axpy(dab[j], qb, dmj);
+                            axpy(ab[j], dmb, dmj);
+                        }
+                    }
+                    dq
+                } else {
+                    dq_shared
+                        .get(t)
+                        .cloned()
+                        .unwrap_or_else(|| DMatrix::zeros(l, bsz))
+                };
+                dh_r += &dq;
+                let (dzr, dhr, dcr) = self.read.step_backward_gates(&st.read, &dh_r, &dc_r);
+                dzs_r.push((t, dzr));
+                dh_r = dhr;
+                dc_r = dcr;
+            }
+        }
+        // Weight and input gradients of the controllers, batched over all steps.
+        if !dzs_w.is_empty() {
+            let caches: Vec<&LstmCache<T>> = dzs_w
+                .iter()
+                .filter_map(|(t, _)| trace.steps[*t].write.as_ref())
+                .collect();
+            let dz: Vec<&DMatrix<T>> = dzs_w.iter().map(|(_, d)| d).collect();
+            self.write.accumulate_grads(&caches, &dz);
+        }
+        if !dzs_r.is_empty() {
+            let caches: Vec<&LstmCache<T>> =
+                dzs_r.iter().map(|(t, _)| &trace.steps[*t].read).collect();
+            let dz: Vec<&DMatrix<T>> = dzs_r.iter().map(|(_, d)| d).collect();
+            self.read.accumulate_grads(&caches, &dz);
+            let dx_all = self.read.input_grad(&crate::lstm::hcat(&dz));
+            for (i, (t, d)) in dzs_r.iter().enumerate() {
+                let c = d.ncols();
+                dxs[*t] = dx_all.columns(i * c, c).into_owned();
+            }
+        }
+        MemGrads { dxs, dmem0: dmem }
+    }
+}
+
+impl<T: Real> MemoryModule<T> {
+    /// Forward-mode tangents ṁ_t of the memory outputs for input tangents `dxs` (ṡ_t),
+    /// controller parameter tangents `tp` (read [Ẇx, Ẇh, ḃ] then write [Ẇx, Ẇh, ḃ], i.e. this
+    /// module's visit order) and, in write mode, a tangent of the initial memory content.
+    ///
+    /// Truncated like the backward pass: the state tangents (controllers and memory) entering
+    /// each window are zero, so `J̃ v` here and `J̃ᵀ u` from [`MemoryModule::backward_seq`] are
+    /// transposes of the same truncated Jacobian and `J̃ᵀ M J̃` is symmetric for CG.
+    pub fn jvp_seq(
+        &self,
+        trace: &MemTrace<T>,
+        shared: Option<&DMatrix<T>>,
+        dxs: &[DMatrix<T>],
+        tp: &[DMatrix<T>],
+        dmem0: Option<&DMatrix<T>>,
+    ) -> Vec<DMatrix<T>> {
+        let l = self.dim();
+        let n = trace.steps.len();
+        let w = trace.window;
+        let bsz = trace.steps.first().map_or(0, |s| s.q.ncols());
+        let zero = || DMatrix::<T>::zeros(l, bsz);
+        let (mut dh_r, mut dc_r, mut dh_w, mut dc_w) = (zero(), zero(), zero(), zero());
+        let write_mode = !trace.checkpoints.is_empty();
+        let mut mems: Vec<DMatrix<T>> = if write_mode {
+            trace.checkpoints[0].1.clone()
+        } else {
+            Vec::new()
+        };
+        let k = mems.first().map_or(0, |m| m.ncols());
+        let mut dmem: Vec<DMatrix<T>> = mems
+            .iter()
+            .map(|_| dmem0.cloned().unwrap_or_else(|| DMatrix::zeros(l, k)))
+            .collect();
+        let mut out = Vec::with_capacity(n);
+        let mut dq_shared: Vec<DMatrix<T>> = Vec::new();
+        for (t, (st, dx)) in trace.steps.iter().zip(dxs).enumerate() {
+            if t > 0 && t % w == 0 {
+                for d in [&mut dh_r, &mut dc_r, &mut dh_w, &mut dc_w] {
+                    d.fill(T::c(0.0));
+                }
+                for d in dmem.iter_mut() {
+                    d.fill(T::c(0.0));
+                }
+            }
+            let (a, b) = self
+                .read
+                .step_jvp(&st.read, Some(dx), &dh_r, &dc_r, &tp[0..3]);
+            dh_r = a;
+            dc_r = b;
+            let dq = &dh_r;
+            let mut dm = DMatrix::zeros(l, bsz);
+            if let (Some(alpha), Some(mw), Some(wc)) = (&st.alpha, &st.mw, &st.write) {
+                let mut dalpha = DMatrix::zeros(k, bsz);
+                for bi in 0..bsz {
+                    let (mem, dme) = (mems[bi].as_slice(), dmem[bi].as_slice());
+                    let (qb, dqb, ab) = (col(&st.q, bi), col(dq, bi), col(alpha, bi));
+                    let dab = col_mut(&mut dalpha, bi);
+                    for j in 0..k {
+                        dab[j] =
+                            dot(dqb, &mem[j * l..(j + 1) * l]) + dot(qb, &dme[j * l..(j + 1) * l]);
+                    }
+                    let s = dot(ab, dab);
+                    for j in 0..k {
+                        dab[j] = ab[j] * (dab[j] - s);
+                    }
+                    let dmb = col_mut(&mut dm, bi);
+                    for j in 0..k {
+                        axpy(dab[j], &mem[j * l..(j + 1) * l], dmb);
+                        axpy(ab[j], &dme[j * l..(j + 1) * l], dmb);
+                    }
+                }
+                let (a, b) = self.write.step_jvp(wc, Some(&dm), &dh_w, &dc_w, &tp[3..6]);
+                dh_w = a;
+                dc_w = b;
+                for bi in 0..bsz {
+                    let (ab, dab, mwb, dmwb) = (
+                        col(alpha, bi),
+                        col(&dalpha, bi),
+                        col(mw, bi),
+                        col(&dh_w, bi),
+                    );
+                    let mem = mems[bi].as_mut_slice();
+                    let dme = dmem[bi].as_mut_slice();
+                    for j in 0..k {
+                        let (aj, daj) = (ab[j], dab[j]);
+                        for i in 0..l {
+                            let x = &mut mem[j * l + i];
+                            let dx = &mut dme[j * l + i];
+                            *dx += daj * (mwb[i] - *x) + aj * (dmwb[i] - *dx);
+                            *x += aj * (mwb[i] - *x);
+                        }
+                    }
+                }
+            } else {
+                dq_shared.push(dq.clone());
+            }
+            out.push(dm);
+        }
+        if let (Some(sm), false) = (shared, write_mode || n == 0) {
+            let q_all = crate::lstm::hcat(&trace.steps.iter().map(|st| &st.q).collect::<Vec<_>>());
+            let dm = crate::attention::attend_many_jvp(
+                sm,
+                &q_all,
+                &crate::lstm::hcat(&dq_shared.iter().collect::<Vec<_>>()),
+            );
+            out = crate::policy::split_steps(&dm, n, bsz);
+        }
+        out
+    }
+}
+
+impl<T: Real> Module<T> for MemoryModule<T> {
+    fn visit(&self, f: &mut dyn FnMut(&str, &Param<T>)) {
+        visit_child(&self.read, "read", f);
+        visit_child(&self.write, "write", f);
+    }
+    fn visit_mut(&mut self, f: &mut dyn FnMut(&str, &mut Param<T>)) {
+        visit_child_mut(&mut self.read, "read", f);
+        visit_child_mut(&mut self.write, "write", f);
+    }
+}
+
+/// Local memory: a memory module plus a learned initial content (l × k_L).
+///
+/// Choice: a *learned* seeded-random initial content rather than zeros. With identical slots
+/// (zeros) every score is equal, α is uniform and every slot receives the same write, so the
+/// slots would stay identical forever; a non-symmetric start is needed for slots to specialise.
+#[derive(Clone, Debug)]
+pub struct LocalMemory<T: Real> {
+    /// Controllers.
+    pub module: MemoryModule<T>,
+    /// Initial memory content at every episode start (l × k_L).
+    pub init: Param<T>,
+}
+
+impl<T: Real> LocalMemory<T> {
+    /// Seeded init; initial slots N(0, 0.1²).
+    pub fn new(l: usize, slots: usize, rng: &mut Rng) -> Self {
+        let module = MemoryModule::new(l, rng);
+        LocalMemory {
+            module,
+            init: Param::new(crate::params::randn(l, slots, 0.1, rng)),
+        }
+    }
+    /// Number of slots k_L.
+    pub fn slots(&self) -> usize {
+        self.init.value.ncols()
+    }
+}
+
+impl<T: Real> Module<T> for LocalMemory<T> {
+    fn visit(&self, f: &mut dyn FnMut(&str, &Param<T>)) {
+        self.module.visit(f);
+        f("init", &self.init);
+    }
+    fn visit_mut(&mut self, f: &mut dyn FnMut(&str, &mut Param<T>)) {
+        self.module.visit_mut(f);
+        f("init", &mut self.init);
+    }
+}
+
+/// Build a global memory from expert embeddings (DESIGN.md §4): the slots start as the
+/// embeddings `e` (l × k_G, frames of n_demos demos laid out demo-major, each `len` frames),
+/// then every frame is streamed through the module (read with its query, write its m̀).
+///
+/// The demos are streamed in lockstep (frame t of every demo at step t, a batch of n_demos),
+/// so the reads are gemms; within a step all reads see the memory before the step and the
+/// writes are applied in demo order, composed exactly:
+/// `M_j ← c_j M_j + Σ_b w_bj m̀_b`, `c_j = Π_b (1 − α_bj)`, `w_bj = α_bj Π_{b'>b} (1 − α_b'j)`.
+pub fn build_global<T: Real>(
+    module: &MemoryModule<T>,
+    e: &DMatrix<T>,
+    n_demos: usize,
+) -> DMatrix<T> {
+    build_global_traced(module, e, n_demos, 0).0
+}
+
+/// What [`build_backward`] needs: caches of the last `window` lockstep steps of a build.
+#[derive(Clone, Debug)]
+pub struct BuildTrace<T: Real> {
+    /// Memory before each traced step (W × l × k_G scalars: keep W small at paper sizes).
+    mems: Vec<DMatrix<T>>,
+    reads: Vec<LstmCache<T>>,
+    writes: Vec<LstmCache<T>>,
+    qs: Vec<DMatrix<T>>,
+    alphas: Vec<DMatrix<T>>,
+    mws: Vec<DMatrix<T>>,
+    /// Step index of the first traced step and frames per demo (to map input gradients back
+    /// to embedding columns `b·len + t`).
+    first: usize,
+    len: usize,
+}
+
+impl<T: Real> BuildTrace<T> {
+    /// Number of traced (differentiable) steps.
+    pub fn window(&self) -> usize {
+        self.mems.len()
+    }
+}
+
+/// Column scale `c` and write weights `W` (k × n) of the composed lockstep write.
+fn write_weights<T: Real>(alpha: &DMatrix<T>, wgt: &mut DMatrix<T>, keep: &mut [T]) {
+    let n = alpha.ncols();
+    keep.fill(T::c(1.0));
+    for b in (0..n).rev() {
+        for (j, kj) in keep.iter_mut().enumerate() {
+            let a = alpha[(j, b)];
+            wgt[(j, b)] = a * *kj;
+            *kj *= T::c(1.0) - a;
+        }
+    }
+}
+
+/// [`build_global`] that also records the last `window` steps for [`build_backward`]
+/// (the state entering that window is a constant, as in truncated BPTT; `window = 0` traces
+/// nothing). Expert embeddings are constants.
+pub fn build_global_traced<T: Real>(
+    module: &MemoryModule<T>,
+    e: &DMatrix<T>,
+    n_demos: usize,
+    window: usize,
+) -> (DMatrix<T>, BuildTrace<T>) {
+    let l = module.dim();
+    let k = e.ncols();
+    let n_demos = n_demos.clamp(1, k.max(1));
+    let len = k / n_demos;
+    let first_traced = len.saturating_sub(window);
+    let mut mem = e.clone();
+    let mut ctrl = Ctrl::zeros(l, n_demos);
+    let mut x = DMatrix::zeros(l, n_demos);
+    let mut z = DMatrix::zeros(4 * l, n_demos);
+    let mut tc = DMatrix::zeros(l, n_demos);
+    let mut alpha = DMatrix::zeros(k, n_demos);
+    let mut m = DMatrix::zeros(l, n_demos);
+    let mut wgt = DMatrix::zeros(k, n_demos);
+    let mut keep = vec![T::c(1.0); k];
+    let mut tr = BuildTrace {
+        mems: Vec::new(),
+        reads: Vec::new(),
+        writes: Vec::new(),
+        qs: Vec::new(),
+        alphas: Vec::new(),
+        mws: Vec::new(),
+        first: first_traced,
+        len,
+    };
+    for t in 0..len {
+        for b in 0..n_demos {
+            x.column_mut(b).copy_from(&e.column(b * len + t));
+        }
+        if t >= first_traced {
+            tr.mems.push(mem.clone());
+            let (h, c, rc) = module.read.step(&x, &ctrl.h_r, &ctrl.c_r);
+            ctrl.h_r = h;
+            ctrl.c_r = c;
+            attend_into(&mem, &ctrl.h_r, &mut alpha, &mut m);
+            let (h, c, wc) = module.write.step(&m, &ctrl.h_w, &ctrl.c_w);
+            ctrl.h_w = h;
+            ctrl.c_w = c;
+            tr.reads.push(rc);
+            tr.writes.push(wc);
+            tr.qs.push(ctrl.h_r.clone());
+            tr.alphas.push(alpha.clone());
+            tr.mws.push(ctrl.h_w.clone());
+        } else {
+            module
+                .read
+                .step_inplace(&x, &mut ctrl.h_r, &mut ctrl.c_r, &mut z, &mut tc);
+            attend_into(&mem, &ctrl.h_r, &mut alpha, &mut m);
+            module
+                .write
+                .step_inplace(&m, &mut ctrl.h_w, &mut ctrl.c_w, &mut z, &mut tc);
+        }
+        // Sequential composition of the n_demos writes, last writer first.
+        write_weights(&alpha, &mut wgt, &mut keep);
+        for (j, &c) in keep.iter().enumerate() {
+            mem.column_mut(j).scale_mut(c);
+        }
+        gemm(
+            T::c(1.0),
+            &mut mem,
+            T::c(1.0),
+            &ctrl.h_w,
+            Tr::N,
+            &wgt,
+            Tr::T,
+        );
+    }
+    (mem, tr)
+}
+
+/// Back-propagate dL/d(built memory) through the traced steps of a build into the global
+/// module's read and write controllers (accumulated into their gradients). Returns dL/dE for
+/// the expert embeddings (l × k_G): the inputs of the traced steps and, when the window covers
+/// the whole build, the initial slot contents — for the caller to push into the encoder.
+pub fn build_backward<T: Real>(
+    module: &mut MemoryModule<T>,
+    tr: &BuildTrace<T>,
+    d_mem: &DMatrix<T>,
+) -> DMatrix<T> {
+    let Some(first) = tr.mems.first() else {
+        return DMatrix::zeros(d_mem.nrows(), d_mem.ncols());
+    };
+    let (l, k) = first.shape();
+    let mut de = DMatrix::zeros(l, k);
+    let n = tr.qs.first().map_or(0, |q| q.ncols());
+    let one = T::c(1.0);
+    let zero = T::c(0.0);
+    let mut dm = d_mem.clone();
+    let (mut dh_r, mut dc_r, mut dh_w, mut dc_w) = (
+        DMatrix::zeros(l, n),
+        DMatrix::zeros(l, n),
+        DMatrix::zeros(l, n),
+        DMatrix::zeros(l, n),
+    );
+    let mut wgt = DMatrix::zeros(k, n);
+    let mut keep = vec![one; k];
+    for t in (0..tr.mems.len()).rev() {
+        let (mem, alpha, mw) = (&tr.mems[t], &tr.alphas[t], &tr.mws[t]);
+        write_weights(alpha, &mut wgt, &mut keep);
+        // M' = M diag(c) + m̀ Wᵀ
+        let mut dmw = DMatrix::zeros(l, n);
+        gemm(zero, &mut dmw, one, &dm, Tr::N, &wgt, Tr::N);
+        let mut dw = DMatrix::zeros(k, n);
+        gemm(zero, &mut dw, one, &dm, Tr::T, mw, Tr::N);
+        let mut dalpha = DMatrix::zeros(k, n);
+        let mut dm_prev = dm.clone();
+        for j in 0..k {
+            let dcj = dot(dm.column(j).as_slice(), mem.column(j).as_slice());
+            dm_prev.column_mut(j).scale_mut(keep[j]);
+            // dα_b = S_b (dW_b − G_b − dc·P_b): S suffix products of (1−α), P prefix
+            // products, G_b = Σ_{b'<b} dW_b' α_b' Π_{b'<b''<b} (1−α_b'').
+            let mut suffix = vec![one; n];
+            for b in (0..n.saturating_sub(1)).rev() {
+                suffix[b] = suffix[b + 1] * (one - alpha[(j, b + 1)]);
+            }
+            let (mut g, mut prefix) = (zero, one);
+            for b in 0..n {
+                let a = alpha[(j, b)];
+                dalpha[(j, b)] = suffix[b] * (dw[(j, b)] - g - dcj * prefix);
+                g = g * (one - a) + dw[(j, b)] * a;
+                prefix *= one - a;
+            }
+        }
+        dh_w += &dmw;
+        let (dm_in, dhw, dcw) = module.write.step_backward(&tr.writes[t], &dh_w, &dc_w);
+        dh_w = dhw;
+        dc_w = dcw;
+        let dq = attend_backward(
+            mem,
+            &tr.qs[t],
+            alpha,
+            &dm_in,
+            Some(&dalpha),
+            Some(&mut dm_prev),
+        );
+        dh_r += &dq;
+        let (dx, dhr, dcr) = module.read.step_backward(&tr.reads[t], &dh_r, &dc_r);
+        dh_r = dhr;
+        dc_r = dcr;
+        dm = dm_prev;
+        let step = tr.first + t;
+        for b in 0..n {
+            let mut c = de.column_mut(b * tr.len + step);
+            c += dx.column(b);
+        }
+    }
+    if tr.first == 0 {
+        de += &dm;
+    }
+    de
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::layers::gradcheck::*;
+    use crate::params::ModuleExt;
+
+    fn rand(r: usize, c: usize, rng: &mut Rng) -> DMatrix<f64> {
+        DMatrix::from_fn(r, c, |_, _| rng.normal())
+    }
+
+    struct Setup {
+        xs: Vec<DMatrix<f64>>,
+        rs: Vec<DMatrix<f64>>,
+        mems: Vec<DMatrix<f64>>,
+        rfin: Vec<DMatrix<f64>>,
+    }
+
+    fn setup(l: usize, k: usize, b: usize, n: usize, rng: &mut Rng) -> Setup {
+        Setup {
+            xs: (0..n).map(|_| rand(l, b, rng)).collect(),
+            rs: (0..n).map(|_| rand(l, b, rng)).collect(),
+            mems: (0..b).map(|_| rand(l, k, rng)).collect(),
+            rfin: (0..b).map(|_| rand(l, k, rng) * 0.3).collect(),
+        }
+    }
+
+    fn loss_write(
+        m: &MemoryModule<f64>,
+        s: &Setup,
+        xs: &[DMatrix<f64>],
+        mems: Vec<DMatrix<f64>>,
+    ) -> f64 {
+        let (l, b) = (m.dim(), xs[0].ncols());
+        let tr = m.forward_seq(xs, &Ctrl::zeros(l, b), MemMode::Write(mems), 1000);
+        let mut loss: f64 = tr
+            .outputs
+            .iter()
+            .zip(&s.rs)
+            .map(|(o, r)| o.component_mul(r).sum())
+            .sum();
+        loss += tr
+            .final_mems
+            .iter()
+            .zip(&s.rfin)
+            .map(|(o, r)| o.component_mul(r).sum())
+            .sum::<f64>();
+        loss
+    }
+
+    #[test]
+    fn write_mode_exact_bptt_matches_finite_differences() {
+        let mut rng = Rng::new(51);
+        let (l, k, b, n) = (4, 6, 2, 7);
+        let module = MemoryModule::<f64>::new(l, &mut rng);
+        let s = setup(l, k, b, n, &mut rng);
+        let grad = |m: &mut MemoryModule<f64>| {
+            let tr = m.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Write(s.mems.clone()), n);
+            m.backward_seq(&tr, None, &s.rs, Some(&s.rfin), None)
+        };
+        let err = check_params(
+            &module,
+            |m| loss_write(m, &s, &s.xs, s.mems.clone()),
+            |m| {
+                grad(m);
+            },
+        );
+        eprintln!("GRADCHECK memory (write mode, exact BPTT) params: {err:e}");
+        assert!(err < 1e-6, "memory param grad rel err {err:e}");
+        let mut m2 = module.clone();
+        let g = grad(&mut m2);
+        // inputs
+        let flat: Vec<f64> = s.xs.iter().flat_map(|x| x.iter().copied()).collect();
+        let num = numeric(&flat, 1e-5, |v| {
+            let xs: Vec<_> = (0..n)
+                .map(|t| DMatrix::from_column_slice(l, b, &v[t * l * b..(t + 1) * l * b]))
+                .collect();
+            loss_write(&module, &s, &xs, s.mems.clone())
+        });
+        let an: Vec<f64> = g.dxs.iter().flat_map(|x| x.iter().copied()).collect();
+        let e_in = rel_err(&an, &num);
+        // initial memory
+        let flat: Vec<f64> = s.mems.iter().flat_map(|x| x.iter().copied()).collect();
+        let num = numeric(&flat, 1e-5, |v| {
+            let mems: Vec<_> = (0..b)
+                .map(|i| DMatrix::from_column_slice(l, k, &v[i * l * k..(i + 1) * l * k]))
+                .collect();
+            loss_write(&module, &s, &s.xs, mems)
+        });
+        let an: Vec<f64> = g.dmem0.iter().flat_map(|x| x.iter().copied()).collect();
+        let e_m0 = rel_err(&an, &num);
+        eprintln!("GRADCHECK memory inputs: {e_in:e} initial memory: {e_m0:e}");
+        assert!(
+            e_in < 1e-6 && e_m0 < 1e-6,
+            "memory input {e_in:e} init {e_m0:e}"
+        );
+    }
+
+    #[test]
+    fn shared_mode_gradients_including_memory_content() {
+        let mut rng = Rng::new(52);
+        let (l, k, b, n) = (4, 9, 3, 6);
+        let module = MemoryModule::<f64>::new(l, &mut rng);
+        let s = setup(l, k, b, n, &mut rng);
+        let gm = rand(l, k, &mut rng);
+        let loss = |m: &MemoryModule<f64>, gm: &DMatrix<f64>| {
+            let tr = m.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Shared(gm), n);
+            tr.outputs
+                .iter()
+                .zip(&s.rs)
+                .map(|(o, r)| o.component_mul(r).sum())
+                .sum::<f64>()
+        };
+        let err = check_params(
+            &module,
+            |m| loss(m, &gm),
+            |m| {
+                let tr = m.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Shared(&gm), n);
+                m.backward_seq(&tr, Some(&gm), &s.rs, None, None);
+            },
+        );
+        let mut m2 = module.clone();
+        let tr = m2.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Shared(&gm), n);
+        let mut dgm = DMatrix::zeros(l, k);
+        m2.backward_seq(&tr, Some(&gm), &s.rs, None, Some(&mut dgm));
+        let num = numeric(gm.as_slice(), 1e-5, |v| {
+            loss(&module, &DMatrix::from_column_slice(l, k, v))
+        });
+        let e_gm = rel_err(dgm.as_slice(), &num);
+        eprintln!("GRADCHECK memory (shared mode) params: {err:e} memory content: {e_gm:e}");
+        assert!(
+            err < 1e-6 && e_gm < 1e-6,
+            "shared params {err:e} memory {e_gm:e}"
+        );
+    }
+
+    /// Truncated BPTT equals the gradient of a loss in which the state entering each window is
+    /// replaced by a constant: check against finite differences of exactly that surrogate.
+    #[test]
+    fn truncated_bptt_matches_detached_surrogate() {
+        let mut rng = Rng::new(53);
+        let (l, k, b, n, w) = (3, 8, 2, 9, 4);
+        let module = MemoryModule::<f64>::new(l, &mut rng);
+        let s = setup(l, k, b, n, &mut rng);
+        // States at window starts from an exact forward with the *base* parameters.
+        let base = module.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Write(s.mems.clone()), n);
+        let surrogate = |m: &MemoryModule<f64>| {
+            let mut loss = 0.0;
+            let mut start = 0;
+            while start < n {
+                let end = (start + w).min(n);
+                let (ctrl, mems) = if start == 0 {
+                    (Ctrl::zeros(l, b), s.mems.clone())
+                } else {
+                    let pre = base_prefix(&module, &s, start);
+                    (pre.ctrl, pre.final_mems)
+                };
+                let tr = m.forward_seq(&s.xs[start..end], &ctrl, MemMode::Write(mems), n);
+                loss += tr
+                    .outputs
+                    .iter()
+                    .zip(&s.rs[start..end])
+                    .map(|(o, r)| o.component_mul(r).sum())
+                    .sum::<f64>();
+                start = end;
+            }
+            loss
+        };
+        let err = check_params(&module, surrogate, |m| {
+            let tr = m.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Write(s.mems.clone()), w);
+            m.backward_seq(&tr, None, &s.rs, None, None);
+        });
+        eprintln!("GRADCHECK memory truncated BPTT (W=4 of 9) vs detached surrogate: {err:e}");
+        assert!(err < 1e-6, "truncated BPTT rel err {err:e}");
+        // and it really differs from the exact gradient
+        let mut a = module.clone();
+        let tr = a.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Write(s.mems.clone()), n);
+        a.backward_seq(&tr, None, &s.rs, None, None);
+        let mut c = module.clone();
+        let tr = c.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Write(s.mems.clone()), w);
+        c.backward_seq(&tr, None, &s.rs, None, None);
+        let diff: f64 = a
+            .flat_grad()
+            .iter()
+            .zip(c.flat_grad())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(diff > 1e-6, "truncation had no effect");
+        let _ = base;
+    }
+
+    fn base_prefix(m: &MemoryModule<f64>, s: &Setup, t: usize) -> MemTrace<f64> {
+        let (l, b) = (m.dim(), s.xs[0].ncols());
+        m.forward_seq(
+            &s.xs[..t],
+            &Ctrl::zeros(l, b),
+            MemMode::Write(s.mems.clone()),
+            t,
+        )
+    }
+
+    #[test]
+    fn lockstep_build_equals_sequential_writes_for_one_demo_and_composes_exactly() {
+        let mut rng = Rng::new(54);
+        let (l, k) = (4, 12);
+        let module = MemoryModule::<f64>::new(l, &mut rng);
+        let e = rand(l, k, &mut rng);
+        // one demo: the build is the plain write-mode forward over the frames, starting at e
+        let built = build_global(&module, &e, 1);
+        let xs: Vec<_> = (0..k).map(|j| e.columns(j, 1).into_owned()).collect();
+        let tr = module.forward_seq(&xs, &Ctrl::zeros(l, 1), MemMode::Write(vec![e.clone()]), k);
+        let err = (&built - &tr.final_mems[0]).abs().max();
+        assert!(err < 1e-12, "build vs sequential {err}");
+        // several demos: compare the composed write with applying writes one by one
+        let built3 = build_global(&module, &e, 3);
+        assert!(built3.iter().all(|v| v.is_finite()));
+        let mut alpha = DMatrix::zeros(k, 3);
+        let mut mm = DMatrix::zeros(l, 3);
+        let mut ctrl = Ctrl::zeros(l, 3);
+        let mut mem = e.clone();
+        for t in 0..4 {
+            let x = DMatrix::from_fn(l, 3, |i, bb| e[(i, bb * 4 + t)]);
+            let (h, c, _) = module.read.step(&x, &ctrl.h_r, &ctrl.c_r);
+            ctrl.h_r = h;
+            ctrl.c_r = c;
+            attend_into(&mem, &ctrl.h_r, &mut alpha, &mut mm);
+            let (h, c, _) = module.write.step(&mm, &ctrl.h_w, &ctrl.c_w);
+            ctrl.h_w = h;
+            ctrl.c_w = c;
+            for bb in 0..3 {
+                slot_write(mem.as_mut_slice(), l, col(&alpha, bb), col(&ctrl.h_w, bb));
+            }
+        }
+        let err = (&built3 - &mem).abs().max();
+        assert!(err < 1e-12, "composed lockstep writes vs one-by-one {err}");
+        assert_eq!(module.num_params(), 2 * (4 * l * l * 2 + 4 * l));
+    }
+
+    #[test]
+    fn build_gradient_matches_finite_differences() {
+        let mut rng = Rng::new(55);
+        let (l, n, len) = (3, 2, 4);
+        let k = n * len;
+        let module = MemoryModule::<f64>::new(l, &mut rng);
+        let e = rand(l, k, &mut rng);
+        let r = rand(l, k, &mut rng);
+        // full window: exact gradient of Σ R ⊙ M_built w.r.t. both controllers
+        let err = check_params(
+            &module,
+            |m| build_global(m, &e, n).component_mul(&r).sum(),
+            |m| {
+                let (_, tr) = build_global_traced(m, &e, n, len);
+                let _ = build_backward(m, &tr, &r);
+            },
+        );
+        eprintln!("GRADCHECK global build (lockstep composed writes, full window): {err:e}");
+        assert!(err < 1e-6, "build grad rel err {err:e}");
+        let (built, tr) = build_global_traced(&module, &e, n, 2);
+        assert_eq!(tr.window(), 2);
+        assert!((&built - build_global(&module, &e, n)).abs().max() < 1e-14);
+    }
+
+    #[test]
+    fn memory_tangents_match_directional_differences() {
+        let mut rng = Rng::new(56);
+        let (l, k, b, n) = (3, 5, 2, 6);
+        let module = MemoryModule::<f64>::new(l, &mut rng);
+        let s = setup(l, k, b, n, &mut rng);
+        let gm = rand(l, k, &mut rng);
+        let dxs: Vec<_> = (0..n).map(|_| rand(l, b, &mut rng)).collect();
+        let v: Vec<f64> = (0..module.num_params()).map(|_| rng.normal()).collect();
+        let dmem0 = rand(l, k, &mut rng);
+        let shapes = module.param_shapes();
+        let mut off = 0;
+        let tp: Vec<DMatrix<f64>> = shapes
+            .iter()
+            .map(|(_, (r, c))| {
+                let m = DMatrix::from_column_slice(*r, *c, &v[off..off + r * c]);
+                off += r * c;
+                m
+            })
+            .collect();
+        let eps = 1e-6;
+        let theta = module.flat_params();
+        let shifted = |sgn: f64, shared: bool| {
+            let mut m = module.clone();
+            let t: Vec<f64> = theta
+                .iter()
+                .zip(&v)
+                .map(|(a, b)| a + sgn * eps * b)
+                .collect();
+            m.set_flat_params(&t).expect("len");
+            let xs: Vec<_> =
+                s.xs.iter()
+                    .zip(&dxs)
+                    .map(|(x, d)| x + d * (sgn * eps))
+                    .collect();
+            let mode = if shared {
+                MemMode::Shared(&gm)
+            } else {
+                MemMode::Write(s.mems.iter().map(|mm| mm + &dmem0 * (sgn * eps)).collect())
+            };
+            m.forward_seq(&xs, &Ctrl::zeros(l, b), mode, n).outputs
+        };
+        for shared in [false, true] {
+            let mode = if shared {
+                MemMode::Shared(&gm)
+            } else {
+                MemMode::Write(s.mems.clone())
+            };
+            let tr = module.forward_seq(&s.xs, &Ctrl::zeros(l, b), mode, n);
+            let jv = module.jvp_seq(
+                &tr,
+                shared.then_some(&gm),
+                &dxs,
+                &tp,
+                (!shared).then_some(&dmem0),
+            );
+            let (p, m) = (shifted(1.0, shared), shifted(-1.0, shared));
+            let an: Vec<f64> = jv.iter().flat_map(|x| x.iter().copied()).collect();
+            let fd: Vec<f64> = p
+                .iter()
+                .zip(&m)
+                .flat_map(|(a, c)| ((a - c) / (2.0 * eps)).iter().copied().collect::<Vec<_>>())
+                .collect();
+            let err = rel_err(&an, &fd);
+            eprintln!("TANGENT memory (shared={shared}): {err:e}");
+            assert!(
+                err < 1e-7,
+                "memory tangent (shared={shared}) rel err {err:e}"
+            );
+        }
+    }
+}

@@ -1,0 +1,114 @@
+//! The scalar type every layer is generic over.
+//!
+//! Choice (documented in ARCHITECTURE.md): all layers, memories and policies are generic over
+//! `T: Real` (f32 or f64). Gradient and Fisher tests instantiate f64 (central differences need
+//! the precision); actors and the benchmarks act in f32 (twice the gemm rate, half the memory
+//! traffic). Snapshots record the dtype and convert on load.
+
+use nalgebra::RealField;
+
+/// f32 or f64. `c` converts a literal, `f` widens to f64 for reporting.
+pub trait Real: RealField + Copy + Default + Send + Sync + std::fmt::Debug + 'static {
+    /// Bytes per element.
+    const BYTES: usize;
+    /// Name of the dtype in snapshots ("F32" / "F64").
+    const NAME: &'static str;
+    /// Convert an f64 constant.
+    fn c(x: f64) -> Self;
+    /// Widen to f64.
+    fn f(self) -> f64;
+    /// Little-endian bytes of one value, appended to `out`.
+    fn push_le(self, out: &mut Vec<u8>);
+    /// `x ← exp(x)` over a slice. f64 uses the libm `exp` (gradient tests need a smooth
+    /// exact exp); f32 uses a vectorisable Cephes-style polynomial (≈2 ulp) because the
+    /// softmax over 25 000 global slots is otherwise a large share of an acting step.
+    fn exp_inplace(xs: &mut [Self]) {
+        for x in xs {
+            *x = x.exp();
+        }
+    }
+}
+
+impl Real for f32 {
+    const BYTES: usize = 4;
+    const NAME: &'static str = "F32";
+    #[inline(always)]
+    fn c(x: f64) -> Self {
+        x as f32
+    }
+    #[inline(always)]
+    fn f(self) -> f64 {
+        self as f64
+    }
+    fn push_le(self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+    fn exp_inplace(xs: &mut [Self]) {
+        for x in xs {
+            *x = fast_expf(*x);
+        }
+    }
+}
+
+/// exp for f32 without a libm call, so loops over it vectorise (Cephes `expf` polynomial,
+/// range reduction by round-to-nearest via the 1.5·2²³ trick, which needs no SSE4.1 `floor`).
+#[inline(always)]
+pub fn fast_expf(x: f32) -> f32 {
+    let x = x.clamp(-87.3, 88.7);
+    let fx = x * std::f32::consts::LOG2_E;
+    // t's low mantissa bits hold round(fx) as an integer: 2^n is built from them with plain
+    // integer ops (an `as i32` cast is saturating and blocks vectorisation).
+    let t = fx + 12_582_912.0;
+    let n = t - 12_582_912.0;
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let z = r * r;
+    let p = ((((1.987_569_2e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let y = p * z + r + 1.0;
+    y * f32::from_bits(t.to_bits().wrapping_sub(0x4B40_0000).wrapping_add(127) << 23)
+}
+
+impl Real for f64 {
+    const BYTES: usize = 8;
+    const NAME: &'static str = "F64";
+    #[inline(always)]
+    fn c(x: f64) -> Self {
+        x
+    }
+    #[inline(always)]
+    fn f(self) -> f64 {
+        self
+    }
+    fn push_le(self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+}
+
+/// Logistic sigmoid, written to stay finite for large |x|.
+#[inline(always)]
+pub fn sigmoid<T: Real>(x: T) -> T {
+    if x >= T::c(0.0) {
+        T::c(1.0) / (T::c(1.0) + (-x).exp())
+    } else {
+        let e = x.exp();
+        e / (T::c(1.0) + e)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn fast_expf_is_accurate() {
+        let mut worst = 0.0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let e = (x as f64).exp();
+            let rel = ((super::fast_expf(x) as f64) - e).abs() / e;
+            worst = worst.max(rel);
+            x += 0.013;
+        }
+        assert!(worst < 5e-7, "fast_expf max rel err {worst:e}");
+    }
+}

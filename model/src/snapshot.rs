@@ -1,0 +1,897 @@
+//! Snapshots: named tensors + config + normaliser + global memory as safetensors bytes, with a
+//! format version and a CRC-32 of the payload in the metadata. The same bytes go into
+//! checkpoints and onto the wire.
+//!
+//! Layout: tensors are stored row-major with shape `[rows, cols]` (what any safetensors reader
+//! expects), in the model's dtype. Names: `policy.<param>`, `norm.mean`, `norm.std`,
+//! `global_memory`, plus any extra modules under their own prefix (`critic.`, `value.`, …).
+//! Metadata: `format`, `format_version`, `version` (policy version), `dtype`, `config` (JSON),
+//! `extra` (free-form JSON for the caller), `crc32` (hex).
+//!
+//! The CRC covers a canonical encoding of every metadata field except itself and of every
+//! tensor (name, shape, bytes, in name order), so a flipped byte anywhere is detected: either
+//! the safetensors header no longer parses, or the CRC no longer matches.
+
+use crate::baselines::{Component, MixtureRegression, StaticGaussian};
+use crate::config::ModelConfig;
+use crate::nets::Policy;
+use crate::normalizer::Normalizer;
+use crate::params::{Module, ModuleExt};
+use crate::policy::GaussianPolicy;
+use crate::real::Real;
+use nalgebra::DMatrix;
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+use std::collections::{BTreeMap, HashMap};
+use thiserror::Error;
+
+/// `kind` of a policy snapshot.
+pub const KIND_POLICY: &str = "policy";
+/// `kind` of a Static Gaussian snapshot.
+pub const KIND_SG: &str = "static_gaussian";
+/// `kind` of a Mixture Regression snapshot.
+pub const KIND_MR: &str = "mixture_regression";
+
+/// Snapshot format written by this build.
+pub const FORMAT_VERSION: u32 = 1;
+const FORMAT_NAME: &str = "magail-snapshot";
+
+/// Everything that can be wrong with snapshot bytes. Messages name the offending item.
+#[derive(Debug, Error, PartialEq)]
+pub enum SnapshotError {
+    /// Not parseable as safetensors (truncated, corrupted header, …).
+    #[error(
+        "snapshot bytes are not a valid safetensors file ({0}); the file is truncated or corrupt"
+    )]
+    Format(String),
+    /// A required metadata field is missing.
+    #[error("snapshot metadata has no `{0}` field; not a magail snapshot or corrupt")]
+    MissingField(&'static str),
+    /// Wrong format name or version.
+    #[error(
+        "snapshot format `{found}` is not supported (this build reads {FORMAT_NAME} v{FORMAT_VERSION})"
+    )]
+    UnsupportedFormat {
+        /// What the metadata says.
+        found: String,
+    },
+    /// The payload does not match its checksum.
+    #[error(
+        "snapshot checksum mismatch: metadata says {expected}, payload hashes to {actual:08x}; the file is corrupt"
+    )]
+    Checksum {
+        /// Stored CRC (as written).
+        expected: String,
+        /// Recomputed CRC.
+        actual: u32,
+    },
+    /// A metadata field has an unparseable value.
+    #[error("snapshot metadata field `{field}` is invalid: {msg}")]
+    BadField {
+        /// Field name.
+        field: &'static str,
+        /// Parse error.
+        msg: String,
+    },
+    /// A tensor the model needs is absent.
+    #[error("snapshot has no tensor `{0}` but the model needs it")]
+    MissingTensor(String),
+    /// The snapshot holds a tensor the model does not have.
+    #[error("snapshot has tensor `{0}` that the model does not have")]
+    UnexpectedTensor(String),
+    /// Shape mismatch.
+    #[error("tensor `{name}` has shape {found:?} in the snapshot, the model expects {expected:?}")]
+    Shape {
+        /// Tensor name.
+        name: String,
+        /// Snapshot shape.
+        found: Vec<usize>,
+        /// Model shape.
+        expected: Vec<usize>,
+    },
+    /// Unsupported dtype.
+    #[error("tensor `{name}` has dtype {found}; only F32 and F64 are supported")]
+    Dtype {
+        /// Tensor name.
+        name: String,
+        /// Found dtype.
+        found: String,
+    },
+    /// NaN or infinity inside a tensor.
+    #[error("tensor `{0}` contains NaN or infinite values")]
+    NonFinite(String),
+}
+
+/// One stored tensor (values column-major in memory, like nalgebra).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Tensor {
+    /// Rows.
+    pub rows: usize,
+    /// Columns.
+    pub cols: usize,
+    /// Values widened to f64 (exact for f32 sources) — column-major.
+    pub data: Vec<f64>,
+    /// Dtype it is stored as.
+    pub dtype: StoredDtype,
+}
+
+/// Element type on disk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StoredDtype {
+    /// 32-bit float.
+    F32,
+    /// 64-bit float.
+    F64,
+}
+
+impl Tensor {
+    /// From a matrix of the model's dtype.
+    pub fn from_matrix<T: Real>(m: &DMatrix<T>) -> Self {
+        Tensor {
+            rows: m.nrows(),
+            cols: m.ncols(),
+            data: m.iter().map(|v| v.f()).collect(),
+            dtype: if T::BYTES == 4 {
+                StoredDtype::F32
+            } else {
+                StoredDtype::F64
+            },
+        }
+    }
+    /// To a matrix (f64 → f32 rounds when loading an f64 snapshot into an f32 model).
+    pub fn to_matrix<T: Real>(&self) -> DMatrix<T> {
+        DMatrix::from_iterator(self.rows, self.cols, self.data.iter().map(|v| T::c(*v)))
+    }
+    fn row_major_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.rows * self.cols * 8);
+        for r in 0..self.rows {
+            for c in 0..self.cols {
+                let v = self.data[r + c * self.rows];
+                match self.dtype {
+                    StoredDtype::F32 => out.extend_from_slice(&(v as f32).to_le_bytes()),
+                    StoredDtype::F64 => out.extend_from_slice(&v.to_le_bytes()),
+                }
+            }
+        }
+        out
+    }
+}
+
+struct Stored {
+    dtype: Dtype,
+    shape: Vec<usize>,
+    bytes: Vec<u8>,
+}
+
+impl safetensors::View for &Stored {
+    fn dtype(&self) -> Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        std::borrow::Cow::Borrowed(&self.bytes)
+    }
+    fn data_len(&self) -> usize {
+        self.bytes.len()
+    }
+}
+
+/// A decoded (or to-be-encoded) snapshot.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Snapshot {
+    /// What the tensors describe: `policy`, `static_gaussian` or `mixture_regression`.
+    pub kind: String,
+    /// Policy version (bumped every TRPO iteration).
+    pub version: u64,
+    /// Model config.
+    pub config: ModelConfig,
+    /// Free-form JSON the caller wants to carry (e.g. learner state).
+    pub extra: String,
+    /// Named tensors.
+    pub tensors: BTreeMap<String, Tensor>,
+}
+
+fn crc_payload(
+    kind: &str,
+    version: &str,
+    config: &str,
+    extra: &str,
+    dtype: &str,
+    tensors: &[(String, Vec<usize>, &[u8])],
+) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    for field in [
+        FORMAT_NAME,
+        &FORMAT_VERSION.to_string(),
+        kind,
+        version,
+        dtype,
+        config,
+        extra,
+    ] {
+        h.update(&(field.len() as u64).to_le_bytes());
+        h.update(field.as_bytes());
+    }
+    for (name, shape, bytes) in tensors {
+        h.update(&(name.len() as u64).to_le_bytes());
+        h.update(name.as_bytes());
+        h.update(&(shape.len() as u64).to_le_bytes());
+        for s in shape {
+            h.update(&(*s as u64).to_le_bytes());
+        }
+        h.update(&(bytes.len() as u64).to_le_bytes());
+        h.update(bytes);
+    }
+    h.finalize()
+}
+
+impl Snapshot {
+    /// Snapshot a policy: its parameters, normaliser and global memory.
+    pub fn from_policy<T: Real>(policy: &Policy<T>, version: u64) -> Self {
+        let mut tensors = BTreeMap::new();
+        policy.visit(&mut |n, p| {
+            tensors.insert(format!("policy.{n}"), Tensor::from_matrix(&p.value));
+        });
+        let norm = policy.normalizer();
+        tensors.insert("norm.mean".into(), Tensor::from_matrix(&norm.mean));
+        tensors.insert("norm.std".into(), Tensor::from_matrix(&norm.std));
+        if let Some(g) = policy.global_memory() {
+            tensors.insert("global_memory".into(), Tensor::from_matrix(g));
+        }
+        Snapshot {
+            kind: KIND_POLICY.into(),
+            version,
+            config: policy.config().clone(),
+            extra: String::new(),
+            tensors,
+        }
+    }
+
+    /// Store every tensor as f32 (rounding), e.g. to ship an f64-trained policy to f32 actors
+    /// with half the bytes.
+    pub fn into_f32(mut self) -> Self {
+        for t in self.tensors.values_mut() {
+            t.dtype = StoredDtype::F32;
+            t.data.iter_mut().for_each(|v| *v = *v as f32 as f64);
+        }
+        self
+    }
+
+    /// Add another module (critic, value net, posterior) under `prefix.`.
+    pub fn add_module<T: Real, M: Module<T> + ?Sized>(&mut self, prefix: &str, m: &M) {
+        m.visit(&mut |n, p| {
+            self.tensors
+                .insert(format!("{prefix}.{n}"), Tensor::from_matrix(&p.value));
+        });
+    }
+
+    /// Encode as safetensors bytes.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, SnapshotError> {
+        let config = serde_json::to_string(&self.config).map_err(|e| SnapshotError::BadField {
+            field: "config",
+            msg: e.to_string(),
+        })?;
+        let dtype = match self.tensors.values().next().map(|t| t.dtype) {
+            Some(StoredDtype::F32) => "F32",
+            _ => "F64",
+        };
+        let stored: BTreeMap<String, Stored> = self
+            .tensors
+            .iter()
+            .map(|(n, t)| {
+                let dt = match t.dtype {
+                    StoredDtype::F32 => Dtype::F32,
+                    StoredDtype::F64 => Dtype::F64,
+                };
+                (
+                    n.clone(),
+                    Stored {
+                        dtype: dt,
+                        shape: vec![t.rows, t.cols],
+                        bytes: t.row_major_bytes(),
+                    },
+                )
+            })
+            .collect();
+        let version = self.version.to_string();
+        let items: Vec<(String, Vec<usize>, &[u8])> = stored
+            .iter()
+            .map(|(n, s)| (n.clone(), s.shape.clone(), s.bytes.as_slice()))
+            .collect();
+        let crc = crc_payload(&self.kind, &version, &config, &self.extra, dtype, &items);
+        let mut meta = HashMap::new();
+        meta.insert("format".to_string(), FORMAT_NAME.to_string());
+        meta.insert("format_version".to_string(), FORMAT_VERSION.to_string());
+        meta.insert("kind".to_string(), self.kind.clone());
+        meta.insert("version".to_string(), version);
+        meta.insert("dtype".to_string(), dtype.to_string());
+        meta.insert("config".to_string(), config);
+        meta.insert("extra".to_string(), self.extra.clone());
+        meta.insert("crc32".to_string(), format!("{crc:08x}"));
+        safetensors::serialize(stored.iter().map(|(n, s)| (n.as_str(), s)), Some(meta))
+            .map_err(|e| SnapshotError::Format(e.to_string()))
+    }
+
+    /// Decode and verify bytes (format, version, checksum, dtypes, finiteness). Never panics.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, SnapshotError> {
+        let st =
+            SafeTensors::deserialize(bytes).map_err(|e| SnapshotError::Format(e.to_string()))?;
+        let (_, header) =
+            SafeTensors::read_metadata(bytes).map_err(|e| SnapshotError::Format(e.to_string()))?;
+        let meta = header
+            .metadata()
+            .clone()
+            .ok_or(SnapshotError::MissingField("format"))?;
+        let get = |k: &'static str| meta.get(k).cloned().ok_or(SnapshotError::MissingField(k));
+        let format = get("format")?;
+        let fv = get("format_version")?;
+        if format != FORMAT_NAME || fv != FORMAT_VERSION.to_string() {
+            return Err(SnapshotError::UnsupportedFormat {
+                found: format!("{format} v{fv}"),
+            });
+        }
+        let (kind, version_s, dtype, config_s, extra, crc_s) = (
+            get("kind")?,
+            get("version")?,
+            get("dtype")?,
+            get("config")?,
+            get("extra")?,
+            get("crc32")?,
+        );
+        let mut names: Vec<String> = st.names().iter().map(|s| s.to_string()).collect();
+        names.sort();
+        let mut views: Vec<(String, TensorView<'_>)> = Vec::with_capacity(names.len());
+        for n in names {
+            let v = st
+                .tensor(&n)
+                .map_err(|e| SnapshotError::Format(e.to_string()))?;
+            views.push((n, v));
+        }
+        let items: Vec<(String, Vec<usize>, &[u8])> = views
+            .iter()
+            .map(|(n, v)| (n.clone(), v.shape().to_vec(), v.data()))
+            .collect();
+        let actual = crc_payload(&kind, &version_s, &config_s, &extra, &dtype, &items);
+        if u32::from_str_radix(&crc_s, 16).ok() != Some(actual) {
+            return Err(SnapshotError::Checksum {
+                expected: crc_s,
+                actual,
+            });
+        }
+        let version = version_s
+            .parse::<u64>()
+            .map_err(|e| SnapshotError::BadField {
+                field: "version",
+                msg: e.to_string(),
+            })?;
+        let config: ModelConfig =
+            serde_json::from_str(&config_s).map_err(|e| SnapshotError::BadField {
+                field: "config",
+                msg: e.to_string(),
+            })?;
+        let mut tensors = BTreeMap::new();
+        for (name, v) in views {
+            let shape = v.shape();
+            let (rows, cols) = match *shape {
+                [r, c] => (r, c),
+                _ => {
+                    return Err(SnapshotError::Shape {
+                        name,
+                        found: shape.to_vec(),
+                        expected: vec![0, 0],
+                    });
+                }
+            };
+            let (dt, width) = match v.dtype() {
+                Dtype::F32 => (StoredDtype::F32, 4),
+                Dtype::F64 => (StoredDtype::F64, 8),
+                other => {
+                    return Err(SnapshotError::Dtype {
+                        name,
+                        found: format!("{other:?}"),
+                    });
+                }
+            };
+            let raw = v.data();
+            let mut data = vec![0.0f64; rows * cols];
+            for (i, chunk) in raw.chunks_exact(width).enumerate() {
+                let val = if width == 4 {
+                    f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]) as f64
+                } else {
+                    f64::from_le_bytes([
+                        chunk[0], chunk[1], chunk[2], chunk[3], chunk[4], chunk[5], chunk[6],
+                        chunk[7],
+                    ])
+                };
+                if !val.is_finite() {
+                    return Err(SnapshotError::NonFinite(name));
+                }
+                let (r, c) = (i / cols.max(1), i % cols.max(1));
+                data[r + c * rows] = val;
+            }
+            tensors.insert(
+                name,
+                Tensor {
+                    rows,
+                    cols,
+                    data,
+                    dtype: dt,
+                },
+            );
+        }
+        Ok(Snapshot {
+            kind,
+            version,
+            config,
+            extra,
+            tensors,
+        })
+    }
+
+    fn take<T: Real>(
+        &self,
+        name: &str,
+        expected: (usize, usize),
+    ) -> Result<DMatrix<T>, SnapshotError> {
+        let t = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| SnapshotError::MissingTensor(name.to_string()))?;
+        if (t.rows, t.cols) != expected {
+            return Err(SnapshotError::Shape {
+                name: name.to_string(),
+                found: vec![t.rows, t.cols],
+                expected: vec![expected.0, expected.1],
+            });
+        }
+        Ok(t.to_matrix())
+    }
+
+    /// Load parameters of `m` from tensors under `prefix.` (names and shapes must match
+    /// exactly; every `prefix.` tensor in the snapshot must belong to `m`).
+    pub fn load_module<T: Real, M: Module<T> + ?Sized>(
+        &self,
+        prefix: &str,
+        m: &mut M,
+    ) -> Result<(), SnapshotError> {
+        let wanted = m.param_shapes();
+        let mut values = Vec::with_capacity(wanted.len());
+        for (n, shape) in &wanted {
+            values.push(self.take::<T>(&format!("{prefix}.{n}"), *shape)?);
+        }
+        let pre = format!("{prefix}.");
+        for name in self.tensors.keys().filter(|k| k.starts_with(&pre)) {
+            let rest = &name[pre.len()..];
+            if !wanted.iter().any(|(n, _)| n == rest) {
+                return Err(SnapshotError::UnexpectedTensor(name.clone()));
+            }
+        }
+        let mut it = values.into_iter();
+        m.visit_mut(&mut |_, p| {
+            if let Some(v) = it.next() {
+                p.value = v;
+            }
+        });
+        Ok(())
+    }
+
+    fn expect_kind(&self, kind: &str) -> Result<(), SnapshotError> {
+        if self.kind != kind {
+            return Err(SnapshotError::BadField {
+                field: "kind",
+                msg: format!("snapshot holds a `{}`, expected a `{kind}`", self.kind),
+            });
+        }
+        Ok(())
+    }
+
+    /// Snapshot a Static Gaussian baseline (`sg.mean`, `sg.cov`).
+    pub fn from_static_gaussian(sg: &StaticGaussian, config: &ModelConfig, version: u64) -> Self {
+        let mut tensors = BTreeMap::new();
+        tensors.insert(
+            "sg.mean".into(),
+            Tensor::from_matrix(&DMatrix::from_column_slice(
+                sg.mean.len(),
+                1,
+                sg.mean.as_slice(),
+            )),
+        );
+        tensors.insert("sg.cov".into(), Tensor::from_matrix(&sg.cov));
+        Snapshot {
+            kind: KIND_SG.into(),
+            version,
+            config: config.clone(),
+            extra: String::new(),
+            tensors,
+        }
+    }
+
+    /// Load a Static Gaussian baseline.
+    pub fn load_static_gaussian(&self) -> Result<StaticGaussian, SnapshotError> {
+        self.expect_kind(KIND_SG)?;
+        let d = self
+            .tensors
+            .get("sg.mean")
+            .map(|t| t.rows)
+            .ok_or_else(|| SnapshotError::MissingTensor("sg.mean".into()))?;
+        let mean = self.take::<f64>("sg.mean", (d, 1))?;
+        let cov = self.take::<f64>("sg.cov", (d, d))?;
+        Ok(StaticGaussian {
+            mean: mean.column(0).into_owned(),
+            cov,
+        })
+    }
+
+    /// Snapshot a Mixture Regression baseline (`mr.weights` K×1, `mr.means` d×K,
+    /// `mr.cov.<k>` d×d, `mr.norm.mean`, `mr.norm.std`; dx in `extra`).
+    pub fn from_mixture(mr: &MixtureRegression, config: &ModelConfig, version: u64) -> Self {
+        let mut tensors = BTreeMap::new();
+        let k = mr.comps.len();
+        let d = mr.dx + mr.da;
+        tensors.insert(
+            "mr.weights".into(),
+            Tensor::from_matrix(&DMatrix::from_iterator(
+                k,
+                1,
+                mr.comps.iter().map(|c| c.weight),
+            )),
+        );
+        tensors.insert(
+            "mr.means".into(),
+            Tensor::from_matrix(&DMatrix::from_fn(d, k, |i, j| mr.comps[j].mean[i])),
+        );
+        for (i, c) in mr.comps.iter().enumerate() {
+            tensors.insert(format!("mr.cov.{i}"), Tensor::from_matrix(&c.cov));
+        }
+        tensors.insert("mr.norm.mean".into(), Tensor::from_matrix(&mr.norm.mean));
+        tensors.insert("mr.norm.std".into(), Tensor::from_matrix(&mr.norm.std));
+        Snapshot {
+            kind: KIND_MR.into(),
+            version,
+            config: config.clone(),
+            extra: format!("{{\"dx\":{}}}", mr.dx),
+            tensors,
+        }
+    }
+
+    /// Load a Mixture Regression baseline.
+    pub fn load_mixture(&self) -> Result<MixtureRegression, SnapshotError> {
+        self.expect_kind(KIND_MR)?;
+        let extra: serde_json::Value =
+            serde_json::from_str(&self.extra).map_err(|e| SnapshotError::BadField {
+                field: "extra",
+                msg: e.to_string(),
+            })?;
+        let dx = extra
+            .get("dx")
+            .and_then(|v| v.as_u64())
+            .ok_or(SnapshotError::MissingField("extra.dx"))? as usize;
+        let k = self
+            .tensors
+            .get("mr.weights")
+            .map(|t| t.rows)
+            .ok_or_else(|| SnapshotError::MissingTensor("mr.weights".into()))?;
+        let d = self
+            .tensors
+            .get("mr.means")
+            .map(|t| t.rows)
+            .ok_or_else(|| SnapshotError::MissingTensor("mr.means".into()))?;
+        if dx >= d {
+            return Err(SnapshotError::BadField {
+                field: "extra",
+                msg: format!("dx = {dx} but the joint width is {d}"),
+            });
+        }
+        let w = self.take::<f64>("mr.weights", (k, 1))?;
+        let means = self.take::<f64>("mr.means", (d, k))?;
+        let mut comps = Vec::with_capacity(k);
+        for i in 0..k {
+            let cov = self.take::<f64>(&format!("mr.cov.{i}"), (d, d))?;
+            comps.push(Component {
+                weight: w[(i, 0)],
+                mean: means.column(i).into_owned(),
+                cov,
+            });
+        }
+        let norm = Normalizer {
+            mean: self.take("mr.norm.mean", (dx, 1))?,
+            std: self.take("mr.norm.std", (dx, 1))?,
+        };
+        MixtureRegression::from_parts(comps, dx, d - dx, norm).map_err(|e| {
+            SnapshotError::BadField {
+                field: "mr",
+                msg: e.to_string(),
+            }
+        })
+    }
+
+    /// Rebuild the policy: config → architecture, then parameters, normaliser, global memory.
+    pub fn load_policy<T: Real>(&self) -> Result<Policy<T>, SnapshotError> {
+        self.expect_kind(KIND_POLICY)?;
+        // Check sizes before allocating anything the config asks for.
+        self.config
+            .validate()
+            .map_err(|msg| SnapshotError::BadField {
+                field: "config",
+                msg,
+            })?;
+        let stored: usize = self
+            .tensors
+            .iter()
+            .filter(|(n, _)| n.starts_with("policy."))
+            .map(|(_, t)| t.rows * t.cols)
+            .sum();
+        let implied = self.config.num_params().unwrap_or(usize::MAX);
+        // Only a guard against absurd allocations; exact names/shapes are checked below.
+        let bound = |n: usize| n.saturating_mul(2).saturating_add(1 << 16);
+        if implied > bound(stored) {
+            return Err(SnapshotError::BadField {
+                field: "config",
+                msg: format!(
+                    "config implies {implied} policy parameters but the snapshot holds {stored}"
+                ),
+            });
+        }
+        if self.config.kind == crate::config::PolicyKind::Magail && self.config.use_global {
+            let g = self
+                .tensors
+                .get("global_memory")
+                .map_or(0, |t| t.rows * t.cols);
+            if self
+                .config
+                .embed_dim
+                .checked_mul(self.config.global_slots)
+                .is_none_or(|n| n > bound(g))
+            {
+                return Err(SnapshotError::Shape {
+                    name: "global_memory".into(),
+                    found: self
+                        .tensors
+                        .get("global_memory")
+                        .map_or(vec![], |t| vec![t.rows, t.cols]),
+                    expected: vec![self.config.embed_dim, self.config.global_slots],
+                });
+            }
+        }
+        let mut p = Policy::<T>::new(&self.config);
+        self.load_module("policy", &mut p)?;
+        let d = self.config.obs_dim();
+        let mean = self.take::<T>("norm.mean", (d, 1))?;
+        let std = self.take::<T>("norm.std", (d, 1))?;
+        if std.iter().any(|s| *s <= T::c(0.0)) {
+            return Err(SnapshotError::BadField {
+                field: "norm.std",
+                msg: "non-positive standard deviation".into(),
+            });
+        }
+        p.set_normalizer(Normalizer { mean, std });
+        let want_global = p.global_memory().map(|g| g.shape());
+        match want_global {
+            Some(shape) => {
+                let g = self.take::<T>("global_memory", shape)?;
+                if let Some(dst) = p.global_memory_mut() {
+                    *dst = g;
+                }
+            }
+            None if self.tensors.contains_key("global_memory") => {
+                return Err(SnapshotError::UnexpectedTensor("global_memory".into()));
+            }
+            None => {}
+        }
+        debug_assert_eq!(p.act_dim(), self.config.act_dim);
+        Ok(p)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::PolicyKind;
+    use crate::nets::Critic;
+    use crate::rng::Rng;
+
+    fn policy_f32() -> Policy<f32> {
+        let mut p = Policy::<f32>::new(&ModelConfig::tiny());
+        let mut rng = Rng::new(1);
+        let x = DMatrix::from_fn(73, 40, |_, _| rng.normal() as f32 * 3.0 + 1.0);
+        p.set_normalizer(Normalizer::fit(&x));
+        p.rebuild_global(&DMatrix::from_fn(73, 32, |_, _| rng.normal() as f32), 2);
+        p
+    }
+
+    #[test]
+    fn round_trip_is_bit_exact_f32_and_f64() {
+        let p = policy_f32();
+        let mut snap = Snapshot::from_policy(&p, 17);
+        let critic = Critic::<f32>::new(8, 3, &[16], crate::layers::Act::Relu, 4);
+        snap.add_module("critic", &critic);
+        snap.extra = "{\"iteration\":3}".into();
+        let bytes = snap.to_bytes().expect("encode");
+        let back = Snapshot::from_bytes(&bytes).expect("decode");
+        assert_eq!(back, snap);
+        assert_eq!(back.version, 17);
+        let q: Policy<f32> = back.load_policy().expect("load");
+        let (a, b) = (p.flat_params(), q.flat_params());
+        assert!(
+            a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+            "params not bit-exact"
+        );
+        assert_eq!(p.global_memory(), q.global_memory());
+        assert_eq!(p.normalizer(), q.normalizer());
+        let mut c2 = Critic::<f32>::new(8, 3, &[16], crate::layers::Act::Relu, 99);
+        back.load_module("critic", &mut c2).expect("critic");
+        assert_eq!(c2.flat_params(), critic.flat_params());
+        // bytes are deterministic
+        assert_eq!(
+            Snapshot::from_policy(&q, 17)
+                .to_bytes()
+                .ok()
+                .map(|b| b.len()),
+            Some(Snapshot::from_policy(&p, 17).to_bytes().expect("e").len())
+        );
+        for kind in [PolicyKind::Gru, PolicyKind::Mlp] {
+            let p = Policy::<f64>::new(&ModelConfig::tiny().with_kind(kind));
+            let bytes = Snapshot::from_policy(&p, 1).to_bytes().expect("encode");
+            let q: Policy<f64> = Snapshot::from_bytes(&bytes)
+                .and_then(|s| s.load_policy())
+                .expect("load");
+            assert!(
+                p.flat_params()
+                    .iter()
+                    .zip(q.flat_params())
+                    .all(|(x, y)| x.to_bits() == y.to_bits())
+            );
+        }
+    }
+
+    #[test]
+    fn every_flipped_byte_and_truncation_is_detected() {
+        let p = Policy::<f32>::new(&ModelConfig {
+            global_slots: 4,
+            local_slots: 4,
+            ..ModelConfig::tiny()
+        });
+        let bytes = Snapshot::from_policy(&p, 2).to_bytes().expect("encode");
+        // flip one bit at many positions spread over header and payload
+        let step = (bytes.len() / 997).max(1);
+        let mut positions: Vec<usize> = (0..bytes.len()).step_by(step).collect();
+        positions.extend([0, 7, 8, 9, bytes.len() - 1]);
+        for pos in positions {
+            let mut b = bytes.clone();
+            b[pos] ^= 0x10;
+            let r = Snapshot::from_bytes(&b);
+            assert!(r.is_err(), "flip at {pos} of {} not detected", bytes.len());
+        }
+        let mut b = bytes.clone();
+        let last = b.len() - 5;
+        b[last] ^= 1;
+        match Snapshot::from_bytes(&b) {
+            Err(e @ SnapshotError::Checksum { .. }) => {
+                assert!(e.to_string().contains("checksum mismatch"))
+            }
+            other => panic!("payload flip gave {other:?}"),
+        }
+        for cut in [0, 4, 8, 100, bytes.len() / 2, bytes.len() - 1] {
+            let r = Snapshot::from_bytes(&bytes[..cut]);
+            match r {
+                Err(e) => assert!(
+                    e.to_string().contains("truncated or corrupt"),
+                    "cut {cut}: {e}"
+                ),
+                Ok(_) => panic!("truncation at {cut} not detected"),
+            }
+        }
+    }
+
+    #[test]
+    fn wrong_shape_missing_and_unexpected_tensors_are_named() {
+        let p = Policy::<f64>::new(&ModelConfig::tiny());
+        let mut snap = Snapshot::from_policy(&p, 1);
+        let t = snap.tensors.get_mut("policy.fc.w").expect("fc.w");
+        t.cols += 1;
+        t.data.extend(vec![0.0; t.rows]);
+        let bytes = snap.to_bytes().expect("encode");
+        let err = Snapshot::from_bytes(&bytes)
+            .and_then(|s| s.load_policy::<f64>())
+            .expect_err("must fail");
+        assert!(
+            matches!(err, SnapshotError::Shape { ref name, .. } if name == "policy.fc.w"),
+            "{err}"
+        );
+        assert!(
+            err.to_string().contains("policy.fc.w") && err.to_string().contains("expects"),
+            "{err}"
+        );
+        let mut snap = Snapshot::from_policy(&p, 1);
+        snap.tensors.remove("policy.log_std");
+        let err = snap.load_policy::<f64>().expect_err("missing");
+        assert_eq!(err, SnapshotError::MissingTensor("policy.log_std".into()));
+        let mut snap = Snapshot::from_policy(&p, 1);
+        snap.tensors.insert(
+            "policy.bogus".into(),
+            Tensor::from_matrix(&DMatrix::<f64>::zeros(1, 1)),
+        );
+        let err = snap.load_policy::<f64>().expect_err("unexpected");
+        assert_eq!(err, SnapshotError::UnexpectedTensor("policy.bogus".into()));
+        // same element count, transposed shape
+        let mut snap = Snapshot::from_policy(&p, 1);
+        let t = snap.tensors.get_mut("policy.head.l0.w").expect("w");
+        std::mem::swap(&mut t.rows, &mut t.cols);
+        let err = snap.load_policy::<f64>().expect_err("transposed");
+        assert!(
+            matches!(err, SnapshotError::Shape { ref name, .. } if name == "policy.head.l0.w"),
+            "{err}"
+        );
+        // a config asking for far more than is stored is refused before allocating
+        let mut snap = Snapshot::from_policy(&p, 1);
+        snap.config.global_slots = usize::MAX / 4;
+        let bytes = snap.to_bytes().expect("encode");
+        let err = Snapshot::from_bytes(&bytes)
+            .and_then(|s| s.load_policy::<f64>())
+            .expect_err("huge");
+        assert!(
+            err.to_string().contains("global_memory") || err.to_string().contains("config"),
+            "{err}"
+        );
+        let mut snap = Snapshot::from_policy(&p, 1);
+        snap.config.enc_hidden = vec![1 << 30];
+        assert!(matches!(
+            snap.load_policy::<f64>(),
+            Err(SnapshotError::BadField {
+                field: "config",
+                ..
+            })
+        ));
+        // f32 conversion for shipping
+        let small = Snapshot::from_policy(&p, 1).into_f32();
+        let b64 = Snapshot::from_policy(&p, 1).to_bytes().expect("e").len();
+        assert!(small.to_bytes().expect("e").len() < b64 * 6 / 10);
+        // f64 snapshot loads into an f32 model (rounded)
+        let q: Policy<f32> = Snapshot::from_policy(&p, 1).load_policy().expect("convert");
+        assert_eq!(q.num_params(), p.num_params());
+        assert!(Snapshot::from_bytes(b"not a snapshot at all").is_err());
+    }
+
+    #[test]
+    fn baselines_round_trip() {
+        let mut rng = Rng::new(9);
+        let x = DMatrix::from_fn(2, 400, |_, _| rng.normal());
+        let a = DMatrix::from_fn(3, 400, |i, j| x[(i % 2, j)] * 0.5 + 0.1 * rng.normal());
+        let cfg = ModelConfig::tiny();
+        let sg = crate::baselines::StaticGaussian::fit(&a, 1e-6).expect("sg");
+        let bytes = Snapshot::from_static_gaussian(&sg, &cfg, 3)
+            .to_bytes()
+            .expect("enc");
+        let back = Snapshot::from_bytes(&bytes)
+            .and_then(|s| s.load_static_gaussian())
+            .expect("dec");
+        assert_eq!(back, sg);
+        let mr = crate::baselines::MixtureRegression::fit(
+            &x,
+            &a,
+            &crate::baselines::EmConfig {
+                components: 3,
+                ..Default::default()
+            },
+        )
+        .expect("mr");
+        let snap = Snapshot::from_bytes(
+            &Snapshot::from_mixture(&mr, &cfg, 3)
+                .to_bytes()
+                .expect("enc"),
+        )
+        .expect("dec");
+        let back = snap.load_mixture().expect("load");
+        assert_eq!(back.comps, mr.comps);
+        assert_eq!(
+            back.predict_mean(&[0.3, -0.2]),
+            mr.predict_mean(&[0.3, -0.2])
+        );
+        // a baseline snapshot is not a policy
+        assert!(matches!(
+            snap.load_policy::<f64>(),
+            Err(SnapshotError::BadField { field: "kind", .. })
+        ));
+    }
+}
