@@ -28,6 +28,24 @@ pub enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Policy steps per second per core and the global-memory read rate against plain gemm.
+    Model {
+        /// Size presets to measure.
+        #[arg(long, value_delimiter = ',', default_value = "quick,paper")]
+        presets: Vec<String>,
+        /// Environments stepped in lockstep.
+        #[arg(long, default_value_t = 16)]
+        batch: usize,
+        /// Lockstep steps per repeat.
+        #[arg(long, default_value_t = 200)]
+        iters: usize,
+        /// Timed repeats per figure (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Also write the results as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 /// One measured figure.
@@ -93,8 +111,104 @@ struct SimReport {
     figures: Vec<Figure>,
 }
 
+#[derive(Debug, Serialize)]
+struct ModelReport {
+    machine: Machine,
+    batch: usize,
+    presets: Vec<ModelPresetReport>,
+}
+
+#[derive(Debug, Serialize)]
+struct ModelPresetReport {
+    preset: String,
+    embed_dim: usize,
+    local_slots: usize,
+    global_slots: usize,
+    params: usize,
+    policy_steps_per_sec: Figure,
+    global_read_gflops: Figure,
+    plain_gemm_gflops: Figure,
+    global_read_ratio: Figure,
+}
+
+fn bench_model(
+    presets: &[String],
+    batch: usize,
+    iters: usize,
+    repeats: usize,
+) -> Result<ModelReport> {
+    let mut out = Vec::new();
+    for name in presets {
+        let cfg = magail_model::config::ModelConfig::preset(name).ok_or_else(|| {
+            anyhow::anyhow!("unknown model preset {name:?}; expected tiny, quick or paper")
+        })?;
+        let runs: Vec<_> = (0..repeats.max(1))
+            .map(|_| magail_model::bench::bench_policy_step(&cfg, batch.max(1), iters.max(1)))
+            .collect();
+        let fig = |n: &str, u: &str, f: &dyn Fn(&magail_model::bench::BenchReport) -> f64| {
+            Figure::from_samples(n, u, runs.iter().map(f).collect())
+        };
+        let first = &runs[0];
+        out.push(ModelPresetReport {
+            preset: name.clone(),
+            embed_dim: first.embed_dim,
+            local_slots: first.local_slots,
+            global_slots: first.global_slots,
+            params: first.num_params,
+            policy_steps_per_sec: fig("policy steps/s per core", "steps/s", &|r| {
+                r.policy_steps_per_sec
+            }),
+            global_read_gflops: fig("global-memory read", "GFLOP/s", &|r| r.global_read_gflops),
+            plain_gemm_gflops: fig("plain gemm, same shapes", "GFLOP/s", &|r| {
+                r.plain_gemm_gflops
+            }),
+            global_read_ratio: fig("global read / gemm", "ratio", &|r| r.global_read_ratio),
+        });
+    }
+    Ok(ModelReport {
+        machine: machine(),
+        batch,
+        presets: out,
+    })
+}
+
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
+        BenchCommand::Model {
+            presets,
+            batch,
+            iters,
+            repeats,
+            json,
+        } => {
+            let report = bench_model(&presets, batch, iters, repeats)?;
+            println!(
+                "machine: {} cores, {}\npolicy acting (f32, one thread), lockstep batch {}:",
+                report.machine.cores, report.machine.cpu, report.batch
+            );
+            for p in &report.presets {
+                println!(
+                    "  {} (l = {}, k_L = {}, k_G = {}, {} parameters):",
+                    p.preset, p.embed_dim, p.local_slots, p.global_slots, p.params
+                );
+                for f in [
+                    &p.policy_steps_per_sec,
+                    &p.global_read_gflops,
+                    &p.plain_gemm_gflops,
+                    &p.global_read_ratio,
+                ] {
+                    println!(
+                        "    {:<28} {:>10.2} {} (min {:.2}, max {:.2}, {} repeats)",
+                        f.name, f.median, f.unit, f.min, f.max, f.repeats
+                    );
+                }
+            }
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+            }
+            Ok(())
+        }
         BenchCommand::Sim {
             cars,
             repeats,

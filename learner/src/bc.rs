@@ -51,6 +51,31 @@ pub fn episode_batch(
     (sb, act)
 }
 
+/// Single frames `(episode, frame)` as a batch of one-step sequences (feed-forward policies).
+pub fn frame_batch(
+    data: &ExpertData,
+    pairs: &[(usize, usize)],
+    code_dim: usize,
+    codes: &[usize],
+) -> (SeqBatch<f64>, DMatrix<f64>) {
+    let dim = data.episodes[pairs[0].0].obs.nrows();
+    let n = pairs.len();
+    let mut obs = DMatrix::zeros(dim, n);
+    let mut act = DMatrix::zeros(3, n);
+    for (k, &(e, t)) in pairs.iter().enumerate() {
+        obs.column_mut(k).copy_from(&data.episodes[e].obs.column(t));
+        act.column_mut(k)
+            .copy_from(&data.episodes[e].actions.column(t));
+    }
+    let mut sb = SeqBatch::new(obs, 1, n);
+    if code_dim > 0 {
+        sb = sb.with_code(DMatrix::from_fn(code_dim, n, |k, b| {
+            if codes.get(b) == Some(&k) { 1.0 } else { 0.0 }
+        }));
+    }
+    (sb, act)
+}
+
 fn mean_nll(
     policy: &mut Policy<f64>,
     data: &ExpertData,
@@ -96,16 +121,42 @@ pub fn behavioural_cloning(
     let mut order = train.clone();
     let global = policy.config().use_global
         && policy.config().kind == magail_model::config::PolicyKind::Magail;
+    let feed_forward = policy.config().kind == magail_model::config::PolicyKind::Mlp;
     for epoch in 0..cfg.epochs {
         shuffle(&mut order, &mut rng);
         let mut epoch_loss = 0.0;
         let mut frames = 0.0;
-        for chunk in order.chunks(cfg.batch_episodes.max(1)) {
-            let codes: Vec<usize> = chunk
+        // Feed-forward policies learn from shuffled frames (many small steps); recurrent ones
+        // from whole episodes, since every sequence must start at an episode start.
+        let minibatches: Vec<(SeqBatch<f64>, DMatrix<f64>)> = if feed_forward {
+            let mut pairs: Vec<(usize, usize)> = order
                 .iter()
-                .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
+                .flat_map(|&e| (0..data.episodes[e].obs.ncols()).map(move |t| (e, t)))
                 .collect();
-            let (sb, act) = episode_batch(data, chunk, code_dim, &codes);
+            shuffle(&mut pairs, &mut rng);
+            pairs
+                .chunks(cfg.frame_batch.max(1))
+                .map(|c| {
+                    let codes: Vec<usize> = c
+                        .iter()
+                        .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
+                        .collect();
+                    frame_batch(data, c, code_dim, &codes)
+                })
+                .collect()
+        } else {
+            order
+                .chunks(cfg.batch_episodes.max(1))
+                .map(|chunk| {
+                    let codes: Vec<usize> = chunk
+                        .iter()
+                        .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
+                        .collect();
+                    episode_batch(data, chunk, code_dim, &codes)
+                })
+                .collect()
+        };
+        for (sb, act) in minibatches {
             let (loss, mut grad) = match (global, &mut *policy) {
                 (true, Policy::Magail(p)) => {
                     // Train the global write controller too: rebuild M^G with gradient over a
@@ -206,9 +257,10 @@ mod tests {
         let mut policy = Policy::<f64>::new(&cfg);
         policy.set_normalizer(Normalizer::identity(73));
         let bc = BcConfig {
-            epochs: 400,
+            epochs: 60,
             lr: 3e-3,
             batch_episodes: 20,
+            frame_batch: 128,
             val_fraction: 0.1,
             patience: 40,
             grad_clip: 10.0,

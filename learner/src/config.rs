@@ -79,8 +79,10 @@ impl std::str::FromStr for Algo {
 pub struct BcConfig {
     pub epochs: usize,
     pub lr: f64,
-    /// Episodes per minibatch.
+    /// Episodes per minibatch (recurrent policies).
     pub batch_episodes: usize,
+    /// Frames per minibatch (feed-forward policies).
+    pub frame_batch: usize,
     /// Share of the demos held out for validation (by episode).
     pub val_fraction: f64,
     /// Stop after this many epochs without a better validation loss.
@@ -94,6 +96,7 @@ impl Default for BcConfig {
             epochs: 30,
             lr: 1e-3,
             batch_episodes: 8,
+            frame_batch: 256,
             val_fraction: 0.1,
             patience: 5,
             grad_clip: 5.0,
@@ -242,6 +245,8 @@ impl TrainConfig {
                 // Sized to finish on 2 cores in well under 20 minutes (BENCHMARKS.md).
                 c.bc.epochs = 8;
                 c.bc.patience = 2;
+                c.bc.lr = 3e-3;
+                c.bc.batch_episodes = 4;
                 c.gail.fvp_fraction = 0.25;
                 c.gail.value_epochs = 10;
             }

@@ -63,7 +63,9 @@ pub fn score(agent: &str, frames: &[Vec<FrameInfo>], expert: &[Vec<FrameInfo>]) 
     }
 }
 
-/// Rolls `agent` out on `seeds` (stochastic actions, fixed noise seed) and scores it.
+/// Rolls `agent` out on `seeds` and scores it. Neural policies act with their mean action (the
+/// learned behaviour, without the exploration noise TRPO needs); the SG and MR baselines are
+/// generative models of the action and are sampled, with a fixed noise seed.
 pub fn evaluate<T: Real>(
     name: &str,
     agent: Agent<'_, T>,
@@ -84,9 +86,12 @@ pub fn evaluate_counted<T: Real>(
     seeds: &[u64],
     expert: &[Vec<FrameInfo>],
 ) -> Result<(EvalReport, u64), RolloutError> {
+    // Neural policies act with their mean action (the learned behaviour without TRPO's
+    // exploration noise); SG and MR are generative models of the action and are sampled.
+    let stochastic = !matches!(agent, Agent::Policy(_));
     let opts = RolloutOptions {
         lockstep: 4,
-        stochastic: true,
+        stochastic,
         noise_seed: 0xE7A1,
         version: 0,
         codes: 0,
