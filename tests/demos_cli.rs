@@ -147,11 +147,9 @@ fn bad_layout_and_bad_config_are_clear_errors() {
 #[test]
 fn unbuilt_subcommands_fail_loudly() {
     let dir = tempfile::tempdir().expect("tmp");
-    for cmd in ["eval", "report"] {
-        let o = magail(&[cmd], dir.path());
-        assert!(!o.status.success(), "{cmd} pretended to work");
-        assert!(text(&o).contains("not built yet"), "{cmd}: {}", text(&o));
-    }
+    let o = magail(&["report"], dir.path());
+    assert!(!o.status.success(), "report pretended to work");
+    assert!(text(&o).contains("not built yet"), "report: {}", text(&o));
 }
 
 #[test]

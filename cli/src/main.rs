@@ -3,6 +3,7 @@
 mod bench;
 mod config;
 mod demos;
+mod eval;
 mod train;
 
 use anyhow::{Result, bail};
@@ -38,8 +39,8 @@ enum Command {
     Learner(NotYet),
     /// Run an actor that connects to a learner (issue #5).
     Actor(NotYet),
-    /// Evaluate a policy checkpoint or run directory (issue #6).
-    Eval(NotYet),
+    /// Evaluate a checkpoint or run directory on held-out seeds against the experts.
+    Eval(eval::EvalArgs),
     /// Produce the paper's comparison tables and figures (issue #6).
     Report(NotYet),
     /// Measure throughput.
@@ -101,7 +102,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train(args) => train::run(args),
         Command::Learner(_) => not_built("learner", 5),
         Command::Actor(_) => not_built("actor", 5),
-        Command::Eval(_) => not_built("eval", 6),
+        Command::Eval(args) => eval::run(args),
         Command::Report(_) => not_built("report", 6),
     }
 }

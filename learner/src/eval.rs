@@ -101,3 +101,99 @@ pub fn evaluate_counted<T: Real>(
     let n = frames.iter().map(|f| f.len() as u64).sum();
     Ok((score(name, &frames, expert), n))
 }
+
+/// Named evaluation scenarios: the default world and held-out variants, so generalisation
+/// can be measured with the same seeds.
+pub const SCENARIOS: [(&str, &str); 5] = [
+    (
+        "default",
+        "the training world: circuit layout, 20 traffic cars",
+    ),
+    ("oval", "another layout (oval), same traffic"),
+    ("technical", "another layout with tighter corners"),
+    ("dense", "the circuit with 40 traffic cars"),
+    (
+        "fast-traffic",
+        "the circuit with traffic at 80-100% of the limit",
+    ),
+];
+
+/// The simulator config of scenario `name`, derived from the training world `base`.
+pub fn scenario(base: &SimConfig, name: &str) -> Result<SimConfig, String> {
+    let mut s = base.clone();
+    match name {
+        "default" => {}
+        "oval" | "technical" => s.layout = name.to_string(),
+        "dense" => s.traffic_cars = 40,
+        "fast-traffic" => {
+            s.traffic_speed_min = 0.8;
+            s.traffic_speed_max = 1.0;
+        }
+        _ => {
+            return Err(format!(
+                "unknown scenario {name:?}; known scenarios: {}",
+                SCENARIOS.map(|s| s.0).join(", ")
+            ));
+        }
+    }
+    s.validate().map_err(|e| e.to_string())?;
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use magail_sim::env::FrameInfo as F;
+
+    #[test]
+    fn scenarios_change_only_what_they_name() {
+        let base = SimConfig::default();
+        assert_eq!(scenario(&base, "default").expect("default"), base);
+        assert_eq!(scenario(&base, "dense").expect("dense").traffic_cars, 40);
+        assert_eq!(scenario(&base, "oval").expect("oval").layout, "oval");
+        let e = scenario(&base, "mars").expect_err("unknown");
+        assert!(e.contains("mars") && e.contains("dense"), "{e}");
+    }
+
+    #[test]
+    fn kl_grows_when_the_distribution_moves_and_metrics_are_per_trajectory() {
+        let frames: Vec<Vec<F>> = (0..3)
+            .map(|k| {
+                (0..50)
+                    .map(|t| F {
+                        speed: 20.0 + (t % 7) as f32 * 0.3 + k as f32,
+                        distance: t as f32 * 2.0,
+                        leader_gap: 200.0,
+                        ..F::default()
+                    })
+                    .collect()
+            })
+            .collect();
+        let r = score("x", &frames, &frames);
+        let faster: Vec<Vec<F>> = frames
+            .iter()
+            .map(|ep| {
+                ep.iter()
+                    .map(|f| F {
+                        speed: f.speed + 15.0,
+                        ..*f
+                    })
+                    .collect()
+            })
+            .collect();
+        let other = score("y", &faster, &frames);
+        for (q, v) in &r.kl {
+            assert!(v.is_finite() && *v >= 0.0, "{q}: {v}");
+        }
+        // Same samples: only the add-one prior separates the histograms; shifted speeds
+        // land in bins the reference never visits.
+        assert!(
+            other.kl["speed"] > r.kl["speed"] + 2.0,
+            "{:?} vs {:?}",
+            other.kl,
+            r.kl
+        );
+        assert!((r.emergent.distance_km - 0.098).abs() < 1e-9);
+        assert_eq!(r.episodes, 3);
+    }
+}
