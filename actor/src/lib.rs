@@ -3,6 +3,7 @@
 //! actor's gRPC client loop ([`client`]), and the small Prometheus text endpoint that the actor
 //! and the learner both serve ([`metrics_http`]).
 
+pub mod client;
 pub mod metrics_http;
 pub mod rollout;
 

@@ -4,11 +4,11 @@ mod bench;
 mod config;
 mod demos;
 mod eval;
+mod service;
 mod train;
 
 use anyhow::{Result, bail};
 use clap::{Parser, Subcommand};
-use std::path::PathBuf;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -32,13 +32,13 @@ enum Command {
         command: demos::DemosCommand,
     },
     /// Start a learner and N actors locally and run the main job end to end.
-    Launch(LaunchArgs),
+    Launch(service::LaunchArgs),
     /// Train one algorithm in a single process (SG, MR, BC, GAIL-GRU, InfoGAIL, MA-GAIL).
     Train(train::TrainArgs),
-    /// Run the learner's gRPC service (issue #5).
-    Learner(NotYet),
-    /// Run an actor that connects to a learner (issue #5).
-    Actor(NotYet),
+    /// Run the learner's gRPC service: trains with remote actors, serves Evaluate and /metrics.
+    Learner(service::LearnerArgs),
+    /// Run an actor that connects to a learner and streams episodes to it.
+    Actor(service::ActorArgs),
     /// Evaluate a checkpoint or run directory on held-out seeds against the experts.
     Eval(eval::EvalArgs),
     /// Produce the paper's comparison tables and figures (issue #6).
@@ -55,25 +55,6 @@ enum Command {
 struct NotYet {
     #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
     rest: Vec<String>,
-}
-
-#[derive(Debug, clap::Args)]
-struct LaunchArgs {
-    /// Run directory; everything the job writes goes under it.
-    #[arg(long, default_value = "runs/launch")]
-    run_dir: PathBuf,
-    /// Configuration preset (`tiny`, `quick`, `paper`).
-    #[arg(long, default_value = "quick")]
-    preset: String,
-    /// TOML file overriding preset values.
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Number of actor processes.
-    #[arg(long, default_value_t = 2)]
-    actors: usize,
-    /// Base seed of the run.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
 }
 
 fn main() -> std::process::ExitCode {
@@ -98,10 +79,10 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Demos { command } => demos::run(command),
         Command::Bench { command } => bench::run(command),
-        Command::Launch(args) => launch(args),
+        Command::Launch(args) => service::launch(args, &cli.log),
         Command::Train(args) => train::run(args),
-        Command::Learner(_) => not_built("learner", 5),
-        Command::Actor(_) => not_built("actor", 5),
+        Command::Learner(args) => service::learner(args),
+        Command::Actor(args) => service::actor(args),
         Command::Eval(args) => eval::run(args),
         Command::Report(_) => not_built("report", 6),
     }
@@ -109,28 +90,4 @@ fn run(cli: Cli) -> Result<()> {
 
 fn not_built(what: &str, issue: u32) -> Result<()> {
     bail!("`magail {what}` is not built yet (tracked in issue #{issue}); nothing was run")
-}
-
-/// The main job. Until the learner and actors exist (issues #4, #5) it runs the stages that
-/// do: demonstration generation and inspection into the run directory.
-fn launch(args: LaunchArgs) -> Result<()> {
-    let cfg = config::load(&args.preset, args.config.as_deref())?;
-    std::fs::create_dir_all(&args.run_dir)?;
-    let demo_path = args.run_dir.join("demos.bin");
-    tracing::info!(run_dir = %args.run_dir.display(), preset = %args.preset, "launch: generating expert demonstrations");
-    demos::generate_to(&cfg, args.seed, &demo_path)?;
-    let set = magail_sim::demo::DemoSet::load(&demo_path)?;
-    demos::print_stats(&set, &demo_path);
-    std::fs::write(
-        args.run_dir.join("config.toml"),
-        toml::to_string_pretty(&cfg)?,
-    )?;
-    eprintln!(
-        "\nlaunch: demonstrations are in {}. The distributed learner with {} actors is not built \
-         yet (issue #5): this run stops after the demo stage. Single-process training works: \
-         `magail train --algo ma-gail`.",
-        demo_path.display(),
-        args.actors
-    );
-    Ok(())
 }

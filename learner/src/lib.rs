@@ -14,5 +14,6 @@ pub mod data;
 pub mod eval;
 pub mod gae;
 pub mod gail;
+pub mod service;
 pub mod train;
 pub mod trpo;

@@ -4,15 +4,23 @@
 
 use magail_sim::{Env, Expert, N_FEATURES, SimConfig, Style};
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 struct Counting;
-static COUNTING: AtomicBool = AtomicBool::new(false);
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+thread_local! {
+    // Only the test's own thread is counted: the test harness's threads may allocate meanwhile.
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+fn counting() -> bool {
+    COUNTING.try_with(Cell::get).unwrap_or(false)
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
+        if counting() {
             ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: forwards the caller's layout to the system allocator unchanged.
@@ -23,7 +31,7 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
+        if counting() {
             ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: as for `alloc`/`dealloc`.
@@ -36,19 +44,18 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn step_features_camera_and_expert_do_not_allocate() {
-    // One test in this binary, so no other thread allocates while counting.
     let mut env = Env::new(SimConfig::default(), 4).expect("env");
     let mut expert = Expert::new(Style::Aggressive, &env, 4);
     let mut features = [0.0f32; N_FEATURES];
     let mut camera = vec![0.0f32; env.camera_len()];
-    COUNTING.store(true, Ordering::SeqCst);
+    COUNTING.with(|c| c.set(true));
     while !env.done() {
         env.features(&mut features);
         env.render_camera(&mut camera).expect("render");
         let a = expert.act(&env);
         env.step(a).expect("step");
     }
-    COUNTING.store(false, Ordering::SeqCst);
+    COUNTING.with(|c| c.set(false));
     assert_eq!(
         ALLOCS.load(Ordering::SeqCst),
         0,

@@ -1,0 +1,595 @@
+//! The learner as a gRPC service: `magail.v1.Learner` plus health and reflection on one port,
+//! `/metrics` on another, and the training loop as a task (DESIGN.md §5–§6).
+//!
+//! ```text
+//!  actors ──StreamTrajectories──► receive(): validate_trajectory → current version? → Batch
+//!                                                      (bounded: batch_episodes)      │ full
+//!  training task: setup + BC (blocking) → publish v1 → loop { wait for Batch ─────────┘
+//!                 → gail_update on a blocking thread → checkpoint → publish v+1 }
+//!                 → Goodbye(TRAINING_FINISHED) → final evaluation → eval.json
+//!  actors ◄──WatchSnapshots── watch::channel<Broadcast> (newest Arc'd chunk list)
+//! ```
+//!
+//! Invariants:
+//! - **Nothing unvalidated reaches training.** Every trajectory passes `validate_trajectory`
+//!   (widths, lengths, finiteness, latent code, end, known actor, current version), then the
+//!   duplicate check, then the batch's own version check under its lock; only then is it held.
+//! - **On-policy.** The batch only holds episodes stamped with the version it was opened for;
+//!   the version moves only between batches, so an update sees one version only.
+//! - **Bounded memory.** The batch holds at most `gail.batch_episodes` episodes (more get
+//!   QUEUE_FULL), each stream buffers at most 8 acks and 4 snapshot events, messages are
+//!   capped at the size of the largest legal episode, the snapshot broadcast is one shared
+//!   buffer whatever the number of watchers.
+//! - **The async server never blocks.** Setup, BC, `gail_update`, checkpoints, snapshot
+//!   encoding and evaluations run on blocking threads; evaluations additionally on their own
+//!   rayon pool behind a semaphore, so they never starve training's pool.
+//! - Every episode is acknowledged with its reason; a slow watcher gets the newest snapshot
+//!   and skips the ones it was too slow for.
+
+mod grpc;
+mod state;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicI32, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use magail_actor::Agent;
+use magail_actor::metrics_http;
+use magail_model::snapshot::Snapshot;
+use magail_proto::auth::ServerAuth;
+use magail_proto::v1::learner_server::LearnerServer;
+use magail_proto::v1::{GoodbyeReason, Phase};
+use magail_proto::{
+    ACTION_DIM, FILE_DESCRIPTOR_SET, SERVICE_NAME, TrajectoryParts, chunk_snapshot,
+    max_trajectory_message_bytes,
+};
+use thiserror::Error;
+use tokio::sync::watch;
+use tracing::Instrument as _;
+
+use crate::config::TrainConfig;
+use crate::eval::evaluate;
+use crate::gail::{GailState, gail_update};
+use crate::train::{
+    Progress, TrainError, TrainOptions, TrainSummary, checkpoint, checkpoint_due, finish,
+    log_iteration, open_metrics_log, pretrain, setup, variant_name,
+};
+use state::{Broadcast, Published, Shared, lock};
+
+#[derive(Debug, Error)]
+pub enum ServiceError {
+    #[error(transparent)]
+    Train(#[from] TrainError),
+    #[error("invalid learner options: {0}")]
+    Options(String),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("the gRPC server failed: {0}")]
+    Server(String),
+    #[error("a training task failed: {0}")]
+    Task(String),
+}
+
+/// How the learner service runs (the training itself is configured by `TrainConfig`).
+#[derive(Clone, Debug)]
+pub struct ServiceOptions {
+    /// Algorithm, run directory, demos and ablations, as for `magail train`.
+    pub train: TrainOptions,
+    /// gRPC address (port 0 = ephemeral).
+    pub listen: SocketAddr,
+    /// `/metrics` address; `None` serves no metrics.
+    pub metrics_addr: Option<SocketAddr>,
+    /// Shared token required from every caller of `magail.v1.Learner`.
+    pub auth_token: Option<String>,
+    /// Most actors registered at once.
+    pub max_actors: usize,
+    /// Evaluations running at once, and the threads of their pool.
+    pub eval_concurrency: usize,
+    pub eval_threads: usize,
+    /// Most episodes one Evaluate request may ask for.
+    pub max_eval_episodes: u32,
+    /// After training finishes: how long to wait for watchers to take their goodbye.
+    pub linger: Duration,
+    /// After training finishes: keep answering Status, Evaluate and `/metrics` this long (or
+    /// until the shutdown signal).
+    pub serve_after_training: Duration,
+}
+
+impl ServiceOptions {
+    pub fn new(train: TrainOptions, listen: SocketAddr) -> ServiceOptions {
+        ServiceOptions {
+            train,
+            listen,
+            metrics_addr: None,
+            auth_token: None,
+            max_actors: 256,
+            eval_concurrency: 1,
+            eval_threads: 1,
+            max_eval_episodes: 50,
+            linger: Duration::from_secs(5),
+            serve_after_training: Duration::ZERO,
+        }
+    }
+}
+
+/// How a run of the service ended.
+#[derive(Debug)]
+pub enum ServiceOutcome {
+    /// Training finished and was evaluated (eval.json written).
+    Finished(Box<TrainSummary>),
+    /// Stopped by the shutdown signal after `iterations` iterations.
+    Interrupted { iterations: usize },
+}
+
+/// A learner whose sockets are bound; [`BoundLearner::run`] starts serving and training.
+#[derive(Debug)]
+pub struct BoundLearner {
+    shared: Arc<Shared>,
+    cfg: TrainConfig,
+    opts: ServiceOptions,
+    grpc: tokio::net::TcpListener,
+    addr: SocketAddr,
+    metrics: Option<(tokio::net::TcpListener, SocketAddr)>,
+    auth: ServerAuth,
+}
+
+/// Resolves the config, binds both addresses and prepares the shared state. Nothing is
+/// trained yet, so the caller can print the addresses at once.
+pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner, ServiceError> {
+    let t = &opts.train;
+    if !t.algo.is_gail() {
+        return Err(ServiceError::Options(format!(
+            "the learner service trains GAIL variants (gail-gru, info-gail, ma-gail); {} has \
+             no actor stage, use `magail train --algo {}`",
+            t.algo.name(),
+            t.algo.name()
+        )));
+    }
+    let resolved = cfg.clone().for_algo(
+        t.algo,
+        t.no_reward_aug,
+        t.no_local_memory,
+        t.no_global_memory,
+    );
+    resolved.validate().map_err(ServiceError::Options)?;
+    if !matches!(resolved.model.obs, magail_model::ObsSpec::Features { .. }) {
+        return Err(ServiceError::Options(
+            "remote actors support the features observation only".into(),
+        ));
+    }
+    let auth = ServerAuth::new(opts.auth_token.as_deref())
+        .map_err(|e| ServiceError::Options(format!("auth token: {e}")))?;
+    let grpc = tokio::net::TcpListener::bind(opts.listen)
+        .await
+        .map_err(|source| ServiceError::Bind {
+            addr: opts.listen,
+            source,
+        })?;
+    let addr = grpc.local_addr().map_err(|source| ServiceError::Bind {
+        addr: opts.listen,
+        source,
+    })?;
+    let metrics = match opts.metrics_addr {
+        Some(a) => Some(
+            metrics_http::bind(a)
+                .await
+                .map_err(|source| ServiceError::Bind { addr: a, source })?,
+        ),
+        None => None,
+    };
+    let obs_dim = resolved.model.obs.dim();
+    let max_frames = resolved.sim.episode_frames;
+    let track = Arc::new(
+        resolved
+            .sim
+            .build_track()
+            .map_err(|e| ServiceError::Train(TrainError::Sim(e)))?,
+    );
+    let eval_pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.eval_threads.max(1))
+        .thread_name(|i| format!("magail-eval-{i}"))
+        .build()
+        .map_err(|e| ServiceError::Options(format!("evaluation pool: {e}")))?;
+    let (broadcast, _) = watch::channel(Broadcast::default());
+    let instance = format!(
+        "{:016x}",
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0)
+            ^ u64::from(std::process::id()).rotate_left(40)
+    );
+    let shared = Arc::new(Shared {
+        run_dir: t.run_dir.clone(),
+        instance,
+        started: Instant::now(),
+        obs_dim,
+        max_frames,
+        latent_codes: resolved.model.code_dim as u32,
+        max_actors: opts.max_actors.max(1),
+        max_in_flight: grpc::MAX_IN_FLIGHT,
+        max_message_bytes: max_trajectory_message_bytes(obs_dim, ACTION_DIM, max_frames),
+        max_eval_episodes: opts.max_eval_episodes.max(1),
+        track,
+        actors: Default::default(),
+        next_actor: AtomicU64::new(0),
+        batch: Default::default(),
+        batch_full: Default::default(),
+        version: AtomicU64::new(0),
+        iteration: AtomicU64::new(0),
+        phase: AtomicI32::new(Phase::Pretraining as i32),
+        broadcast,
+        policy: Default::default(),
+        eval_slots: Arc::new(tokio::sync::Semaphore::new(opts.eval_concurrency.max(1))),
+        eval_concurrency: opts.eval_concurrency.max(1),
+        eval_pool: Arc::new(eval_pool),
+        counters: Default::default(),
+        gauges: Default::default(),
+        cfg: resolved,
+    });
+    Ok(BoundLearner {
+        shared,
+        cfg,
+        opts,
+        grpc,
+        addr,
+        metrics,
+        auth,
+    })
+}
+
+impl BoundLearner {
+    /// The bound gRPC address.
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The bound `/metrics` address.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics.as_ref().map(|(_, a)| *a)
+    }
+
+    /// Serves and trains until training finishes or `shutdown` resolves.
+    pub async fn run(
+        self,
+        shutdown: impl std::future::Future<Output = ()> + Send,
+    ) -> Result<ServiceOutcome, ServiceError> {
+        let BoundLearner {
+            shared,
+            cfg,
+            opts,
+            grpc,
+            addr,
+            metrics,
+            auth,
+        } = self;
+        let (health_reporter, health) = tonic_health::server::health_reporter();
+        health_reporter
+            .set_service_status(SERVICE_NAME, tonic_health::ServingStatus::NotServing)
+            .await;
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(FILE_DESCRIPTOR_SET)
+            .build_v1()
+            .map_err(|e| ServiceError::Server(e.to_string()))?;
+        let svc = LearnerServer::new(grpc::LearnerService {
+            shared: Arc::clone(&shared),
+        })
+        .max_decoding_message_size(shared.max_message_bytes);
+        let svc = tonic::service::interceptor::InterceptedService::new(svc, auth);
+        let (stop_server_tx, mut stop_server_rx) = watch::channel(false);
+        let server = tokio::spawn(
+            tonic::transport::Server::builder()
+                .http2_keepalive_interval(Some(Duration::from_secs(30)))
+                .add_service(health)
+                .add_service(reflection)
+                .add_service(svc)
+                .serve_with_incoming_shutdown(
+                    tokio_stream::wrappers::TcpListenerStream::new(grpc),
+                    async move {
+                        let _ = stop_server_rx.wait_for(|s| *s).await;
+                    },
+                ),
+        );
+        tracing::info!("learner serving magail.v1.Learner, health and reflection on {addr}");
+        let metrics_task = metrics.map(|(listener, a)| {
+            tracing::info!("metrics at http://{a}/metrics");
+            let s = Arc::clone(&shared);
+            let mut stop = stop_server_tx.subscribe();
+            tokio::spawn(metrics_http::serve(
+                listener,
+                Arc::new(move || s.render_metrics()),
+                async move {
+                    let _ = stop.wait_for(|s| *s).await;
+                },
+            ))
+        });
+
+        let training = training(
+            Arc::clone(&shared),
+            cfg,
+            opts.train.clone(),
+            health_reporter.clone(),
+        );
+        tokio::pin!(shutdown);
+        let outcome = tokio::select! {
+            r = training => r,
+            () = &mut shutdown => {
+                tracing::info!("asked to stop; telling the actors and shutting down");
+                shared.broadcast.send_modify(|b| {
+                    b.goodbye = Some((GoodbyeReason::ShuttingDown, "the learner is shutting down".into()));
+                });
+                Ok(ServiceOutcome::Interrupted {
+                    iterations: shared.iteration.load(Ordering::Relaxed) as usize,
+                })
+            }
+        };
+        if matches!(outcome, Ok(ServiceOutcome::Finished(_)))
+            && !opts.serve_after_training.is_zero()
+        {
+            tracing::info!(
+                "still answering Status, Evaluate and /metrics for {:.0}s (or until stopped)",
+                opts.serve_after_training.as_secs_f64()
+            );
+            tokio::select! {
+                () = tokio::time::sleep(opts.serve_after_training) => {}
+                () = &mut shutdown => {}
+            }
+        }
+        health_reporter
+            .set_service_status(SERVICE_NAME, tonic_health::ServingStatus::NotServing)
+            .await;
+        // Give watchers a moment to take their goodbye, then stop serving.
+        let deadline = Instant::now() + opts.linger;
+        while shared.connected_actors() > 0 && Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let _ = stop_server_tx.send(true);
+        match tokio::time::timeout(Duration::from_secs(5), server).await {
+            Ok(Ok(Ok(()))) => {}
+            Ok(Ok(Err(e))) => tracing::warn!("the gRPC server ended with an error: {e}"),
+            Ok(Err(e)) => tracing::warn!("the gRPC server task failed: {e}"),
+            Err(_) => tracing::warn!("the gRPC server did not stop within 5 s; leaving it"),
+        }
+        if let Some(m) = metrics_task {
+            let _ = tokio::time::timeout(Duration::from_secs(1), m).await;
+        }
+        outcome
+    }
+}
+
+fn log_progress(p: Progress) {
+    match p {
+        Progress::Stage(s) => tracing::info!("learner: {s}"),
+        Progress::BcEpoch {
+            epoch,
+            epochs,
+            train_nll,
+            val_nll,
+        } => tracing::info!(
+            "BC epoch {}/{epochs}: NLL train {train_nll:.3}, validation {val_nll:.3}",
+            epoch + 1
+        ),
+        Progress::Iteration { .. } => {}
+    }
+}
+
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<T, ServiceError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ServiceError::Task(e.to_string()))
+}
+
+/// Encodes and broadcasts the policy as `version`; also makes it the one Evaluate uses.
+async fn publish(
+    shared: &Arc<Shared>,
+    policy: Arc<magail_model::Policy<f64>>,
+    version: u64,
+) -> Result<(), ServiceError> {
+    shared.set_phase(Phase::Broadcasting);
+    let p = Arc::clone(&policy);
+    let bytes = blocking(move || Snapshot::from_policy(&p, version).into_f32().to_bytes())
+        .await?
+        .map_err(|e| {
+            ServiceError::Train(TrainError::Fit {
+                what: "snapshot",
+                why: e.to_string(),
+            })
+        })?;
+    let len = bytes.len();
+    let chunks = chunk_snapshot(version, bytes).map_err(|e| ServiceError::Task(e.to_string()))?;
+    *lock(&shared.policy) = Some((version, policy));
+    shared.open_batch(version, shared.cfg.gail.batch_episodes);
+    shared.broadcast.send_modify(|b| {
+        b.snapshot = Some(Arc::new(Published {
+            version,
+            chunks,
+            bytes: len,
+            at: Instant::now(),
+        }));
+    });
+    shared
+        .counters
+        .snapshots_published
+        .fetch_add(1, Ordering::Relaxed);
+    tracing::info!(
+        "published policy version {version} ({:.1} KiB) to {} connected actor(s)",
+        len as f64 / 1024.0,
+        shared.connected_actors()
+    );
+    Ok(())
+}
+
+fn to_rollout(p: TrajectoryParts) -> magail_actor::Trajectory {
+    magail_actor::Trajectory {
+        seed: p.episode_seed,
+        version: p.policy_version,
+        obs: p.observations,
+        obs_dim: p.obs_dim,
+        actions: p.actions,
+        logp: p.log_probs,
+        info: p.info,
+        code: p.latent_code.map(|c| c as usize),
+    }
+}
+
+/// The training task: setup and BC, then one GAIL update per full batch, then the final
+/// evaluation.
+async fn training(
+    shared: Arc<Shared>,
+    cfg: TrainConfig,
+    topts: TrainOptions,
+    health: tonic_health::server::HealthReporter,
+) -> Result<ServiceOutcome, ServiceError> {
+    shared.set_phase(Phase::Pretraining);
+    let o = topts.clone();
+    let (setup, policy, bc) = blocking(move || {
+        let s = setup(cfg, &o, &mut log_progress)?;
+        let (p, bc) = pretrain(&s, &o.run_dir, &mut log_progress)?;
+        Ok::<_, TrainError>((s, p, bc))
+    })
+    .await??;
+    let setup = Arc::new(setup);
+    let gcfg = setup.cfg.gail.clone();
+    let mut state = GailState::new(policy, &setup.cfg);
+    let mut log = open_metrics_log(&topts.run_dir)?;
+    publish(&shared, Arc::new(state.policy.clone()), state.version).await?;
+    health
+        .set_service_status(SERVICE_NAME, tonic_health::ServingStatus::Serving)
+        .await;
+    let mut iterations = 0;
+    for it in 0..gcfg.iterations {
+        let span = tracing::info_span!("iteration", n = it + 1, version = state.version);
+        shared.set_phase(Phase::Collecting);
+        let t0 = Instant::now();
+        let mut last_note = Instant::now();
+        loop {
+            let notified = shared.batch_full.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            let (held, needed) = shared.batch_len();
+            if held >= needed {
+                break;
+            }
+            if last_note.elapsed() > Duration::from_secs(15) {
+                tracing::info!(
+                    "iteration {}: holding {held} of {needed} episodes of version {} from {} connected actor(s)",
+                    it + 1,
+                    state.version,
+                    shared.connected_actors()
+                );
+                last_note = Instant::now();
+            }
+            let _ = tokio::time::timeout(Duration::from_secs(1), notified).await;
+        }
+        let collect_seconds = t0.elapsed().as_secs_f64();
+        let trajs: Vec<magail_actor::Trajectory> = shared
+            .take_batch()
+            .into_iter()
+            .map(|v| to_rollout(v.into_parts()))
+            .collect();
+        let frames: usize = trajs.iter().map(|t| t.frames()).sum();
+        shared.set_phase(Phase::Training);
+        let (s, d, dir) = (Arc::clone(&setup), topts.run_dir.clone(), it + 1);
+        let inner = span.clone();
+        let (st, stats) = blocking(move || {
+            let _entered = inner.enter();
+            let mut state = state;
+            let mut stats = gail_update(&mut state, &s.data, &s.cfg, &trajs);
+            stats.rollout_seconds = collect_seconds;
+            if checkpoint_due(&s.cfg, dir) {
+                checkpoint(&d, &state, dir, s.cfg.keep_checkpoints)?;
+            }
+            Ok::<_, TrainError>((state, stats))
+        })
+        .await??;
+        state = st;
+        iterations = it + 1;
+        log_iteration(&mut log, &topts.run_dir, &stats)?;
+        span.in_scope(|| tracing::info!(
+            "iteration {}/{}: {} episodes ({frames} frames) collected in {collect_seconds:.1}s, critic loss {:.4}, expert/policy score {:.4}/{:.4}, TRPO KL {:.4} ({} backtracks, {}), {:.2} km per episode, update {:.1}s",
+            iterations,
+            gcfg.iterations,
+            stats.episodes,
+            stats.critic_loss,
+            stats.expert_score,
+            stats.policy_score,
+            stats.trpo.kl,
+            stats.trpo.backtracks,
+            if stats.trpo.accepted {
+                "accepted"
+            } else {
+                "reverted"
+            },
+            stats.distance_km,
+            stats.critic_seconds + stats.policy_seconds + stats.global_refresh_seconds
+        ));
+        {
+            let mut g = lock(&shared.gauges);
+            g.env_steps_per_second = frames as f64 / collect_seconds.max(1e-9);
+            g.last = Some(stats);
+        }
+        shared.iteration.store(iterations as u64, Ordering::Relaxed);
+        if iterations < gcfg.iterations {
+            publish(&shared, Arc::new(state.policy.clone()), state.version)
+                .instrument(span)
+                .await?;
+        } else {
+            *lock(&shared.policy) = Some((state.version, Arc::new(state.policy.clone())));
+            shared.version.store(state.version, Ordering::Release);
+        }
+    }
+    // Actors are done: say goodbye first, so the final evaluation has the cores to itself.
+    shared.take_batch();
+    shared.broadcast.send_modify(|b| {
+        b.goodbye = Some((
+            GoodbyeReason::TrainingFinished,
+            format!("training finished after {iterations} iterations"),
+        ));
+    });
+    tracing::info!("training finished after {iterations} iterations; evaluating on held-out seeds");
+    shared.set_phase(Phase::Training);
+    let policy = state.policy;
+    let summary = blocking(move || {
+        let eval = evaluate(
+            &variant_name(&topts),
+            Agent::Policy(&policy),
+            &setup.cfg.sim,
+            &setup.track,
+            &setup.seeds,
+            &setup.reference,
+        )?;
+        finish(&setup, &topts, Some(bc), iterations, eval)
+    })
+    .await??;
+    shared.set_phase(Phase::Finished);
+    tracing::info!(
+        "wrote {} ({} episodes, {:.1}s in all)",
+        shared.run_dir.join("eval.json").display(),
+        summary.eval.episodes,
+        summary.seconds
+    );
+    Ok(ServiceOutcome::Finished(Box::new(summary)))
+}
+
+/// Where a run directory's files are (for callers that print them).
+pub fn run_files(run_dir: &std::path::Path) -> Vec<PathBuf> {
+    [
+        "config.json",
+        "demos.bin",
+        "bc.json",
+        "metrics.jsonl",
+        "eval.json",
+        "checkpoints",
+    ]
+    .iter()
+    .map(|f| run_dir.join(f))
+    .collect()
+}

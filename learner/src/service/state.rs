@@ -1,0 +1,523 @@
+//! The learner's shared state: actor registry, the batch being collected, the published
+//! snapshot, counters and gauges. Everything here is short critical sections on `std` mutexes
+//! (never held across an `.await`) and atomics, so RPC handlers never wait on training.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicI32, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use magail_actor::metrics_http::{Exposition, Histogram};
+use magail_model::Policy;
+use magail_proto::v1::{self, Phase, RejectReason, SnapshotChunk};
+use magail_proto::{
+    ACTION_DIM, ActorPredicate, Expectations, Rejection, ValidTrajectory, accepted_ack,
+    validate_trajectory,
+};
+use magail_sim::Track;
+use tokio::sync::{Notify, watch};
+
+use crate::config::TrainConfig;
+use crate::gail::IterationStats;
+
+/// Locks a mutex, recovering the data if a panicking thread poisoned it (all state here stays
+/// consistent between statements).
+pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// One snapshot as published: its chunks share one buffer.
+#[derive(Debug)]
+pub(crate) struct Published {
+    pub version: u64,
+    pub chunks: Vec<SnapshotChunk>,
+    pub bytes: usize,
+    pub at: Instant,
+}
+
+/// What every `WatchSnapshots` stream follows.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct Broadcast {
+    pub snapshot: Option<Arc<Published>>,
+    pub goodbye: Option<(v1::GoodbyeReason, String)>,
+}
+
+#[derive(Debug)]
+pub(crate) struct ActorEntry {
+    pub name: String,
+    pub instance: u64,
+    pub last_sequence: u64,
+    pub accepted: u64,
+    pub rejected: u64,
+    pub open_streams: u32,
+    pub snapshot_version: u64,
+    pub last_heard: Instant,
+    pub left: bool,
+}
+
+/// The episodes of one version held for the next update.
+#[derive(Debug, Default)]
+pub(crate) struct Batch {
+    pub version: u64,
+    /// Accepting episodes (false before the first snapshot and once full).
+    pub open: bool,
+    pub needed: usize,
+    pub held: Vec<ValidTrajectory>,
+}
+
+#[derive(Debug)]
+pub(crate) struct Gauges {
+    pub last: Option<IterationStats>,
+    pub env_steps_per_second: f64,
+    pub broadcast: Histogram,
+    pub rpc: BTreeMap<&'static str, Histogram>,
+}
+
+impl Default for Gauges {
+    fn default() -> Self {
+        Gauges {
+            last: None,
+            env_steps_per_second: 0.0,
+            broadcast: Histogram::latency(),
+            rpc: BTreeMap::new(),
+        }
+    }
+}
+
+#[derive(Debug, Default)]
+pub(crate) struct Counters {
+    pub accepted: AtomicU64,
+    pub stale: AtomicU64,
+    pub rejected: AtomicU64,
+    pub frames_accepted: AtomicU64,
+    pub snapshots_published: AtomicU64,
+    pub snapshot_bytes_sent: AtomicU64,
+    pub by_reason: Mutex<BTreeMap<i32, u64>>,
+}
+
+/// The learner's state shared by the RPC handlers and the training task.
+#[derive(Debug)]
+pub(crate) struct Shared {
+    pub cfg: TrainConfig,
+    pub run_dir: PathBuf,
+    pub instance: String,
+    pub started: Instant,
+    pub obs_dim: usize,
+    pub max_frames: usize,
+    pub latent_codes: u32,
+    pub max_actors: usize,
+    pub max_in_flight: u32,
+    pub max_message_bytes: usize,
+    pub max_eval_episodes: u32,
+    pub track: Arc<Track>,
+    pub actors: Mutex<HashMap<u64, ActorEntry>>,
+    pub next_actor: AtomicU64,
+    pub batch: Mutex<Batch>,
+    pub batch_full: Notify,
+    /// The version trajectories must carry (0 until the first snapshot).
+    pub version: AtomicU64,
+    pub iteration: AtomicU64,
+    pub phase: AtomicI32,
+    pub broadcast: watch::Sender<Broadcast>,
+    /// The newest policy (for Evaluate).
+    pub policy: Mutex<Option<(u64, Arc<Policy<f64>>)>>,
+    pub eval_slots: Arc<tokio::sync::Semaphore>,
+    pub eval_concurrency: usize,
+    pub eval_pool: Arc<rayon::ThreadPool>,
+    pub counters: Counters,
+    pub gauges: Mutex<Gauges>,
+}
+
+impl Shared {
+    pub fn phase(&self) -> Phase {
+        Phase::try_from(self.phase.load(Ordering::Relaxed)).unwrap_or(Phase::Unspecified)
+    }
+
+    pub fn set_phase(&self, p: Phase) {
+        self.phase.store(p as i32, Ordering::Relaxed);
+    }
+
+    pub fn observe_rpc(&self, method: &'static str, d: Duration) {
+        lock(&self.gauges)
+            .rpc
+            .entry(method)
+            .or_insert_with(Histogram::latency)
+            .observe(d.as_secs_f64());
+    }
+
+    fn actor_known(&self, id: u64) -> bool {
+        lock(&self.actors).get(&id).is_some_and(|a| !a.left)
+    }
+
+    pub fn connected_actors(&self) -> usize {
+        lock(&self.actors)
+            .values()
+            .filter(|a| a.open_streams > 0 && !a.left)
+            .count()
+    }
+
+    /// Opens the batch of `version` (dropping anything held for an older one).
+    pub fn open_batch(&self, version: u64, needed: usize) {
+        let mut b = lock(&self.batch);
+        b.version = version;
+        b.open = true;
+        b.needed = needed;
+        b.held.clear();
+        self.version.store(version, Ordering::Release);
+    }
+
+    /// Closes the batch and takes what it holds.
+    pub fn take_batch(&self) -> Vec<ValidTrajectory> {
+        let mut b = lock(&self.batch);
+        b.open = false;
+        std::mem::take(&mut b.held)
+    }
+
+    pub fn batch_len(&self) -> (usize, usize) {
+        let b = lock(&self.batch);
+        (b.held.len(), b.needed)
+    }
+
+    fn count_rejection(&self, r: &Rejection, actor_id: u64) {
+        if r.is_stale() {
+            self.counters.stale.fetch_add(1, Ordering::Relaxed);
+        } else {
+            self.counters.rejected.fetch_add(1, Ordering::Relaxed);
+        }
+        *lock(&self.counters.by_reason)
+            .entry(r.reason() as i32)
+            .or_default() += 1;
+        if let Some(a) = lock(&self.actors).get_mut(&actor_id) {
+            a.rejected += 1;
+            a.last_heard = Instant::now();
+        }
+    }
+
+    /// Validates one incoming episode and, when it is of the current version and the batch
+    /// has room, holds it. Always returns the acknowledgement to send.
+    pub fn receive(&self, msg: v1::Trajectory) -> v1::TrajectoryAck {
+        let (sequence, actor_id) = (msg.sequence, msg.actor_id);
+        let current = self.version.load(Ordering::Acquire);
+        let known = ActorPredicate(|id: u64| self.actor_known(id));
+        let exp = Expectations {
+            obs_dim: self.obs_dim,
+            action_dim: ACTION_DIM,
+            max_frames: self.max_frames,
+            current_version: current,
+            latent_codes: self.latent_codes,
+            known_actors: &known,
+        };
+        let reject = |r: Rejection| {
+            self.count_rejection(&r, actor_id);
+            if r.is_malformed() || r.reason() == RejectReason::UnknownActor {
+                tracing::warn!(actor = actor_id, sequence, "rejected an episode: {}", r);
+            } else {
+                tracing::debug!(actor = actor_id, sequence, "did not take an episode: {r}");
+            }
+            r.to_ack(sequence, current)
+        };
+        let valid = match validate_trajectory(msg, &exp) {
+            Ok(v) => v,
+            Err(r) => {
+                if r.is_stale() {
+                    // Well formed: its sequence number is used up.
+                    if let Some(a) = lock(&self.actors).get_mut(&actor_id)
+                        && sequence > a.last_sequence
+                    {
+                        a.last_sequence = sequence;
+                    }
+                }
+                return reject(r);
+            }
+        };
+        {
+            let mut actors = lock(&self.actors);
+            let Some(a) = actors.get_mut(&actor_id) else {
+                drop(actors);
+                return reject(Rejection::new(
+                    RejectReason::UnknownActor,
+                    format!("actor_id {actor_id} left while its episode was checked"),
+                ));
+            };
+            if sequence <= a.last_sequence {
+                drop(actors);
+                return reject(Rejection::duplicate(actor_id, sequence));
+            }
+            a.last_sequence = sequence;
+        }
+        let frames = valid.frames() as u64;
+        {
+            let mut b = lock(&self.batch);
+            if b.version != valid.policy_version() {
+                let v = b.version;
+                drop(b);
+                return reject(Rejection::new(
+                    RejectReason::StaleVersion,
+                    format!(
+                        "policy_version is {}, the current version is {v}",
+                        valid.policy_version()
+                    ),
+                ));
+            }
+            if !b.open || b.held.len() >= b.needed {
+                let (n, v) = (b.needed, b.version);
+                drop(b);
+                return reject(Rejection::queue_full(format!(
+                    "the batch of version {v} already holds its {n} episodes; the next \
+                     version is being trained"
+                )));
+            }
+            b.held.push(valid);
+            if b.held.len() >= b.needed {
+                b.open = false;
+                self.batch_full.notify_one();
+            }
+        }
+        self.counters.accepted.fetch_add(1, Ordering::Relaxed);
+        self.counters
+            .frames_accepted
+            .fetch_add(frames, Ordering::Relaxed);
+        if let Some(a) = lock(&self.actors).get_mut(&actor_id) {
+            a.accepted += 1;
+            a.last_heard = Instant::now();
+        }
+        accepted_ack(sequence, current)
+    }
+
+    pub fn status(&self) -> v1::StatusResponse {
+        let c = &self.counters;
+        let by_reason = lock(&c.by_reason)
+            .iter()
+            .map(|(r, n)| v1::ReasonCount {
+                reason: *r,
+                count: *n,
+            })
+            .collect();
+        let now = Instant::now();
+        let actors: Vec<v1::ActorStatus> = {
+            let a = lock(&self.actors);
+            let mut v: Vec<v1::ActorStatus> = a
+                .iter()
+                .filter(|(_, e)| !e.left)
+                .map(|(id, e)| v1::ActorStatus {
+                    actor_id: *id,
+                    actor_name: e.name.clone(),
+                    connected: e.open_streams > 0,
+                    snapshot_version: e.snapshot_version,
+                    accepted: e.accepted,
+                    rejected: e.rejected,
+                    idle_seconds: now.duration_since(e.last_heard).as_secs_f64(),
+                })
+                .collect();
+            v.sort_by_key(|s| s.actor_id);
+            v
+        };
+        let (held, needed) = self.batch_len();
+        v1::StatusResponse {
+            iteration: self.iteration.load(Ordering::Relaxed),
+            policy_version: self.version.load(Ordering::Relaxed),
+            phase: self.phase() as i32,
+            connected_actors: actors.iter().filter(|a| a.connected).count() as u32,
+            batch_episodes_held: held as u32,
+            batch_episodes_needed: needed as u32,
+            counters: Some(v1::TrajectoryCounters {
+                accepted: c.accepted.load(Ordering::Relaxed),
+                stale: c.stale.load(Ordering::Relaxed),
+                rejected: c.rejected.load(Ordering::Relaxed),
+                rejected_by_reason: by_reason,
+                frames_accepted: c.frames_accepted.load(Ordering::Relaxed),
+                snapshots_published: c.snapshots_published.load(Ordering::Relaxed),
+                snapshot_bytes_sent: c.snapshot_bytes_sent.load(Ordering::Relaxed),
+            }),
+            actors,
+            uptime_seconds: self.started.elapsed().as_secs_f64(),
+            learner_instance: self.instance.clone(),
+        }
+    }
+
+    /// The Prometheus text of the learner's metrics.
+    pub fn render_metrics(&self) -> String {
+        let c = &self.counters;
+        let l = |a: &AtomicU64| a.load(Ordering::Relaxed) as f64;
+        let mut e = Exposition::new();
+        e.gauge(
+            "magail_iteration",
+            "GAIL iterations completed.",
+            l(&self.iteration),
+        )
+        .gauge(
+            "magail_policy_version",
+            "Version of the newest published policy snapshot (0 = none yet).",
+            l(&self.version),
+        )
+        .gauge(
+            "magail_phase",
+            "What the learner does now (1 pretraining, 2 collecting, 3 training, 4 broadcasting, 5 finished).",
+            f64::from(self.phase.load(Ordering::Relaxed)),
+        )
+        .gauge(
+            "magail_connected_actors",
+            "Actors with an open snapshot or trajectory stream.",
+            self.connected_actors() as f64,
+        )
+        .counter(
+            "magail_trajectories_accepted_total",
+            "Episodes accepted into a training batch.",
+            l(&c.accepted),
+        );
+        e.family(
+            "magail_trajectories_rejected_total",
+            "counter",
+            "Episodes rejected, by reason (stale ones included as reason STALE_VERSION).",
+        );
+        let by_reason = lock(&c.by_reason).clone();
+        for reason in [
+            RejectReason::StaleVersion,
+            RejectReason::BadDimensions,
+            RejectReason::NonFinite,
+            RejectReason::BadLength,
+            RejectReason::UnknownActor,
+            RejectReason::QueueFull,
+            RejectReason::BadLatent,
+            RejectReason::Duplicate,
+            RejectReason::BadField,
+        ] {
+            let n = by_reason.get(&(reason as i32)).copied().unwrap_or(0);
+            let name = reason.as_str_name().trim_start_matches("REJECT_REASON_");
+            e.sample(
+                "magail_trajectories_rejected_total",
+                &[("reason", name)],
+                n as f64,
+            );
+        }
+        e.counter(
+            "magail_trajectories_stale_total",
+            "Well-formed episodes of another policy version (dropped).",
+            l(&c.stale),
+        )
+        .counter(
+            "magail_env_frames_accepted_total",
+            "Environment frames in accepted episodes.",
+            l(&c.frames_accepted),
+        );
+        let g = lock(&self.gauges);
+        let last = g.last.clone().unwrap_or_default();
+        let nan_if_none = |v: f64| if g.last.is_some() { v } else { f64::NAN };
+        e.gauge(
+            "magail_env_steps_per_second",
+            "Environment frames per second ingested during the last iteration's collection.",
+            g.env_steps_per_second,
+        )
+        .gauge(
+            "magail_critic_loss",
+            "WGAN critic loss of the last iteration (mean D(policy) - mean D(expert)).",
+            nan_if_none(last.critic_loss),
+        )
+        .gauge(
+            "magail_expert_score",
+            "Mean critic score of expert (state, action) pairs.",
+            nan_if_none(last.expert_score),
+        )
+        .gauge(
+            "magail_policy_score",
+            "Mean critic score of policy (state, action) pairs.",
+            nan_if_none(last.policy_score),
+        )
+        .gauge(
+            "magail_trpo_kl",
+            "Mean KL of the accepted TRPO step (0 when reverted).",
+            nan_if_none(last.trpo.kl),
+        )
+        .gauge(
+            "magail_trpo_surrogate_gain",
+            "Surrogate improvement of the accepted TRPO step.",
+            nan_if_none(last.trpo.surrogate_gain),
+        )
+        .gauge(
+            "magail_trpo_backtracks",
+            "Line-search halvings of the last TRPO step.",
+            nan_if_none(last.trpo.backtracks as f64),
+        )
+        .gauge(
+            "magail_mean_reward",
+            "Mean per-frame reward of the last batch.",
+            nan_if_none(last.mean_reward),
+        )
+        .gauge(
+            "magail_episode_frames",
+            "Mean episode length (frames) of the last batch.",
+            nan_if_none(last.mean_episode_frames),
+        )
+        .counter(
+            "magail_snapshots_published_total",
+            "Policy snapshots published.",
+            l(&c.snapshots_published),
+        )
+        .counter(
+            "magail_broadcast_bytes_total",
+            "Snapshot bytes sent to watchers (all together).",
+            l(&c.snapshot_bytes_sent),
+        );
+        let snap_bytes = self
+            .broadcast
+            .borrow()
+            .snapshot
+            .as_ref()
+            .map_or(0.0, |p| p.bytes as f64);
+        e.gauge(
+            "magail_snapshot_bytes",
+            "Size of the newest published snapshot (safetensors, f32).",
+            snap_bytes,
+        );
+        e.family(
+            "magail_broadcast_seconds",
+            "histogram",
+            "Time from publishing a snapshot to its last chunk handed to a watcher's stream.",
+        );
+        e.histogram("magail_broadcast_seconds", &[], &g.broadcast);
+        e.family(
+            "magail_rpc_seconds",
+            "histogram",
+            "Time to handle an RPC by method (per message for StreamTrajectories).",
+        );
+        for (method, h) in &g.rpc {
+            e.histogram("magail_rpc_seconds", &[("method", method)], h);
+        }
+        drop(g);
+        e.gauge(
+            "magail_uptime_seconds",
+            "Seconds since the learner started.",
+            self.started.elapsed().as_secs_f64(),
+        );
+        e.finish()
+    }
+}
+
+/// Marks an actor connected while a stream of it is open.
+#[derive(Debug)]
+pub(crate) struct StreamGuard {
+    pub shared: Arc<Shared>,
+    pub actor_id: u64,
+}
+
+impl StreamGuard {
+    pub fn open(shared: &Arc<Shared>, actor_id: u64) -> StreamGuard {
+        if let Some(a) = lock(&shared.actors).get_mut(&actor_id) {
+            a.open_streams += 1;
+            a.last_heard = Instant::now();
+        }
+        StreamGuard {
+            shared: Arc::clone(shared),
+            actor_id,
+        }
+    }
+}
+
+impl Drop for StreamGuard {
+    fn drop(&mut self) {
+        if let Some(a) = lock(&self.shared.actors).get_mut(&self.actor_id) {
+            a.open_streams = a.open_streams.saturating_sub(1);
+        }
+    }
+}

@@ -1,0 +1,554 @@
+//! End-to-end tests of the distributed service: the real `magail learner` and `magail actor`
+//! processes on 127.0.0.1 with ephemeral ports, a test client speaking gRPC to the learner,
+//! and `magail launch`. Every wait is bounded; child processes are killed when a test fails.
+#![allow(clippy::unwrap_used)]
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use magail_proto::auth::ClientAuth;
+use magail_proto::v1::learner_client::LearnerClient;
+use magail_proto::v1::{self, Phase, RejectReason};
+use magail_proto::{Ending, TrajectoryBuilder, TrajectoryHeader};
+
+const TOKEN: &str = "e2e-token";
+
+/// A child process that is killed (and reaped) when dropped, with its output collected.
+struct Proc {
+    name: &'static str,
+    child: Child,
+    lines: mpsc::Receiver<String>,
+    log: Arc<Mutex<Vec<String>>>,
+}
+
+impl Proc {
+    fn spawn(name: &'static str, args: &[&str], dir: &Path, token: Option<&str>) -> Proc {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_magail"));
+        cmd.args(args)
+            .current_dir(dir)
+            .env("NO_COLOR", "1")
+            .env_remove("MAGAIL_TOKEN")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        if let Some(t) = token {
+            cmd.env("MAGAIL_TOKEN", t);
+        }
+        let mut child = cmd.spawn().expect("the magail binary starts");
+        let (tx, lines) = mpsc::channel();
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let out = child.stdout.take().unwrap();
+        let err = child.stderr.take().unwrap();
+        for (stream, tx) in [
+            (Box::new(out) as Box<dyn Read + Send>, Some(tx)),
+            (Box::new(err) as Box<dyn Read + Send>, None),
+        ] {
+            let log = Arc::clone(&log);
+            std::thread::spawn(move || {
+                for line in BufReader::new(stream).lines().map_while(Result::ok) {
+                    log.lock().unwrap().push(line.clone());
+                    if let Some(tx) = &tx {
+                        let _ = tx.send(line);
+                    }
+                }
+            });
+        }
+        Proc {
+            name,
+            child,
+            lines,
+            log,
+        }
+    }
+
+    /// The rest of the first stdout line starting with `prefix`, waiting at most `limit`.
+    fn wait_line(&mut self, prefix: &str, limit: Duration) -> String {
+        let deadline = Instant::now() + limit;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(l) => {
+                    if let Some(rest) = l.strip_prefix(prefix) {
+                        return rest.trim().to_string();
+                    }
+                }
+                Err(_) => panic!(
+                    "{} printed no line starting with {prefix:?} within {limit:?}:\n{}",
+                    self.name,
+                    self.text()
+                ),
+            }
+        }
+    }
+
+    fn text(&self) -> String {
+        self.log.lock().unwrap().join("\n")
+    }
+
+    /// Waits for the process to exit by itself.
+    fn wait_exit(&mut self, limit: Duration) -> std::process::ExitStatus {
+        let deadline = Instant::now() + limit;
+        loop {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                return st;
+            }
+            if Instant::now() > deadline {
+                panic!(
+                    "{} did not exit within {limit:?}:\n{}",
+                    self.name,
+                    self.text()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn terminate(&self) {
+        let _ = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status();
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if self.child.try_wait().ok().flatten().is_none() {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+fn scrape(addr: &str) -> String {
+    let mut s = std::net::TcpStream::connect(addr).expect("connect to /metrics");
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: test\r\n\r\n")
+        .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    assert!(out.starts_with("HTTP/1.1 200 OK"), "{out}");
+    out
+}
+
+/// The value of an unlabelled (or exactly labelled) sample.
+fn sample(text: &str, series: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(series).and_then(|r| r.strip_prefix(' ')))
+        .unwrap_or_else(|| panic!("no sample {series} in\n{text}"))
+        .trim()
+        .parse()
+        .unwrap()
+}
+
+type Client = LearnerClient<
+    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, ClientAuth>,
+>;
+
+async fn client(addr: &str, token: Option<&str>) -> Client {
+    let ch = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+        .unwrap()
+        .connect_timeout(Duration::from_secs(5))
+        .connect()
+        .await
+        .expect("connect to the learner");
+    LearnerClient::with_interceptor(ch, ClientAuth::new(token).unwrap())
+}
+
+fn episode(actor_id: u64, sequence: u64, version: u64, frames: usize) -> v1::Trajectory {
+    let header = TrajectoryHeader {
+        actor_id,
+        sequence,
+        policy_version: version,
+        episode_seed: 1000 + sequence,
+        obs_dim: magail_sim::N_FEATURES,
+        action_dim: 3,
+        latent_code: None,
+    };
+    let mut b = TrajectoryBuilder::new(header, frames).unwrap();
+    for _ in 0..frames {
+        b.push_frame(
+            &[0.1; magail_sim::N_FEATURES],
+            &[0.0, 0.5, 0.0],
+            -1.0,
+            &magail_sim::FrameInfo::default(),
+        )
+        .unwrap();
+    }
+    b.finish(Ending::TimeLimit, 0.01)
+}
+
+async fn status(c: &mut Client) -> v1::StatusResponse {
+    c.status(v1::StatusRequest {}).await.unwrap().into_inner()
+}
+
+async fn wait_status(
+    c: &mut Client,
+    limit: Duration,
+    what: &str,
+    ok: impl Fn(&v1::StatusResponse) -> bool,
+) -> v1::StatusResponse {
+    let deadline = Instant::now() + limit;
+    loop {
+        let s = status(c).await;
+        if ok(&s) {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "{what} within {limit:?}: {s:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+#[tokio::test(flavor = "current_thread")]
+async fn learner_and_two_actors_train_refuse_bad_input_and_answer_every_rpc() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut learner = Proc::spawn(
+        "learner",
+        &[
+            "learner",
+            "--preset",
+            "tiny",
+            "--iterations",
+            "3",
+            "--run-dir",
+            "run",
+            "--listen",
+            "127.0.0.1:0",
+            "--metrics-addr",
+            "127.0.0.1:0",
+            "--serve-after-training",
+            "60",
+        ],
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = learner.wait_line("listening on ", Duration::from_secs(30));
+    let metrics = learner.wait_line("metrics on http://", Duration::from_secs(5));
+    let metrics = metrics.trim_end_matches("/metrics").to_string();
+
+    // A wrong or missing token is refused.
+    let mut wrong = client(&addr, Some("not-the-token")).await;
+    let e = wrong.status(v1::StatusRequest {}).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e}");
+    let mut anonymous = client(&addr, None).await;
+    let e = anonymous
+        .join(v1::JoinRequest::default())
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unauthenticated, "{e}");
+
+    // No actors yet: the learner finishes BC, publishes version 1 and waits for episodes.
+    let mut c = client(&addr, Some(TOKEN)).await;
+    wait_status(
+        &mut c,
+        Duration::from_secs(40),
+        "version 1 published",
+        |s| s.policy_version == 1 && s.phase() == Phase::Collecting,
+    )
+    .await;
+    let ch = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(ch);
+    let h = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: magail_proto::SERVICE_NAME.into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        h.status(),
+        tonic_health::pb::health_check_response::ServingStatus::Serving
+    );
+
+    // A test client joins and sends malformed, stale and foreign episodes.
+    let joined = c
+        .join(v1::JoinRequest {
+            actor_name: "test-client".into(),
+            capabilities: Some(v1::ActorCapabilities {
+                num_envs: 1,
+                obs_dim: magail_sim::N_FEATURES as u32,
+                action_dim: 3,
+                info_dim: magail_proto::INFO_DIM as u32,
+                ..Default::default()
+            }),
+            instance: 42,
+            rejoin_actor_id: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let id = joined.actor_id;
+    let frames = joined.rollout.as_ref().unwrap().episode_frames as usize;
+    let mut nan = episode(id, 1, 1, frames);
+    nan.observations[5] = f32::NAN;
+    let mut narrow = episode(id, 2, 1, frames);
+    narrow.obs_dim -= 1;
+    let stale = episode(id, 3, 7, frames);
+    let stranger = episode(id + 1000, 4, 1, frames);
+    let acks: Vec<v1::TrajectoryAck> = c
+        .stream_trajectories(tokio_stream::iter(vec![nan, narrow, stale, stranger]))
+        .await
+        .unwrap()
+        .into_inner()
+        .collect_acks()
+        .await;
+    let got: Vec<(u64, bool, RejectReason, tonic::Code)> = acks
+        .iter()
+        .map(|a| {
+            (
+                a.sequence,
+                a.accepted,
+                a.reason(),
+                tonic::Code::from(a.code),
+            )
+        })
+        .collect();
+    assert_eq!(
+        got,
+        [
+            (
+                1,
+                false,
+                RejectReason::NonFinite,
+                tonic::Code::InvalidArgument
+            ),
+            (
+                2,
+                false,
+                RejectReason::BadDimensions,
+                tonic::Code::InvalidArgument
+            ),
+            (
+                3,
+                false,
+                RejectReason::StaleVersion,
+                tonic::Code::FailedPrecondition
+            ),
+            (
+                4,
+                false,
+                RejectReason::UnknownActor,
+                tonic::Code::FailedPrecondition
+            ),
+        ]
+    );
+    let s = status(&mut c).await;
+    let counters = s.counters.clone().unwrap();
+    assert_eq!(counters.accepted, 0, "nothing malformed was accepted");
+    assert_eq!((counters.stale, counters.rejected), (1, 3));
+    let m = scrape(&metrics);
+    assert_eq!(sample(&m, "magail_trajectories_accepted_total"), 0.0);
+    assert_eq!(
+        sample(
+            &m,
+            "magail_trajectories_rejected_total{reason=\"NON_FINITE\"}"
+        ),
+        1.0
+    );
+    assert_eq!(sample(&m, "magail_trajectories_stale_total"), 1.0);
+    assert_eq!(sample(&m, "magail_policy_version"), 1.0);
+
+    // Evaluate the current policy over gRPC.
+    let ev = c
+        .evaluate(v1::EvaluateRequest {
+            episodes: 2,
+            seed: 9,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((ev.policy_version, ev.episodes), (1, 2));
+    assert!(ev.frames > 0 && ev.kl.unwrap().speed.is_some());
+    let e = c
+        .evaluate(v1::EvaluateRequest {
+            episodes: 0,
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    c.leave(v1::LeaveRequest {
+        actor_id: id,
+        reason: "test done".into(),
+    })
+    .await
+    .unwrap();
+
+    // Two real actors train it to the end.
+    let url = format!("http://{addr}");
+    let mut actors: Vec<Proc> = ["actor-1", "actor-2"]
+        .iter()
+        .map(|&name| {
+            Proc::spawn(
+                name,
+                &[
+                    "actor",
+                    "--learner",
+                    &url,
+                    "--name",
+                    name,
+                    "--metrics-addr",
+                    "127.0.0.1:0",
+                    "--give-up-after",
+                    "20",
+                ],
+                dir.path(),
+                Some(TOKEN),
+            )
+        })
+        .collect();
+    let actor_metrics: Vec<String> = actors
+        .iter_mut()
+        .map(|a| a.wait_line("metrics on http://", Duration::from_secs(10)))
+        .map(|m| m.trim_end_matches("/metrics").to_string())
+        .collect();
+    let done = wait_status(&mut c, Duration::from_secs(60), "training finished", |s| {
+        s.phase() == Phase::Finished
+    })
+    .await;
+    assert_eq!(done.iteration, 3);
+    let counters = done.counters.unwrap();
+    assert!(counters.accepted >= 12, "{counters:?}");
+    let m = scrape(&metrics);
+    assert!(
+        sample(&m, "magail_trajectories_accepted_total") >= 12.0,
+        "{m}"
+    );
+    assert_eq!(sample(&m, "magail_iteration"), 3.0);
+    assert!(sample(&m, "magail_broadcast_bytes_total") > 0.0);
+    assert!(
+        m.contains("magail_rpc_seconds_count{method=\"StreamTrajectories\"}"),
+        "{m}"
+    );
+    for (a, mu) in actors.iter_mut().zip(&actor_metrics) {
+        let st = a.wait_exit(Duration::from_secs(20));
+        assert!(st.success(), "{} failed:\n{}", a.name, a.text());
+        let t = a.text();
+        for v in 1..=3 {
+            assert!(
+                t.contains(&format!("now acting with policy version {v}")),
+                "{} never acted with version {v}:\n{t}",
+                a.name
+            );
+        }
+        assert!(t.contains("the learner said goodbye"), "{t}");
+        // The actor's metrics endpoint went away with it.
+        assert!(std::net::TcpStream::connect(mu.as_str()).is_err());
+    }
+    let run = dir.path().join("run");
+    for f in [
+        "eval.json",
+        "metrics.jsonl",
+        "bc.json",
+        "demos.bin",
+        "config.json",
+    ] {
+        assert!(run.join(f).exists(), "missing {f}");
+    }
+    assert_eq!(
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .count(),
+        3
+    );
+    assert!(run.join("checkpoints/ckpt-000003.safetensors").exists());
+    let eval: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(eval["iterations"], 3);
+
+    // A checkpoint can be evaluated too; a path outside the run directory cannot.
+    let ev = c
+        .evaluate(v1::EvaluateRequest {
+            policy: Some(v1::evaluate_request::Policy::Checkpoint(
+                "checkpoints/ckpt-000003.safetensors".into(),
+            )),
+            episodes: 1,
+            seed: 1,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(ev.policy_version, 4);
+    let e = c
+        .evaluate(v1::EvaluateRequest {
+            policy: Some(v1::evaluate_request::Policy::Checkpoint("../x".into())),
+            episodes: 1,
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+
+    // SIGTERM ends the lingering learner cleanly.
+    learner.terminate();
+    let st = learner.wait_exit(Duration::from_secs(15));
+    assert!(st.success(), "learner:\n{}", learner.text());
+}
+
+trait CollectAcks {
+    async fn collect_acks(self) -> Vec<v1::TrajectoryAck>;
+}
+
+impl CollectAcks for tonic::Streaming<v1::TrajectoryAck> {
+    async fn collect_acks(mut self) -> Vec<v1::TrajectoryAck> {
+        let mut out = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while let Ok(Some(a)) = tokio::time::timeout(
+            deadline.saturating_duration_since(Instant::now()),
+            self.message(),
+        )
+        .await
+        .unwrap_or(Ok(None))
+        {
+            out.push(a);
+        }
+        out
+    }
+}
+
+#[test]
+fn launch_tiny_with_two_actors_completes() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut p = Proc::spawn(
+        "launch",
+        &[
+            "launch",
+            "--preset",
+            "tiny",
+            "--actors",
+            "2",
+            "--run-dir",
+            "run",
+        ],
+        dir.path(),
+        None,
+    );
+    let st = p.wait_exit(Duration::from_secs(50));
+    std::thread::sleep(Duration::from_millis(200)); // let the reader threads drain
+    let t = p.text();
+    assert!(st.success(), "{t}");
+    for needle in [
+        "[learner] listening on",
+        "[actor-1]",
+        "[actor-2]",
+        "launch: finished",
+    ] {
+        assert!(t.contains(needle), "missing {needle:?}:\n{t}");
+    }
+    let run = dir.path().join("run");
+    for f in ["eval.json", "metrics.jsonl", "demos.bin"] {
+        assert!(run.join(f).exists(), "missing {f}:\n{t}");
+    }
+    let ckpts = std::fs::read_dir(run.join("checkpoints")).unwrap().count();
+    assert!(ckpts >= 1, "{ckpts} checkpoints");
+}
