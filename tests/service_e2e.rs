@@ -489,6 +489,37 @@ async fn learner_and_two_actors_train_refuse_bad_input_and_answer_every_rpc() {
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
 
+    // `magail eval --remote` is the command-line client of the same RPC.
+    let remote = |token: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_magail"))
+            .args([
+                "eval",
+                "--remote",
+                &format!("http://{addr}"),
+                "--episodes",
+                "1",
+                "--auth-token",
+                token,
+            ])
+            .env_remove("MAGAIL_TOKEN")
+            .output()
+            .unwrap()
+    };
+    let out = remote(TOKEN);
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{text}");
+    assert!(
+        text.contains("policy version 4") && text.contains("KL(expert"),
+        "{text}"
+    );
+    let out = remote("wrong-token");
+    let text = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(
+        !out.status.success() && text.contains("Unauthenticated"),
+        "{text}"
+    );
+
     // SIGTERM ends the lingering learner cleanly.
     learner.terminate();
     let st = learner.wait_exit(Duration::from_secs(15));

@@ -28,6 +28,88 @@ pub struct EvalArgs {
     /// Write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Ask a running learner instead (`http://127.0.0.1:PORT`): its current policy, or
+    /// --policy-version / --checkpoint (a path under the learner's run directory).
+    #[arg(long, conflicts_with = "run")]
+    pub remote: Option<String>,
+    /// With --remote: the policy version to evaluate (default: the current one).
+    #[arg(long, requires = "remote")]
+    pub policy_version: Option<u64>,
+    /// With --remote: the learner's shared token (or set MAGAIL_TOKEN).
+    #[arg(long, env = "MAGAIL_TOKEN", hide_env_values = true)]
+    pub auth_token: Option<String>,
+}
+
+/// `magail eval --remote`: the client of the learner's Evaluate RPC.
+fn run_remote(args: &EvalArgs, url: &str) -> Result<()> {
+    use magail_proto::auth::ClientAuth;
+    use magail_proto::v1::learner_client::LearnerClient;
+    use magail_proto::v1::{EvaluateRequest, evaluate_request::Policy};
+    let auth = ClientAuth::new(args.auth_token.as_deref()).map_err(|e| anyhow!("{e}"))?;
+    let policy = match (&args.checkpoint, args.policy_version) {
+        (Some(p), _) => Some(Policy::Checkpoint(p.display().to_string())),
+        (None, Some(v)) => Some(Policy::Version(v)),
+        (None, None) => None,
+    };
+    let request = EvaluateRequest {
+        policy,
+        episodes: u32::try_from(args.episodes).map_err(|_| anyhow!("--episodes is too large"))?,
+        seed: args.seed,
+        scenario: if args.scenario == "default" {
+            String::new()
+        } else {
+            args.scenario.clone()
+        },
+        frames: 0,
+        expert: String::new(),
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    let response = rt.block_on(async {
+        let endpoint = tonic::transport::Endpoint::from_shared(url.to_string())
+            .with_context(|| format!("{url} is not a valid learner URL"))?
+            .connect_timeout(std::time::Duration::from_secs(10));
+        let channel = endpoint
+            .connect()
+            .await
+            .with_context(|| format!("cannot reach the learner at {url}"))?;
+        let mut client = LearnerClient::with_interceptor(channel, auth);
+        client
+            .evaluate(request)
+            .await
+            .map(|r| r.into_inner())
+            .map_err(|s| {
+                anyhow!(
+                    "the learner refused the evaluation: {} ({:?})",
+                    s.message(),
+                    s.code()
+                )
+            })
+    })?;
+    let kl = response.kl.unwrap_or_default();
+    let fmt = |v: Option<f64>| v.map_or("n/a".to_string(), |x| format!("{x:.3}"));
+    println!(
+        "learner {url}: policy version {}, {} episodes, {} frames, {:.1}s",
+        response.policy_version, response.episodes, response.frames, response.seconds
+    );
+    println!(
+        "  KL(expert ‖ policy): speed {}, accel {}, turn_rate {}, jerk {}, ittc {}",
+        fmt(kl.speed),
+        fmt(kl.acceleration),
+        fmt(kl.turn_rate),
+        fmt(kl.jerk),
+        fmt(kl.inverse_ttc)
+    );
+    for (name, e) in [("policy", response.policy), ("experts", response.expert)] {
+        let e = e.unwrap_or_default();
+        println!(
+            "  {name:<10} lane changes {:.2}, off-road frames {:.1}, collisions {:.2}, hard brakes {:.1}, distance {:.3} km",
+            e.lane_changes, e.offroad_frames, e.collisions, e.hard_brakes, e.distance_km
+        );
+    }
+    Ok(())
 }
 
 fn newest_checkpoint(dir: &Path) -> Result<PathBuf> {
@@ -47,6 +129,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if args.episodes == 0 || args.episodes > 1_000 {
         bail!("--episodes must be within 1..=1000 (got {})", args.episodes);
     }
+    if let Some(url) = &args.remote {
+        return run_remote(&args, url);
+    }
     let (ckpt, base) = match (&args.run, &args.checkpoint) {
         (Some(dir), _) => {
             let cfg_path = dir.join("config.json");
@@ -57,7 +142,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             (newest_checkpoint(dir)?, cfg.sim)
         }
         (None, Some(path)) => (path.clone(), TrainConfig::default().sim),
-        (None, None) => bail!("give --run DIR or --checkpoint FILE"),
+        (None, None) => bail!("give --run DIR, --checkpoint FILE or --remote URL"),
     };
     let sim = scenario(&base, &args.scenario).map_err(|e| anyhow!(e))?;
     let bytes = std::fs::read(&ckpt).with_context(|| format!("cannot read {}", ckpt.display()))?;
