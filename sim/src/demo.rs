@@ -17,8 +17,10 @@
 //! Then every episode: a 24-byte header — style (`u32`: 0 cautious, 1 normal, 2 aggressive),
 //! frame count (`u32`, ≤ 100 000), seed (`u64`), CRC-32 of the header's first 16 bytes followed
 //! by the frame payload (`u32`), reserved (`u32`, 0) — and then, per frame,
-//! `obs_dim + action_dim + info_dim` `f32`s: the observation before the action, the action, and
-//! the [`FrameInfo`] describing what the action led to.
+//! `obs_dim + action_dim + info_dim` `f32`s: the observation before the action, the expert's
+//! command (the executed steering adds a small recovery perturbation, so the demos show how the
+//! expert corrects deviations), and the [`FrameInfo`] describing what the executed action led
+//! to.
 //!
 //! Readers check every length against the bytes actually present before allocating, so a
 //! truncated or corrupt file is an error naming the byte offset, never a panic or a huge
@@ -134,7 +136,8 @@ pub fn record_episode(
         let a: Action = expert.act(&env);
         let info = *env.step(a)?;
         ep.obs.extend_from_slice(&f);
-        ep.actions.extend_from_slice(&a.to_array());
+        // The expert's command, not the perturbed action it executed (see `recovery_steer`).
+        ep.actions.extend_from_slice(&expert.command().to_array());
         ep.info.push(info);
     }
     Ok(ep)

@@ -53,6 +53,11 @@ pub struct StyleParams {
     /// Standard deviations of the OU noise on acceleration (m/s²) and steering (units of lock).
     pub accel_noise: f64,
     pub steer_noise: f64,
+    /// Standard deviation (units of steering lock) of an OU perturbation added to the executed
+    /// steering but not to the recorded command, so demonstrations show how the expert
+    /// recovers from small deviations (DART, Laskey et al. 2017). With 0.03 the experts stay
+    /// collision-free and on the road; 0.06 is too much.
+    pub recovery_steer: f64,
 }
 
 impl Style {
@@ -136,6 +141,7 @@ impl Style {
             merge,
             accel_noise: 0.08 * noise,
             steer_noise: 0.004 * noise,
+            recovery_steer: 0.03,
         }
     }
 }
@@ -180,6 +186,8 @@ pub struct Expert {
     last_change_frame: usize,
     accel_noise: f64,
     steer_noise: f64,
+    recovery: f64,
+    command: Action,
 }
 
 const DECISION_PERIOD: usize = 10;
@@ -207,6 +215,8 @@ impl Expert {
             last_change_frame: 0,
             accel_noise: 0.0,
             steer_noise: 0.0,
+            recovery: 0.0,
+            command: Action::default(),
         }
     }
 
@@ -218,7 +228,14 @@ impl Expert {
         &self.params
     }
 
-    /// The expert's action for the current state of `env`.
+    /// The command of the last [`Expert::act`]: the action the expert meant, without the
+    /// recovery perturbation. Demonstrations record this.
+    pub fn command(&self) -> Action {
+        self.command
+    }
+
+    /// The action the expert executes in the current state of `env` (its command plus the
+    /// recovery perturbation; see [`StyleParams::recovery_steer`]).
     pub fn act(&mut self, env: &Env) -> Action {
         let frame = env.frame();
         let track = env.track();
@@ -322,7 +339,11 @@ impl Expert {
                 (-force / (cp.mass * cp.max_brake_decel)).clamp(0.0, 1.0),
             )
         };
-        Action::clamped(&[steer as f32, throttle as f32, brake as f32]).unwrap_or_default()
+        self.command =
+            Action::clamped(&[steer as f32, throttle as f32, brake as f32]).unwrap_or_default();
+        self.recovery = rho * self.recovery + k * self.params.recovery_steer * self.rng.normal();
+        let executed = (steer + self.recovery).clamp(-1.0, 1.0);
+        Action::clamped(&[executed as f32, throttle as f32, brake as f32]).unwrap_or_default()
     }
 
     /// Reference lateral offset at `frame` (follows the lane change if one is under way).
@@ -510,6 +531,26 @@ mod tests {
                 assert_eq!(s.collisions + s.offroad_frames, 0.0, "{layout}: {s:?}");
             }
         }
+    }
+
+    #[test]
+    fn executed_steering_carries_the_recovery_perturbation_and_the_command_does_not() {
+        let mut env = Env::new(SimConfig::default(), 12).expect("env");
+        let mut expert = Expert::new(Style::Normal, &env, 12);
+        let mut max_gap = 0.0f32;
+        while !env.done() {
+            let executed = expert.act(&env);
+            let command = expert.command();
+            assert_eq!(executed.accel(), command.accel());
+            assert_eq!(executed.brake(), command.brake());
+            max_gap = max_gap.max((executed.steer() - command.steer()).abs());
+            env.step(executed).expect("step");
+        }
+        // An OU process with σ = 0.03 lock reaches a few σ over 500 frames, never a full turn.
+        assert!(
+            max_gap > 0.01 && max_gap < 0.2,
+            "largest perturbation {max_gap}"
+        );
     }
 
     #[test]
