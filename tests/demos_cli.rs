@@ -145,14 +145,6 @@ fn bad_layout_and_bad_config_are_clear_errors() {
 // `magail launch` (learner + actors) is tested in service_e2e.rs.
 
 #[test]
-fn unbuilt_subcommands_fail_loudly() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let o = magail(&["report"], dir.path());
-    assert!(!o.status.success(), "report pretended to work");
-    assert!(text(&o).contains("not built yet"), "report: {}", text(&o));
-}
-
-#[test]
 fn train_tiny_writes_the_run_directory_and_reports() {
     let dir = tempfile::tempdir().expect("tmp");
     let o = magail(

@@ -4,10 +4,12 @@ mod bench;
 mod config;
 mod demos;
 mod eval;
+mod figures;
+mod report;
 mod service;
 mod train;
 
-use anyhow::{Result, bail};
+use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
@@ -41,20 +43,13 @@ enum Command {
     Actor(service::ActorArgs),
     /// Evaluate a checkpoint or run directory on held-out seeds against the experts.
     Eval(eval::EvalArgs),
-    /// Produce the paper's comparison tables and figures (issue #6).
-    Report(NotYet),
+    /// Train every method on one demo set and write the paper's tables and figures.
+    Report(report::ReportArgs),
     /// Measure throughput.
     Bench {
         #[command(subcommand)]
         command: bench::BenchCommand,
     },
-}
-
-/// Arguments of a subcommand that is not built yet; it refuses to run instead of pretending.
-#[derive(Debug, clap::Args)]
-struct NotYet {
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    rest: Vec<String>,
 }
 
 fn main() -> std::process::ExitCode {
@@ -84,10 +79,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Learner(args) => service::learner(args),
         Command::Actor(args) => service::actor(args),
         Command::Eval(args) => eval::run(args),
-        Command::Report(_) => not_built("report", 6),
+        Command::Report(args) => report::run(args),
     }
-}
-
-fn not_built(what: &str, issue: u32) -> Result<()> {
-    bail!("`magail {what}` is not built yet (tracked in issue #{issue}); nothing was run")
 }

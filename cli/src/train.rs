@@ -65,22 +65,46 @@ pub fn run(args: TrainArgs) -> Result<()> {
         .run_dir
         .unwrap_or_else(|| PathBuf::from("runs").join(&variant));
     tracing::info!(algo = %variant, preset = %args.preset, run_dir = %opts.run_dir.display(), "training {variant}");
+    let bar = progress_bar();
+    let summary =
+        train(cfg, &opts, &mut progress_logger(&variant, &bar)).map_err(|e| anyhow!(e))?;
+    bar.finish_and_clear();
+    print_summary(&summary);
+    println!("run directory: {}", opts.run_dir.display());
+    Ok(())
+}
+
+/// The progress bar of a training run.
+pub fn progress_bar() -> ProgressBar {
     let bar = ProgressBar::new(1);
     bar.set_style(
         ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} ({elapsed})")
             .unwrap_or_else(|_| ProgressStyle::default_bar())
             .progress_chars("=> "),
     );
-    let summary = train(cfg, &opts, &mut |p| match p {
+    bar
+}
+
+/// Shows training progress on `bar` and logs every BC epoch and GAIL iteration.
+pub fn progress_logger<'a>(variant: &'a str, bar: &'a ProgressBar) -> impl FnMut(Progress) + 'a {
+    move |p| match p {
         Progress::Stage(s) => {
             bar.set_message(s.to_string());
             tracing::info!("{variant}: {s}");
         }
-        Progress::BcEpoch { epoch, epochs, train_nll, val_nll } => {
+        Progress::BcEpoch {
+            epoch,
+            epochs,
+            train_nll,
+            val_nll,
+        } => {
             bar.set_length(epochs as u64);
             bar.set_position(epoch as u64 + 1);
             bar.set_message(format!("BC nll train {train_nll:.3} val {val_nll:.3}"));
-            tracing::info!("BC epoch {}/{epochs}: NLL train {train_nll:.3}, validation {val_nll:.3}", epoch + 1);
+            tracing::info!(
+                "{variant}: BC epoch {}/{epochs}: NLL train {train_nll:.3}, validation {val_nll:.3}",
+                epoch + 1
+            );
         }
         Progress::Iteration { stats, of } => {
             bar.set_length(of as u64);
@@ -90,25 +114,24 @@ pub fn run(args: TrainArgs) -> Result<()> {
                 stats.critic_loss, stats.trpo.kl, stats.trpo.surrogate_gain, stats.distance_km
             ));
             tracing::info!(
-                "iteration {}: critic loss {:.4}, expert/policy score {:.4}/{:.4}, TRPO KL {:.4} ({} backtracks, {}), {:.2} km and {:.1} collisions per episode, {:.1}s",
+                "{variant}: iteration {}: critic loss {:.4}, expert/policy score {:.4}/{:.4}, TRPO KL {:.4} ({} backtracks, {}), {:.2} km and {:.1} collisions per episode, {:.1}s",
                 stats.iteration + 1,
                 stats.critic_loss,
                 stats.expert_score,
                 stats.policy_score,
                 stats.trpo.kl,
                 stats.trpo.backtracks,
-                if stats.trpo.accepted { "accepted" } else { "reverted" },
+                if stats.trpo.accepted {
+                    "accepted"
+                } else {
+                    "reverted"
+                },
                 stats.distance_km,
                 stats.collisions,
                 stats.rollout_seconds + stats.critic_seconds + stats.policy_seconds
             );
         }
-    })
-    .map_err(|e| anyhow!(e))?;
-    bar.finish_and_clear();
-    print_summary(&summary);
-    println!("run directory: {}", opts.run_dir.display());
-    Ok(())
+    }
 }
 
 pub fn print_summary(s: &TrainSummary) {

@@ -6,12 +6,12 @@ use magail_model::Real;
 use magail_sim::demo::{eval_seed, record_episode};
 use magail_sim::metrics::{Emergent, Quantity, Series, emergent_kl};
 use magail_sim::{FrameInfo, SimConfig, Style, Track};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
 /// The evaluation of one agent.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EvalReport {
     pub agent: String,
     pub episodes: usize,
@@ -86,6 +86,21 @@ pub fn evaluate_counted<T: Real>(
     seeds: &[u64],
     expert: &[Vec<FrameInfo>],
 ) -> Result<(EvalReport, u64), RolloutError> {
+    let (report, episodes) = evaluate_episodes(name, agent, sim, track, seeds, expert)?;
+    let n = episodes.iter().map(|e| e.info.len() as u64).sum();
+    Ok((report, n))
+}
+
+/// [`evaluate`], also returning what happened in every frame of every episode (for figures and
+/// for `RUN_DIR/eval-frames.csv`).
+pub fn evaluate_episodes<T: Real>(
+    name: &str,
+    agent: Agent<'_, T>,
+    sim: &SimConfig,
+    track: &Arc<Track>,
+    seeds: &[u64],
+    expert: &[Vec<FrameInfo>],
+) -> Result<(EvalReport, Vec<EvalEpisode>), RolloutError> {
     // Neural policies act with their mean action (the learned behaviour without TRPO's
     // exploration noise); SG and MR are generative models of the action and are sampled.
     let stochastic = !matches!(agent, Agent::Policy(_));
@@ -97,9 +112,100 @@ pub fn evaluate_counted<T: Real>(
         codes: 0,
     };
     let trajs = rollout_parallel(agent, sim, track, seeds, &opts)?;
-    let frames: Vec<Vec<FrameInfo>> = trajs.into_iter().map(|t| t.info).collect();
-    let n = frames.iter().map(|f| f.len() as u64).sum();
-    Ok((score(name, &frames, expert), n))
+    let episodes: Vec<EvalEpisode> = trajs
+        .into_iter()
+        .map(|t| EvalEpisode {
+            seed: t.seed,
+            actions: t
+                .actions
+                .chunks_exact(3)
+                .map(|a| [a[0], a[1], a[2]])
+                .collect(),
+            info: t.info,
+        })
+        .collect();
+    let frames: Vec<Vec<FrameInfo>> = episodes.iter().map(|e| e.info.clone()).collect();
+    Ok((score(name, &frames, expert), episodes))
+}
+
+/// One evaluated episode: the action chosen in every frame (before clamping into the
+/// simulator's ranges) and what it led to.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalEpisode {
+    pub seed: u64,
+    pub actions: Vec<[f32; 3]>,
+    pub info: Vec<FrameInfo>,
+}
+
+/// The header of an evaluation-frames CSV file.
+fn frames_csv_header() -> String {
+    let mut h = vec!["episode", "seed", "frame", "steer", "accel", "brake"];
+    h.extend(FrameInfo::NAMES);
+    h.join(",")
+}
+
+/// Writes episodes as CSV, one row per frame; `f32` values are printed in their shortest
+/// form that reads back exactly.
+pub fn write_frames_csv(episodes: &[EvalEpisode]) -> String {
+    use std::fmt::Write as _;
+    let mut out = frames_csv_header();
+    out.push('\n');
+    for (e, ep) in episodes.iter().enumerate() {
+        for (t, (a, info)) in ep.actions.iter().zip(&ep.info).enumerate() {
+            let _ = write!(out, "{e},{},{t}", ep.seed);
+            for v in a.iter().chain(info.to_array().iter()) {
+                let _ = write!(out, ",{v}");
+            }
+            out.push('\n');
+        }
+    }
+    out
+}
+
+/// Reads what [`write_frames_csv`] wrote; a malformed file is an error naming the line.
+pub fn read_frames_csv(text: &str) -> Result<Vec<EvalEpisode>, String> {
+    let mut lines = text.lines().enumerate();
+    match lines.next() {
+        Some((_, h)) if h == frames_csv_header() => {}
+        _ => return Err("line 1: not an evaluation-frames header".into()),
+    }
+    let width = 6 + magail_sim::env::N_INFO;
+    let mut out: Vec<EvalEpisode> = Vec::new();
+    for (i, line) in lines {
+        let cols: Vec<&str> = line.split(',').collect();
+        if cols.len() != width {
+            return Err(format!(
+                "line {}: {} columns, expected {width}",
+                i + 1,
+                cols.len()
+            ));
+        }
+        let bad = |what: &str| format!("line {}: bad {what}", i + 1);
+        let episode: usize = cols[0].parse().map_err(|_| bad("episode"))?;
+        let seed: u64 = cols[1].parse().map_err(|_| bad("seed"))?;
+        let frame: usize = cols[2].parse().map_err(|_| bad("frame"))?;
+        let mut vals = [0f32; 3 + magail_sim::env::N_INFO];
+        for (v, c) in vals.iter_mut().zip(&cols[3..]) {
+            *v = c.parse().map_err(|_| bad("number"))?;
+        }
+        if episode == out.len() {
+            out.push(EvalEpisode {
+                seed,
+                actions: Vec::new(),
+                info: Vec::new(),
+            });
+        }
+        let last = out.len().checked_sub(1);
+        let ep = match out.get_mut(episode) {
+            Some(ep) if Some(episode) == last && ep.seed == seed && ep.info.len() == frame => ep,
+            _ => return Err(format!("line {}: episodes or frames out of order", i + 1)),
+        };
+        ep.actions.push([vals[0], vals[1], vals[2]]);
+        let mut info = [0f32; magail_sim::env::N_INFO];
+        info.copy_from_slice(&vals[3..]);
+        ep.info.push(FrameInfo::from_array(&info));
+    }
+    Ok(out)
 }
 
 /// Named evaluation scenarios: the default world and held-out variants, so generalisation
@@ -144,6 +250,40 @@ pub fn scenario(base: &SimConfig, name: &str) -> Result<SimConfig, String> {
 mod tests {
     use super::*;
     use magail_sim::env::FrameInfo as F;
+
+    #[test]
+    fn frames_csv_round_trips_exactly_and_names_bad_lines() {
+        let ep = |seed: u64, n: usize| EvalEpisode {
+            seed,
+            actions: (0..n).map(|t| [0.1 * t as f32, 1.0 / 3.0, -0.0]).collect(),
+            info: (0..n)
+                .map(|t| F {
+                    speed: 17.123_457 + t as f32,
+                    x: -1e-7,
+                    distance: 3.0e5,
+                    ..F::default()
+                })
+                .collect(),
+        };
+        let eps = vec![ep(7, 3), ep(u64::MAX, 2)];
+        let text = write_frames_csv(&eps);
+        assert_eq!(read_frames_csv(&text).expect("read"), eps);
+        let broken = text.replacen("17.123457", "fast", 1);
+        let e = read_frames_csv(&broken).expect_err("bad number");
+        assert!(e.contains("line 2"), "{e}");
+        let short: String = text
+            .lines()
+            .take(3)
+            .map(|l| format!("{l}\n"))
+            .collect::<String>()
+            + "1,2,3\n";
+        assert!(
+            read_frames_csv(&short)
+                .expect_err("short")
+                .contains("line 4")
+        );
+        assert!(read_frames_csv("a,b\n").is_err());
+    }
 
     #[test]
     fn scenarios_change_only_what_they_name() {

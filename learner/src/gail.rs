@@ -18,7 +18,7 @@ use magail_model::policy::{GaussianPolicy, SeqBatch, fisher_vector_product, surr
 use magail_sim::Track;
 use nalgebra::DMatrix;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -81,7 +81,7 @@ pub fn critic_state_dim(policy: &Policy<f64>) -> usize {
 }
 
 /// Figures of one iteration, logged as one JSON line.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct IterationStats {
     pub iteration: usize,
     pub version: u64,

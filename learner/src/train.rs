@@ -7,12 +7,15 @@
 //! RUN_DIR/metrics.jsonl    one JSON line per GAIL iteration
 //! RUN_DIR/checkpoints/     ckpt-NNNNNN.safetensors, the last few kept, written atomically
 //! RUN_DIR/eval.json        held-out evaluation of the result and of the experts
+//! RUN_DIR/eval-frames.csv  every frame of that evaluation: action chosen and what it led to
 //! ```
 
 use crate::bc::{BcReport, behavioural_cloning};
 use crate::config::{Algo, TrainConfig};
 use crate::data::ExpertData;
-use crate::eval::{EvalReport, eval_seeds, evaluate, expert_frames, score};
+use crate::eval::{
+    EvalReport, eval_seeds, evaluate_episodes, expert_frames, score, write_frames_csv,
+};
 use crate::gail::{GailState, IterationStats, gail_iteration};
 use magail_actor::{Agent, RolloutError};
 use magail_model::baselines::{EmConfig, MixtureRegression, StaticGaussian};
@@ -21,7 +24,7 @@ use magail_model::normalizer::Normalizer;
 use magail_model::snapshot::Snapshot;
 use magail_sim::Style;
 use magail_sim::demo::{DemoError, DemoSet, generate};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -78,7 +81,7 @@ pub enum Progress {
 }
 
 /// The outcome of a run.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainSummary {
     pub algo: String,
     pub variant: String,
@@ -173,7 +176,23 @@ pub fn setup(
         }
         None => generate(&cfg.sim, &Style::ALL, cfg.demos_per_style, cfg.seed, |_| {})?,
     };
-    demos.save(&dir.join("demos.bin"))?;
+    // A given demo file is linked rather than copied when the filesystem allows (the report
+    // trains nine methods on one file); a link is safe because demo files are only ever
+    // replaced by rename, never rewritten in place.
+    let copy = dir.join("demos.bin");
+    let linked = opts.demos.as_ref().is_some_and(|src| {
+        let same = |a: &Path, b: &Path| {
+            matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y)
+        };
+        if same(src, &copy) {
+            return true;
+        }
+        let _ = std::fs::remove_file(&copy);
+        std::fs::hard_link(src, &copy).is_ok()
+    });
+    if !linked {
+        demos.save(&copy)?;
+    }
     let data = ExpertData::from_demos(&demos);
     let track = Arc::new(cfg.sim.build_track()?);
 
@@ -304,7 +323,7 @@ pub fn train(
             let model = serde_json::json!({ "mean": sg.mean.as_slice(), "cov": sg.cov.as_slice() });
             write_atomic(&dir.join("sg.json"), model.to_string().as_bytes())?;
             progress(Progress::Stage("evaluating"));
-            evaluate::<f64>(
+            evaluate_episodes::<f64>(
                 &variant_name(opts),
                 Agent::StaticGaussian(&sg),
                 &cfg.sim,
@@ -335,7 +354,7 @@ pub fn train(
                 why: e.to_string(),
             })?;
             progress(Progress::Stage("evaluating"));
-            evaluate::<f64>(
+            evaluate_episodes::<f64>(
                 &variant_name(opts),
                 Agent::Mixture(&mr),
                 &cfg.sim,
@@ -376,7 +395,7 @@ pub fn train(
                 )?;
             }
             progress(Progress::Stage("evaluating"));
-            evaluate(
+            evaluate_episodes(
                 &variant_name(opts),
                 Agent::Policy(&policy),
                 &cfg.sim,
@@ -386,6 +405,11 @@ pub fn train(
             )?
         }
     };
+    let (eval, episodes) = eval;
+    write_atomic(
+        &dir.join("eval-frames.csv"),
+        write_frames_csv(&episodes).as_bytes(),
+    )?;
     finish(&setup, opts, bc_report, iterations, eval)
 }
 

@@ -1,0 +1,469 @@
+//! PNG figures of `magail report`, drawn with plotters on its bitmap backend. The font is
+//! embedded so a figure looks the same on every machine and needs no system font lookup.
+
+use crate::report::MethodResult;
+use anyhow::{Result, anyhow};
+use magail_learner::eval::EvalEpisode;
+use magail_sim::env::FRAME_DT;
+use magail_sim::metrics::{Histogram, Quantity, Series};
+use magail_sim::{Style, Track};
+use plotters::prelude::*;
+use std::path::Path;
+use std::sync::OnceLock;
+
+const FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+const FONT: &str = "sans-serif";
+
+type DrawResult<T> = std::result::Result<T, Box<dyn std::error::Error + Send + Sync>>;
+
+fn register_font() -> Result<()> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES).is_ok()
+    });
+    if ok {
+        Ok(())
+    } else {
+        Err(anyhow!("the embedded figure font could not be loaded"))
+    }
+}
+
+/// A method's colour, fixed per method so every figure agrees.
+fn colour(variant: &str) -> RGBColor {
+    match variant {
+        "experts" => RGBColor(0, 0, 0),
+        "ma-gail" => RGBColor(214, 39, 40),
+        "gail-gru" => RGBColor(31, 119, 180),
+        "bc" => RGBColor(44, 160, 44),
+        "info-gail" => RGBColor(148, 103, 189),
+        "sg" => RGBColor(140, 86, 75),
+        "mr" => RGBColor(127, 127, 127),
+        "ma-gail-no-local" => RGBColor(255, 127, 14),
+        "ma-gail-no-global" => RGBColor(23, 190, 207),
+        _ => RGBColor(188, 189, 34),
+    }
+}
+
+/// Draws every figure into `dir`; returns `(file name, caption)` of each.
+pub fn draw_all(
+    dir: &Path,
+    results: &[MethodResult],
+    experts: &[(Style, EvalEpisode)],
+    track: &Track,
+) -> Result<Vec<(String, String)>> {
+    register_font()?;
+    let mut figs = Vec::new();
+    let mut emit = |file: String, caption: String, r: DrawResult<()>| -> Result<()> {
+        r.map_err(|e| anyhow!("drawing {}: {e}", dir.join(&file).display()))?;
+        figs.push((file, caption));
+        Ok(())
+    };
+    // Histograms: the methods the paper contrasts, against the experts.
+    let contrasted: Vec<&MethodResult> = ["bc", "gail-gru", "ma-gail"]
+        .iter()
+        .filter_map(|v| results.iter().find(|r| r.method.variant == *v))
+        .collect();
+    let expert_eps: Vec<&EvalEpisode> = experts.iter().map(|(_, e)| e).collect();
+    for q in Quantity::ALL {
+        let file = format!("hist-{}.png", q.name());
+        let caption = format!(
+            "Distribution of {} per frame on the evaluation seeds: experts vs models (the KL bins)",
+            quantity_label(q)
+        );
+        let r = histogram(&dir.join(&file), q, &expert_eps, &contrasted);
+        emit(file, caption, r)?;
+    }
+    // Action traces and trajectories on the first evaluation seed (like the paper's Figs 3-4).
+    let traced: Vec<&MethodResult> = ["gail-gru", "ma-gail"]
+        .iter()
+        .filter_map(|v| results.iter().find(|r| r.method.variant == *v))
+        .collect();
+    let expert_first = experts
+        .iter()
+        .find(|(s, _)| *s == Style::Normal)
+        .map(|(_, e)| e);
+    if let Some(expert) = expert_first {
+        let r = traces(&dir.join("traces.png"), expert, &traced);
+        emit(
+            "traces.png".into(),
+            format!(
+                "Steering and pedal (accel − brake) chosen on evaluation seed {:#x}: the normal-style expert, GAIL-GRU and MA-GAIL",
+                expert.seed
+            ),
+            r,
+        )?;
+        let r = trajectory(&dir.join("trajectory.png"), track, expert, &traced);
+        emit(
+            "trajectory.png".into(),
+            format!(
+                "Top-down view of the same episode (seed {:#x}) on the track; whole track and zoomed; filled dots mark the start, rings collisions, crosses off-road frames",
+                expert.seed
+            ),
+            r,
+        )?;
+    }
+    let gail: Vec<&MethodResult> = results.iter().filter(|r| !r.curve.is_empty()).collect();
+    if !gail.is_empty() {
+        let r = training_curves(&dir.join("training.png"), &gail);
+        emit(
+            "training.png".into(),
+            "Training curves of every GAIL variant: distance per training episode, critic loss, expert − policy critic score, TRPO KL per iteration".into(),
+            r,
+        )?;
+    }
+    Ok(figs)
+}
+
+fn quantity_label(q: Quantity) -> &'static str {
+    match q {
+        Quantity::Speed => "speed (m/s)",
+        Quantity::Accel => "acceleration (m/s²)",
+        Quantity::TurnRate => "turn rate (rad/s)",
+        Quantity::Jerk => "jerk (m/s³)",
+        Quantity::InverseTtc => "inverse TTC (1/s)",
+    }
+}
+
+/// Fraction of frames per KL bin.
+fn density(q: Quantity, episodes: &[&EvalEpisode]) -> (Histogram, f64) {
+    let mut h = Histogram::for_quantity(q, 0.0);
+    for e in episodes {
+        h.extend(Series::of(&e.info).get(q));
+    }
+    let n: f64 = h.counts.iter().sum();
+    if n > 0.0 {
+        for c in &mut h.counts {
+            *c /= n;
+        }
+    }
+    (h, n)
+}
+
+fn step_points(h: &Histogram) -> Vec<(f64, f64)> {
+    let w = (h.hi - h.lo) / h.counts.len() as f64;
+    let mut pts = Vec::with_capacity(2 * h.counts.len());
+    for (i, &c) in h.counts.iter().enumerate() {
+        pts.push((h.lo + i as f64 * w, c));
+        pts.push((h.lo + (i + 1) as f64 * w, c));
+    }
+    pts
+}
+
+fn histogram(
+    path: &Path,
+    q: Quantity,
+    experts: &[&EvalEpisode],
+    methods: &[&MethodResult],
+) -> DrawResult<()> {
+    let mut curves = vec![("experts".to_string(), "Experts", density(q, experts).0)];
+    for m in methods {
+        let eps: Vec<&EvalEpisode> = m.episodes.iter().collect();
+        curves.push((
+            m.method.variant.to_string(),
+            m.method.label,
+            density(q, &eps).0,
+        ));
+    }
+    let ymax = curves
+        .iter()
+        .flat_map(|c| c.2.counts.iter().copied())
+        .fold(0.0f64, f64::max)
+        .max(1e-3)
+        * 1.05;
+    let (lo, hi) = q.range();
+    let root = BitMapBackend::new(path, (900, 540)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("{} — experts vs models", quantity_label(q)),
+            (FONT, 22),
+        )
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(lo..hi, 0.0..ymax)?;
+    chart
+        .configure_mesh()
+        .x_desc(quantity_label(q))
+        .y_desc("fraction of frames")
+        .label_style((FONT, 14))
+        .draw()?;
+    for (variant, label, h) in &curves {
+        let c = colour(variant);
+        let width = if variant == "experts" { 3 } else { 2 };
+        chart
+            .draw_series(LineSeries::new(step_points(h), c.stroke_width(width)))?
+            .label(*label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+    }
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+fn pedal(a: &[f32; 3]) -> f64 {
+    f64::from(a[1]) - f64::from(a[2])
+}
+
+fn traces(path: &Path, expert: &EvalEpisode, methods: &[&MethodResult]) -> DrawResult<()> {
+    let mut lines: Vec<(&str, &str, &EvalEpisode)> = vec![("experts", "Expert (normal)", expert)];
+    for m in methods {
+        if let Some(e) = m.episodes.iter().find(|e| e.seed == expert.seed) {
+            lines.push((m.method.variant, m.method.label, e));
+        }
+    }
+    let frames = lines
+        .iter()
+        .map(|l| l.2.actions.len())
+        .max()
+        .unwrap_or(1)
+        .max(1);
+    let t_max = frames as f64 * FRAME_DT;
+    let root = BitMapBackend::new(path, (1000, 700)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let panels = root.split_evenly((2, 1));
+    type Channel = fn(&[f32; 3]) -> f64;
+    let channels: [(&str, Channel, (f64, f64)); 2] = [
+        ("steering command", |a| f64::from(a[0]), (-1.05, 1.05)),
+        ("pedal (accel − brake)", pedal, (-1.05, 1.05)),
+    ];
+    for (panel, (name, f, range)) in panels.iter().zip(channels) {
+        let mut chart = ChartBuilder::on(panel)
+            .caption(name, (FONT, 20))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..t_max, range.0..range.1)?;
+        chart
+            .configure_mesh()
+            .x_desc("time (s)")
+            .label_style((FONT, 13))
+            .draw()?;
+        for (variant, label, ep) in &lines {
+            let c = colour(variant);
+            let pts = ep
+                .actions
+                .iter()
+                .enumerate()
+                .map(|(t, a)| (t as f64 * FRAME_DT, f(a).clamp(range.0, range.1)));
+            chart
+                .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
+                .label(*label)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .label_font((FONT, 13))
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
+fn trajectory(
+    path: &Path,
+    track: &Track,
+    expert: &EvalEpisode,
+    methods: &[&MethodResult],
+) -> DrawResult<()> {
+    // Track edges sampled every 2 m.
+    let n = (track.length / 2.0).ceil().max(8.0) as usize;
+    let mut right = Vec::with_capacity(n + 1);
+    let mut left = Vec::with_capacity(n + 1);
+    let mut hint = 0;
+    for i in 0..=n {
+        let s = track.length * i as f64 / n as f64;
+        hint = track.segment_at(s, hint);
+        let (r, l) = track.edges_at(s, hint);
+        let (xr, yr, _) = track.pose(s, r, hint);
+        let (xl, yl, _) = track.pose(s, l, hint);
+        right.push((xr, yr));
+        left.push((xl, yl));
+    }
+    let mut lines: Vec<(&str, &str, &EvalEpisode)> = vec![("experts", "Expert (normal)", expert)];
+    for m in methods {
+        if let Some(e) = m.episodes.iter().find(|e| e.seed == expert.seed) {
+            lines.push((m.method.variant, m.method.label, e));
+        }
+    }
+    let driven: Vec<(f64, f64)> = lines
+        .iter()
+        .flat_map(|l| l.2.info.iter().map(|f| (f64::from(f.x), f64::from(f.y))))
+        .collect();
+    let (w, h) = (800u32, 760u32);
+    let root = BitMapBackend::new(path, (2 * w, h)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (whole, zoom) = root.split_horizontally(w);
+    let edges = [right, left];
+    let track_box = bounds(edges.iter().flatten().copied(), 10.0);
+    draw_track_panel(
+        &whole,
+        "The whole track (m)",
+        track_box,
+        &edges,
+        &lines,
+        w,
+        h,
+    )?;
+    let zoom_box = bounds(driven.into_iter(), 40.0).unwrap_or(track_box.unwrap_or_default());
+    draw_track_panel(
+        &zoom,
+        "Where the episode went (m)",
+        Some(zoom_box),
+        &edges,
+        &lines,
+        w,
+        h,
+    )?;
+    root.present()?;
+    Ok(())
+}
+
+/// The bounding box `(x0, x1, y0, y1)` of `pts`, grown by `margin`.
+fn bounds(pts: impl Iterator<Item = (f64, f64)>, margin: f64) -> Option<(f64, f64, f64, f64)> {
+    pts.fold(None, |b, (x, y)| match b {
+        None => Some((x, x, y, y)),
+        Some((x0, x1, y0, y1)) => Some((x0.min(x), x1.max(x), y0.min(y), y1.max(y))),
+    })
+    .map(|(x0, x1, y0, y1)| (x0 - margin, x1 + margin, y0 - margin, y1 + margin))
+}
+
+type Line<'a> = (&'a str, &'a str, &'a EvalEpisode);
+
+fn draw_track_panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    title: &str,
+    bbox: Option<(f64, f64, f64, f64)>,
+    edges: &[Vec<(f64, f64)>; 2],
+    lines: &[Line<'_>],
+    w: u32,
+    h: u32,
+) -> DrawResult<()> {
+    let (x0, x1, y0, y1) = bbox.unwrap_or((0.0, 1.0, 0.0, 1.0));
+    // Equal scales on both axes.
+    let span = ((x1 - x0) / f64::from(w))
+        .max((y1 - y0) / f64::from(h))
+        .max(1e-3);
+    let (cx, cy) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let (hx, hy) = (span * f64::from(w) / 2.0, span * f64::from(h) / 2.0);
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, (FONT, 20))
+        .margin(12)
+        .x_label_area_size(30)
+        .y_label_area_size(50)
+        .build_cartesian_2d(cx - hx..cx + hx, cy - hy..cy + hy)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .label_style((FONT, 12))
+        .draw()?;
+    let grey = RGBColor(120, 120, 120);
+    for e in edges {
+        chart.draw_series(LineSeries::new(e.iter().copied(), grey.stroke_width(1)))?;
+    }
+    for (variant, label, ep) in lines {
+        let c = colour(variant);
+        let pts: Vec<(f64, f64)> = ep
+            .info
+            .iter()
+            .map(|f| (f64::from(f.x), f64::from(f.y)))
+            .collect();
+        if let Some(&start) = pts.first() {
+            chart.draw_series(std::iter::once(Circle::new(start, 5, c.filled())))?;
+        }
+        chart
+            .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
+            .label(*label)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+        let hits = ep.info.iter().filter(|f| f.collisions > 0.0);
+        chart.draw_series(
+            hits.map(|f| Circle::new((f64::from(f.x), f64::from(f.y)), 6, c.stroke_width(2))),
+        )?;
+        let off = ep.info.iter().filter(|f| f.offroad > 0.0).step_by(5);
+        chart.draw_series(
+            off.map(|f| Cross::new((f64::from(f.x), f64::from(f.y)), 3, c.stroke_width(1))),
+        )?;
+    }
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .draw()?;
+    Ok(())
+}
+
+fn training_curves(path: &Path, methods: &[&MethodResult]) -> DrawResult<()> {
+    type Metric = fn(&magail_learner::gail::IterationStats) -> f64;
+    let panels_def: [(&str, Metric); 4] = [
+        ("distance per training episode (km)", |s| s.distance_km),
+        ("critic loss", |s| s.critic_loss),
+        ("expert − policy critic score", |s| {
+            s.expert_score - s.policy_score
+        }),
+        ("TRPO KL of the step", |s| s.trpo.kl),
+    ];
+    let iters = methods
+        .iter()
+        .map(|m| m.curve.len())
+        .max()
+        .unwrap_or(1)
+        .max(2);
+    let root = BitMapBackend::new(path, (1200, 800)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let panels = root.split_evenly((2, 2));
+    for (panel, (name, f)) in panels.iter().zip(panels_def) {
+        let vals = methods
+            .iter()
+            .flat_map(|m| m.curve.iter().map(f))
+            .filter(|v| v.is_finite());
+        let (mut lo, mut hi) = vals.fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
+        if lo > hi {
+            (lo, hi) = (0.0, 1.0);
+        }
+        let pad = ((hi - lo) * 0.08).max(1e-6);
+        let mut chart = ChartBuilder::on(panel)
+            .caption(name, (FONT, 18))
+            .margin(10)
+            .x_label_area_size(30)
+            .y_label_area_size(60)
+            .build_cartesian_2d(1.0..iters as f64, (lo - pad)..(hi + pad))?;
+        chart
+            .configure_mesh()
+            .x_desc("iteration")
+            .label_style((FONT, 12))
+            .draw()?;
+        for m in methods {
+            let c = colour(m.method.variant);
+            let pts = m
+                .curve
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| f(s).is_finite())
+                .map(|(i, s)| ((i + 1) as f64, f(s)));
+            chart
+                .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
+                .label(m.method.label)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3))
+                });
+        }
+        chart
+            .configure_series_labels()
+            .label_font((FONT, 12))
+            .background_style(WHITE.mix(0.9))
+            .border_style(BLACK)
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}

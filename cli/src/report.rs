@@ -1,0 +1,672 @@
+//! `magail report`: the paper's comparison reproduced on our simulator. Trains (or reuses) every
+//! method on one demo set, reads each method's held-out evaluation, and writes the three tables
+//! (Markdown + CSV) and the figures into one report directory:
+//!
+//! ```text
+//! OUT/report.md           the tables, the figures, the run's provenance and timings
+//! OUT/kl.csv              KL(expert ‖ method) per quantity            (deterministic)
+//! OUT/emergent.csv        emergent metrics per method + the experts   (deterministic)
+//! OUT/ablation.csv        emergent metrics of MA-GAIL and its ablations (deterministic)
+//! OUT/timings.csv         wall time per method (not deterministic)
+//! OUT/figures/*.png       histograms, action traces, training curves, trajectory
+//! OUT/demos.bin           the demonstrations every method learnt from
+//! OUT/<variant>/          each method's run directory (config, checkpoints, eval, frames)
+//! ```
+
+use crate::figures;
+use anyhow::{Context, Result, anyhow};
+use magail_learner::config::{Algo, TrainConfig};
+use magail_learner::eval::{EvalEpisode, eval_seeds, read_frames_csv};
+use magail_learner::gail::IterationStats;
+use magail_learner::train::{TrainOptions, TrainSummary, train, variant_name};
+use magail_sim::Style;
+use magail_sim::demo::{DemoSet, generate, record_episode};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    /// Configuration preset (`tiny`, `quick`, `paper`).
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    /// TOML file overriding preset values (applies to every method).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Report directory (default: runs/report-<preset>). Methods already trained there with
+    /// the same configuration are reused, not trained again.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Base seed (demos, initialisation, rollouts, evaluation).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Methods to include, comma-separated (default: all nine):
+    /// sg, mr, gail-gru, bc, info-gail, ma-gail, ma-gail-no-local, ma-gail-no-global, ma-gail-no-ra.
+    #[arg(long, value_delimiter = ',')]
+    pub methods: Vec<String>,
+}
+
+/// One row of the comparison: an algorithm plus its ablation switches.
+#[derive(Debug)]
+pub struct Method {
+    /// The run directory's name (`variant_name` of the training options).
+    pub variant: &'static str,
+    /// The row label in the paper's tables.
+    pub label: &'static str,
+    pub algo: Algo,
+    pub no_reward_aug: bool,
+    pub no_local_memory: bool,
+    pub no_global_memory: bool,
+}
+
+impl Method {
+    const fn new(variant: &'static str, label: &'static str, algo: Algo) -> Method {
+        Method {
+            variant,
+            label,
+            algo,
+            no_reward_aug: false,
+            no_local_memory: false,
+            no_global_memory: false,
+        }
+    }
+
+    fn is_ablation(&self) -> bool {
+        self.no_reward_aug || self.no_local_memory || self.no_global_memory
+    }
+
+    fn options(&self, run_dir: PathBuf, demos: PathBuf) -> TrainOptions {
+        TrainOptions {
+            algo: self.algo,
+            run_dir,
+            demos: Some(demos),
+            no_reward_aug: self.no_reward_aug,
+            no_local_memory: self.no_local_memory,
+            no_global_memory: self.no_global_memory,
+        }
+    }
+}
+
+/// Every method, in the order of the paper's tables (ablations last, as in its Table 4).
+pub const METHODS: [Method; 9] = [
+    Method::new("sg", "SG", Algo::Sg),
+    Method::new("mr", "MR", Algo::Mr),
+    Method::new("gail-gru", "GAIL-GRU", Algo::GailGru),
+    Method::new("bc", "BC", Algo::Bc),
+    Method::new("info-gail", "InfoGAIL", Algo::InfoGail),
+    Method::new("ma-gail", "MA-GAIL", Algo::MaGail),
+    Method {
+        no_local_memory: true,
+        ..Method::new("ma-gail-no-local", "MA-GAIL / M^L", Algo::MaGail)
+    },
+    Method {
+        no_global_memory: true,
+        ..Method::new("ma-gail-no-global", "MA-GAIL / M^G", Algo::MaGail)
+    },
+    Method {
+        no_reward_aug: true,
+        ..Method::new("ma-gail-no-ra", "MA-GAIL / RA", Algo::MaGail)
+    },
+];
+
+/// A trained method's results, read back from its run directory.
+#[derive(Debug)]
+pub struct MethodResult {
+    pub method: &'static Method,
+    pub summary: TrainSummary,
+    /// Every frame of the held-out evaluation.
+    pub episodes: Vec<EvalEpisode>,
+    /// The GAIL iterations (empty for SG, MR and BC).
+    pub curve: Vec<IterationStats>,
+    /// Whether this invocation reused an earlier training run.
+    pub reused: bool,
+}
+
+fn select(names: &[String]) -> Result<Vec<&'static Method>> {
+    if names.is_empty() {
+        return Ok(METHODS.iter().collect());
+    }
+    let mut out = Vec::new();
+    for n in names {
+        let m = METHODS
+            .iter()
+            .find(|m| m.variant == n.trim())
+            .ok_or_else(|| {
+                anyhow!(
+                    "unknown method {n:?}; known methods: {}",
+                    METHODS.map(|m| m.variant).join(", ")
+                )
+            })?;
+        if !out.iter().any(|o: &&Method| o.variant == m.variant) {
+            out.push(m);
+        }
+    }
+    // Table order, whatever order they were named in.
+    out.sort_by_key(|m| METHODS.iter().position(|x| x.variant == m.variant));
+    Ok(out)
+}
+
+pub fn run(args: ReportArgs) -> Result<()> {
+    let mut cfg = crate::config::load(&args.preset, args.config.as_deref())?;
+    if let Some(seed) = args.seed {
+        cfg.seed = seed;
+    }
+    let methods = select(&args.methods)?;
+    let out = args
+        .out
+        .unwrap_or_else(|| PathBuf::from("runs").join(format!("report-{}", args.preset)));
+    std::fs::create_dir_all(out.join("figures"))
+        .with_context(|| format!("cannot create the report directory {}", out.display()))?;
+    let started = std::time::Instant::now();
+    let demos = ensure_demos(&out, &cfg)?;
+    let mut results = Vec::with_capacity(methods.len());
+    for (i, m) in methods.iter().enumerate() {
+        tracing::info!(
+            "method {}/{}: {} ({})",
+            i + 1,
+            methods.len(),
+            m.label,
+            m.variant
+        );
+        results.push(train_or_reuse(m, &cfg, &out, &demos)?);
+    }
+    let track = Arc::new(cfg.sim.build_track()?);
+    let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
+    // The experts' own episodes on the evaluation seeds, for the histograms and traces.
+    let mut expert_episodes = Vec::with_capacity(seeds.len() * 3);
+    for &seed in &seeds {
+        for style in Style::ALL {
+            let ep = record_episode(&cfg.sim, &track, style, seed)?;
+            expert_episodes.push((
+                style,
+                EvalEpisode {
+                    seed,
+                    actions: ep
+                        .actions
+                        .chunks_exact(3)
+                        .map(|a| [a[0], a[1], a[2]])
+                        .collect(),
+                    info: ep.info,
+                },
+            ));
+        }
+    }
+
+    let tables = Tables::of(&results, cfg.sim.episode_frames);
+    for (name, table) in tables.all() {
+        write(&out.join(format!("{name}.csv")), &table.to_csv())?;
+    }
+    write(&out.join("timings.csv"), &timings_csv(&results))?;
+    let figs = figures::draw_all(&out.join("figures"), &results, &expert_episodes, &track)?;
+    let md = report_markdown(&args.preset, &cfg, &results, &tables, &figs, &out);
+    write(&out.join("report.md"), &md)?;
+    let trained = results.iter().filter(|r| !r.reused).count();
+    println!(
+        "report of {} methods ({} trained now, {} reused) in {:.1}s: {}",
+        results.len(),
+        trained,
+        results.len() - trained,
+        started.elapsed().as_secs_f64(),
+        out.join("report.md").display()
+    );
+    println!("{}", tables.emergent.to_markdown());
+    Ok(())
+}
+
+fn write(path: &Path, text: &str) -> Result<()> {
+    magail_learner::train::write_atomic(path, text.as_bytes()).map_err(|e| anyhow!(e))
+}
+
+/// `OUT/demos.bin`, generated from the config unless the one there was generated from this
+/// very config (`OUT/report-config.json`).
+fn ensure_demos(out: &Path, cfg: &TrainConfig) -> Result<PathBuf> {
+    let path = out.join("demos.bin");
+    let cfg_path = out.join("report-config.json");
+    let wanted = serde_json::to_string_pretty(cfg)?;
+    let same_config = std::fs::read_to_string(&cfg_path).is_ok_and(|t| t == wanted);
+    if same_config {
+        match DemoSet::load(&path) {
+            Ok(_) => {
+                tracing::info!("reusing the demonstrations in {}", path.display());
+                return Ok(path);
+            }
+            Err(e) => tracing::warn!("{} cannot be reused ({e}); recording again", path.display()),
+        }
+    }
+    tracing::info!(
+        "recording {} demonstrations per expert style",
+        cfg.demos_per_style
+    );
+    let set = generate(&cfg.sim, &Style::ALL, cfg.demos_per_style, cfg.seed, |_| {})?;
+    set.save(&path)?;
+    write(&cfg_path, &wanted)?;
+    Ok(path)
+}
+
+/// Reads a finished run directory; `None` (with the reason) when it cannot be reused.
+fn load_finished(
+    m: &'static Method,
+    dir: &Path,
+    expected_config: &str,
+) -> std::result::Result<MethodResult, String> {
+    let read =
+        |name: &str| std::fs::read_to_string(dir.join(name)).map_err(|e| format!("{name}: {e}"));
+    if read("config.json")? != expected_config {
+        return Err("it was trained with another configuration".into());
+    }
+    let summary: TrainSummary =
+        serde_json::from_str(&read("eval.json")?).map_err(|e| format!("eval.json: {e}"))?;
+    let episodes =
+        read_frames_csv(&read("eval-frames.csv")?).map_err(|e| format!("eval-frames.csv: {e}"))?;
+    if episodes.len() != summary.eval.episodes {
+        return Err(format!(
+            "eval-frames.csv holds {} episodes, eval.json {}",
+            episodes.len(),
+            summary.eval.episodes
+        ));
+    }
+    let mut curve = Vec::new();
+    if m.algo.is_gail() {
+        for (i, line) in read("metrics.jsonl")?.lines().enumerate() {
+            curve.push(
+                serde_json::from_str(line)
+                    .map_err(|e| format!("metrics.jsonl line {}: {e}", i + 1))?,
+            );
+        }
+        if curve.len() != summary.iterations {
+            return Err(format!(
+                "metrics.jsonl holds {} iterations, eval.json {}",
+                curve.len(),
+                summary.iterations
+            ));
+        }
+    }
+    Ok(MethodResult {
+        method: m,
+        summary,
+        episodes,
+        curve,
+        reused: true,
+    })
+}
+
+fn train_or_reuse(
+    m: &'static Method,
+    cfg: &TrainConfig,
+    out: &Path,
+    demos: &Path,
+) -> Result<MethodResult> {
+    let dir = out.join(m.variant);
+    let opts = m.options(dir.clone(), demos.to_path_buf());
+    debug_assert_eq!(variant_name(&opts), m.variant);
+    let resolved = cfg.clone().for_algo(
+        m.algo,
+        m.no_reward_aug,
+        m.no_local_memory,
+        m.no_global_memory,
+    );
+    let expected = String::from_utf8(serde_json::to_vec_pretty(&resolved)?)?;
+    if dir.exists() {
+        match load_finished(m, &dir, &expected) {
+            Ok(r) => {
+                tracing::info!(
+                    "{}: reusing the run in {} (trained in {:.1}s)",
+                    m.label,
+                    dir.display(),
+                    r.summary.seconds
+                );
+                return Ok(r);
+            }
+            Err(why) => {
+                tracing::info!(
+                    "{}: {} cannot be reused ({why}); training again",
+                    m.label,
+                    dir.display()
+                );
+                std::fs::remove_dir_all(&dir)
+                    .with_context(|| format!("cannot clear {}", dir.display()))?;
+            }
+        }
+    }
+    let bar = crate::train::progress_bar();
+    train(
+        cfg.clone(),
+        &opts,
+        &mut crate::train::progress_logger(m.variant, &bar),
+    )
+    .map_err(|e| anyhow!(e))
+    .with_context(|| format!("training {}", m.label))?;
+    bar.finish_and_clear();
+    let mut r = load_finished(m, &dir, &expected).map_err(|why| {
+        anyhow!(
+            "{} was just trained but its run directory cannot be read back: {why}",
+            m.label
+        )
+    })?;
+    r.reused = false;
+    Ok(r)
+}
+
+/// Whether a lower or a higher value of a column is better (the best one is set in bold).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Better {
+    Lower,
+    Higher,
+}
+
+/// One table of the report.
+#[derive(Debug)]
+pub struct Table {
+    pub title: String,
+    pub columns: Vec<(&'static str, Better, usize)>,
+    pub rows: Vec<(String, Vec<f64>)>,
+    /// Rows shown for reference but not competing for the bold (the experts).
+    pub reference_rows: usize,
+}
+
+impl Table {
+    /// CSV with every value in its shortest exact form.
+    pub fn to_csv(&self) -> String {
+        let mut s = String::from("method");
+        for (c, _, _) in &self.columns {
+            s.push(',');
+            s.push_str(c);
+        }
+        s.push('\n');
+        for (label, vals) in &self.rows {
+            s.push_str(label);
+            for v in vals {
+                s.push_str(&format!(",{v}"));
+            }
+            s.push('\n');
+        }
+        s
+    }
+
+    pub fn to_markdown(&self) -> String {
+        let competing = self.rows.len() - self.reference_rows;
+        let best: Vec<Option<f64>> = (0..self.columns.len())
+            .map(|j| {
+                let vals = self.rows[..competing]
+                    .iter()
+                    .map(|r| r.1[j])
+                    .filter(|v| v.is_finite());
+                match self.columns[j].1 {
+                    Better::Lower => vals.reduce(f64::min),
+                    Better::Higher => vals.reduce(f64::max),
+                }
+            })
+            .collect();
+        let mut s = format!("**{}**\n\n| Method |", self.title);
+        for (c, b, _) in &self.columns {
+            let arrow = if *b == Better::Lower { "↓" } else { "↑" };
+            s.push_str(&format!(" {c} {arrow} |"));
+        }
+        s.push_str("\n|---|");
+        s.push_str(&"---:|".repeat(self.columns.len()));
+        s.push('\n');
+        for (i, (label, vals)) in self.rows.iter().enumerate() {
+            s.push_str(&format!("| {label} |"));
+            for (j, v) in vals.iter().enumerate() {
+                let text = format!("{v:.*}", self.columns[j].2);
+                let bold = i < competing
+                    && competing > 1
+                    && best[j].is_some_and(|b| format!("{b:.*}", self.columns[j].2) == text);
+                if bold {
+                    s.push_str(&format!(" **{text}** |"));
+                } else {
+                    s.push_str(&format!(" {text} |"));
+                }
+            }
+            s.push('\n');
+        }
+        s
+    }
+}
+
+/// The paper's three tables.
+#[derive(Debug)]
+pub struct Tables {
+    pub kl: Table,
+    pub emergent: Table,
+    pub ablation: Table,
+}
+
+const KL_COLUMNS: [(&str, &str); 5] = [
+    ("speed", "Speed"),
+    ("accel", "Acceleration"),
+    ("turn_rate", "Turn rate"),
+    ("jerk", "Jerk"),
+    ("ittc", "iTTC"),
+];
+
+fn emergent_columns() -> Vec<(&'static str, Better, usize)> {
+    vec![
+        ("Lane changes", Better::Lower, 2),
+        ("Off-road frames", Better::Lower, 1),
+        ("Hard brakes", Better::Lower, 2),
+        ("Traverse km", Better::Higher, 3),
+        ("Collisions", Better::Lower, 2),
+    ]
+}
+
+fn emergent_row(e: &magail_sim::metrics::Emergent) -> Vec<f64> {
+    vec![
+        e.lane_changes,
+        e.offroad_frames,
+        e.hard_brakes,
+        e.distance_km,
+        e.collisions,
+    ]
+}
+
+impl Tables {
+    pub fn of(results: &[MethodResult], frames: usize) -> Tables {
+        let main: Vec<&MethodResult> = results.iter().filter(|r| !r.method.is_ablation()).collect();
+        let kl = Table {
+            title: "KL divergence between each method and the experts (lower is closer)".into(),
+            columns: KL_COLUMNS
+                .iter()
+                .map(|(_, c)| (*c, Better::Lower, 3))
+                .collect(),
+            rows: main
+                .iter()
+                .map(|r| {
+                    let vals = KL_COLUMNS
+                        .iter()
+                        .map(|(k, _)| r.summary.eval.kl.get(*k).copied().unwrap_or(f64::NAN))
+                        .collect();
+                    (r.method.label.to_string(), vals)
+                })
+                .collect(),
+            reference_rows: 0,
+        };
+        let mut rows: Vec<(String, Vec<f64>)> = main
+            .iter()
+            .map(|r| {
+                (
+                    r.method.label.to_string(),
+                    emergent_row(&r.summary.eval.emergent),
+                )
+            })
+            .collect();
+        let experts = results.first().map(|r| &r.summary.experts);
+        if let Some(x) = experts {
+            rows.push(("Experts (human row)".into(), emergent_row(&x.emergent)));
+        }
+        let emergent = Table {
+            title: format!(
+                "Emergent behaviour per {frames}-frame trajectory (mean of the evaluation episodes)"
+            ),
+            columns: emergent_columns(),
+            rows,
+            reference_rows: usize::from(experts.is_some()),
+        };
+        // Ablations first, the full model last, as in the paper.
+        let mut abl: Vec<&MethodResult> =
+            results.iter().filter(|r| r.method.is_ablation()).collect();
+        if !abl.is_empty() {
+            abl.extend(results.iter().filter(|r| r.method.variant == "ma-gail"));
+        }
+        let ablation = Table {
+            title: "Ablations of MA-GAIL (emergent behaviour)".into(),
+            columns: emergent_columns(),
+            rows: abl
+                .iter()
+                .map(|r| {
+                    let label = if r.method.is_ablation() {
+                        r.method.label.to_string()
+                    } else {
+                        "MA-GAIL (full)".to_string()
+                    };
+                    (label, emergent_row(&r.summary.eval.emergent))
+                })
+                .collect(),
+            reference_rows: 0,
+        };
+        Tables {
+            kl,
+            emergent,
+            ablation,
+        }
+    }
+
+    pub fn all(&self) -> [(&'static str, &Table); 3] {
+        [
+            ("kl", &self.kl),
+            ("emergent", &self.emergent),
+            ("ablation", &self.ablation),
+        ]
+    }
+}
+
+fn timings_csv(results: &[MethodResult]) -> String {
+    let mut s = String::from("method,variant,seconds,gail_iterations,reused\n");
+    for r in results {
+        s.push_str(&format!(
+            "{},{},{:.1},{},{}\n",
+            r.method.label, r.method.variant, r.summary.seconds, r.summary.iterations, r.reused
+        ));
+    }
+    s
+}
+
+fn git_commit() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "--short=12", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .and_then(|o| String::from_utf8(o.stdout).ok())
+        .map_or_else(|| "unknown".to_string(), |s| s.trim().to_string())
+}
+
+fn report_markdown(
+    preset: &str,
+    cfg: &TrainConfig,
+    results: &[MethodResult],
+    tables: &Tables,
+    figs: &[(String, String)],
+    out: &Path,
+) -> String {
+    let command: Vec<String> = std::env::args().collect();
+    let mut s = format!(
+        "# MA-GAIL comparison report\n\n\
+         - command: `{}`\n- commit: `{}`\n- preset: `{preset}`, seed {}, {} demos per expert style, \
+         {} GAIL iterations of {} episodes\n- evaluation: {} held-out seeds × {} frames, the same \
+         seeds for every method; the experts (all three styles on every seed) are the human row\n\
+         - report directory: `{}`\n\n",
+        command.join(" "),
+        git_commit(),
+        cfg.seed,
+        cfg.demos_per_style,
+        cfg.gail.iterations,
+        cfg.gail.batch_episodes,
+        cfg.eval_episodes,
+        cfg.sim.episode_frames,
+        out.display()
+    );
+    s.push_str("## Tables\n\n");
+    for (name, t) in tables.all() {
+        if t.rows.is_empty() {
+            continue;
+        }
+        s.push_str(&t.to_markdown());
+        s.push_str(&format!("\n(`{name}.csv`)\n\n"));
+    }
+    s.push_str(
+        "Definitions (DESIGN.md §7): KL(expert ‖ method) over 100 equal-width bins with an \
+         add-one prior on the method's counts; lane changes, off-road frames (more than 1 m \
+         outside the outer marker), collisions and hard brakes (acceleration < −3 m/s²) are \
+         counts per trajectory; traverse is the distance along the track in km. Neural \
+         policies are evaluated with their mean action; SG and MR are sampled.\n\n",
+    );
+    s.push_str("## Figures\n\n");
+    for (file, caption) in figs {
+        s.push_str(&format!("![{caption}](figures/{file})\n\n*{caption}*\n\n"));
+    }
+    s.push_str("## Training time\n\n| Method | Seconds | GAIL iterations | This invocation |\n|---|---:|---:|---|\n");
+    for r in results {
+        s.push_str(&format!(
+            "| {} | {:.1} | {} | {} |\n",
+            r.method.label,
+            r.summary.seconds,
+            r.summary.iterations,
+            if r.reused { "reused" } else { "trained" }
+        ));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn table() -> Table {
+        Table {
+            title: "t".into(),
+            columns: vec![("a", Better::Lower, 2), ("b", Better::Higher, 1)],
+            rows: vec![
+                ("x".into(), vec![0.5, 1.0]),
+                ("y".into(), vec![0.25, 3.0]),
+                ("ref".into(), vec![0.0, 9.0]),
+            ],
+            reference_rows: 1,
+        }
+    }
+
+    #[test]
+    fn markdown_bolds_the_best_competing_value_per_column() {
+        let md = table().to_markdown();
+        assert!(md.contains("| y | **0.25** | **3.0** |"), "{md}");
+        assert!(md.contains("| x | 0.50 | 1.0 |"), "{md}");
+        // The reference row is better in both columns but never bold.
+        assert!(md.contains("| ref | 0.00 | 9.0 |"), "{md}");
+        assert!(md.contains("a ↓") && md.contains("b ↑"), "{md}");
+    }
+
+    #[test]
+    fn csv_keeps_exact_values() {
+        let csv = table().to_csv();
+        assert_eq!(csv, "method,a,b\nx,0.5,1\ny,0.25,3\nref,0,9\n");
+    }
+
+    #[test]
+    fn methods_are_selected_by_variant_in_table_order() {
+        let m = select(&["ma-gail".into(), "sg".into(), "sg".into()]).expect("known");
+        assert_eq!(
+            m.iter().map(|m| m.variant).collect::<Vec<_>>(),
+            ["sg", "ma-gail"]
+        );
+        let e = select(&["ma-gal".into()]).expect_err("unknown");
+        assert!(e.to_string().contains("ma-gal") && e.to_string().contains("info-gail"));
+        assert_eq!(select(&[]).expect("all").len(), 9);
+    }
+
+    #[test]
+    fn every_method_variant_matches_its_training_run_name() {
+        for m in &METHODS {
+            let opts = m.options(PathBuf::new(), PathBuf::new());
+            assert_eq!(variant_name(&opts), m.variant);
+        }
+    }
+}
