@@ -157,6 +157,8 @@ pub fn run(args: ReportArgs) -> Result<()> {
     std::fs::create_dir_all(out.join("figures"))
         .with_context(|| format!("cannot create the report directory {}", out.display()))?;
     let started = std::time::Instant::now();
+    // Read now: the tree may move on while a long report runs.
+    let commit = git_commit();
     let demos = ensure_demos(&out, &cfg)?;
     let mut results = Vec::with_capacity(methods.len());
     for (i, m) in methods.iter().enumerate() {
@@ -197,7 +199,7 @@ pub fn run(args: ReportArgs) -> Result<()> {
     }
     write(&out.join("timings.csv"), &timings_csv(&results))?;
     let figs = figures::draw_all(&out.join("figures"), &results, &expert_episodes, &track)?;
-    let md = report_markdown(&args.preset, &cfg, &results, &tables, &figs, &out);
+    let md = report_markdown(&args.preset, &commit, &cfg, &results, &tables, &figs, &out);
     write(&out.join("report.md"), &md)?;
     let trained = results.iter().filter(|r| !r.reused).count();
     println!(
@@ -562,6 +564,7 @@ fn git_commit() -> String {
 
 fn report_markdown(
     preset: &str,
+    commit: &str,
     cfg: &TrainConfig,
     results: &[MethodResult],
     tables: &Tables,
@@ -576,7 +579,7 @@ fn report_markdown(
          seeds for every method; the experts (all three styles on every seed) are the human row\n\
          - report directory: `{}`\n\n",
         command.join(" "),
-        git_commit(),
+        commit,
         cfg.seed,
         cfg.demos_per_style,
         cfg.gail.iterations,
