@@ -291,14 +291,35 @@ pub fn backoff(attempt: u32, min: Duration, max: Duration, rng: &mut Rng) -> Dur
 
 /// Runs the actor until the learner says goodbye or `shutdown` turns true. Reconnects with
 /// backoff in between; gives up after `give_up_after` without a working session.
+/// Everything [`run`] checks before it first connects: at least one episode in lockstep, a
+/// token that can travel as gRPC metadata, and an `http://` or `https://` learner URL with a
+/// host. `magail actor --check` runs exactly this.
+pub fn check_options(opts: &ActorOptions) -> Result<(), ActorError> {
+    if opts.lockstep == 0 {
+        return Err(ActorError::Options("lockstep must be at least 1".into()));
+    }
+    ClientAuth::new(opts.auth_token.as_deref()).map_err(|e| ActorError::Options(e.to_string()))?;
+    let uri: tonic::codegen::http::Uri = opts
+        .learner
+        .parse()
+        .map_err(|e| ActorError::Options(format!("learner URL {:?}: {e}", opts.learner)))?;
+    if !matches!(uri.scheme_str(), Some("http" | "https")) || uri.host().is_none() {
+        return Err(ActorError::Options(format!(
+            "learner URL {:?} must look like http://HOST:PORT (or https://)",
+            opts.learner
+        )));
+    }
+    Endpoint::from_shared(opts.learner.clone())
+        .map_err(|e| ActorError::Options(format!("learner URL {:?}: {e}", opts.learner)))?;
+    Ok(())
+}
+
 pub async fn run(
     opts: ActorOptions,
     metrics: Arc<ActorMetrics>,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<ActorExit, ActorError> {
-    if opts.lockstep == 0 {
-        return Err(ActorError::Options("lockstep must be at least 1".into()));
-    }
+    check_options(&opts)?;
     let auth = ClientAuth::new(opts.auth_token.as_deref())
         .map_err(|e| ActorError::Options(e.to_string()))?;
     let endpoint = Endpoint::from_shared(opts.learner.clone())

@@ -69,6 +69,10 @@ pub struct LearnerArgs {
     /// After training: keep answering Status, Evaluate and /metrics this many seconds.
     #[arg(long, default_value_t = 0)]
     pub serve_after_training: u64,
+    /// Only check the arguments and the configuration (preset, TOML file, token, track),
+    /// print what would run, and exit without listening or writing anything.
+    #[arg(long)]
+    pub check: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -94,6 +98,10 @@ pub struct ActorArgs {
     /// Seed of the reconnect jitter and action noise (mixed with the process id).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Only check the arguments (learner URL, token, lockstep), print what would run, and exit
+    /// without connecting or listening.
+    #[arg(long)]
+    pub check: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -194,6 +202,9 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
     opts.max_actors = args.max_actors;
     opts.eval_threads = args.eval_threads;
     opts.serve_after_training = Duration::from_secs(args.serve_after_training);
+    if args.check {
+        return check_learner(&cfg, &opts, &args.preset, args.config.as_deref());
+    }
     let rt = runtime()?;
     let outcome = rt.block_on(async {
         let bound = service::bind(cfg, opts).await?;
@@ -220,6 +231,46 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
     Ok(())
 }
 
+/// `magail learner --check`: the learner's own pre-bind checks, nothing bound or written.
+fn check_learner(
+    cfg: &magail_learner::config::TrainConfig,
+    opts: &ServiceOptions,
+    preset: &str,
+    config_file: Option<&std::path::Path>,
+) -> Result<()> {
+    if let Some(d) = &opts.train.demos {
+        std::fs::File::open(d)
+            .with_context(|| format!("cannot open the demo file {}", d.display()))?;
+    }
+    let checked = service::check(cfg, opts).map_err(|e| anyhow!(e))?;
+    let c = checked.resolved();
+    let config = match config_file {
+        Some(p) => format!(" + {}", p.display()),
+        None => String::new(),
+    };
+    let metrics = match opts.metrics_addr {
+        Some(m) => format!("metrics on {m}"),
+        None => "no metrics endpoint".to_string(),
+    };
+    say(&format!(
+        "check: learner OK: {} on preset {}{config}, {} GAIL iterations of {} episodes, \
+         layout {}, gRPC on {}, {metrics}, auth token {}, run directory {}",
+        opts.train.algo.name(),
+        preset,
+        c.gail.iterations,
+        c.gail.batch_episodes,
+        c.sim.layout,
+        opts.listen,
+        if opts.auth_token.is_some() {
+            "required"
+        } else {
+            "not required"
+        },
+        opts.train.run_dir.display()
+    ));
+    Ok(())
+}
+
 pub fn actor(args: ActorArgs) -> Result<()> {
     if args.lockstep == 0 {
         bail!("--lockstep must be at least 1");
@@ -237,6 +288,24 @@ pub fn actor(args: ActorArgs) -> Result<()> {
         seed: args.seed,
         ..ActorOptions::default()
     };
+    client::check_options(&opts).map_err(|e| anyhow!(e))?;
+    if args.check {
+        let metrics = match args.metrics_addr {
+            Some(m) => format!("metrics on {m}"),
+            None => "no metrics endpoint".to_string(),
+        };
+        say(&format!(
+            "check: actor OK: learner {}, {} episode(s) in lockstep, {metrics}, auth token {}",
+            opts.learner,
+            opts.lockstep,
+            if opts.auth_token.is_some() {
+                "sent"
+            } else {
+                "not sent"
+            }
+        ));
+        return Ok(());
+    }
     let rt = runtime()?;
     let exit = rt.block_on(async {
         let metrics = Arc::new(ActorMetrics::default());

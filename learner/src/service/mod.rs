@@ -139,9 +139,25 @@ pub struct BoundLearner {
     auth: ServerAuth,
 }
 
-/// Resolves the config, binds both addresses and prepares the shared state. Nothing is
-/// trained yet, so the caller can print the addresses at once.
-pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner, ServiceError> {
+/// What [`check`] established: the options and configuration a learner would start with.
+#[derive(Debug)]
+pub struct CheckedOptions {
+    resolved: TrainConfig,
+    auth: ServerAuth,
+    track: magail_sim::Track,
+}
+
+impl CheckedOptions {
+    /// The configuration after the algorithm's ablation switches were applied.
+    pub fn resolved(&self) -> &TrainConfig {
+        &self.resolved
+    }
+}
+
+/// Everything [`bind`] checks before it binds a socket: a GAIL algorithm, a valid resolved
+/// configuration with the features observation, a token that can travel as gRPC metadata, and
+/// a track the simulator can build. `magail learner --check` runs exactly this.
+pub fn check(cfg: &TrainConfig, opts: &ServiceOptions) -> Result<CheckedOptions, ServiceError> {
     let t = &opts.train;
     if !t.algo.is_gail() {
         return Err(ServiceError::Options(format!(
@@ -165,6 +181,26 @@ pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner
     }
     let auth = ServerAuth::new(opts.auth_token.as_deref())
         .map_err(|e| ServiceError::Options(format!("auth token: {e}")))?;
+    let track = resolved
+        .sim
+        .build_track()
+        .map_err(|e| ServiceError::Train(TrainError::Sim(e)))?;
+    Ok(CheckedOptions {
+        resolved,
+        auth,
+        track,
+    })
+}
+
+/// Resolves the config, binds both addresses and prepares the shared state. Nothing is
+/// trained yet, so the caller can print the addresses at once.
+pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner, ServiceError> {
+    let CheckedOptions {
+        resolved,
+        auth,
+        track,
+    } = check(&cfg, &opts)?;
+    let t = &opts.train;
     let grpc = tokio::net::TcpListener::bind(opts.listen)
         .await
         .map_err(|source| ServiceError::Bind {
@@ -185,12 +221,7 @@ pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner
     };
     let obs_dim = resolved.model.obs.dim();
     let max_frames = resolved.sim.episode_frames;
-    let track = Arc::new(
-        resolved
-            .sim
-            .build_track()
-            .map_err(|e| ServiceError::Train(TrainError::Sim(e)))?,
-    );
+    let track = Arc::new(track);
     let eval_pool = rayon::ThreadPoolBuilder::new()
         .num_threads(opts.eval_threads.max(1))
         .thread_name(|i| format!("magail-eval-{i}"))
