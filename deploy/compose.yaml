@@ -39,6 +39,11 @@ services:
   # the learner by its service name and exposes /metrics on 9091 inside the network, where
   # Prometheus finds every replica through the DNS name `actor`.
   actor:
+    # Same build as the learner (one image; BuildKit's cache makes the second one instant),
+    # so `up --build` never tries to pull magail:0.1.0 from a registry.
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
     image: magail:0.1.0
     command:
       - actor
