@@ -18,6 +18,8 @@ RUN --mount=type=cache,target=/usr/local/cargo/registry \
 
 # --- runtime: slim Debian, non-root ---------------------------------------------------------
 FROM debian:bookworm-slim
+# ca-certificates follows the bookworm point release (security updates); not pinned.
+# hadolint ignore=DL3008
 RUN apt-get update \
     && apt-get install -y --no-install-recommends ca-certificates \
     && rm -rf /var/lib/apt/lists/* \
