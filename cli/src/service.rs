@@ -69,6 +69,10 @@ pub struct LearnerArgs {
     /// After training: keep answering Status, Evaluate and /metrics this many seconds.
     #[arg(long, default_value_t = 0)]
     pub serve_after_training: u64,
+    /// Continue from the newest valid checkpoint in the run directory (same version
+    /// numbering, optimiser and RNG state); corrupt checkpoints are skipped with a warning.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -187,6 +191,7 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
         no_reward_aug: false,
         no_local_memory: false,
         no_global_memory: false,
+        resume: args.resume,
     };
     let mut opts = ServiceOptions::new(train, args.listen);
     opts.metrics_addr = args.metrics_addr;

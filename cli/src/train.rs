@@ -38,6 +38,9 @@ pub struct TrainArgs {
     /// GAIL iterations (overrides the config).
     #[arg(long)]
     pub iterations: Option<usize>,
+    /// Continue from the newest valid checkpoint in the run directory (GAIL variants).
+    #[arg(long)]
+    pub resume: bool,
 }
 
 fn parse_algo(s: &str) -> Result<Algo, String> {
@@ -59,6 +62,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         no_reward_aug: args.no_reward_aug,
         no_local_memory: args.no_local_memory,
         no_global_memory: args.no_global_memory,
+        resume: args.resume,
     };
     let variant = magail_learner::train::variant_name(&opts);
     opts.run_dir = args

@@ -8,10 +8,10 @@ use magail_model::optim::{Adam, clip_grad_norm};
 use magail_model::params::ModuleExt;
 use magail_model::policy::{SeqBatch, bc_nll};
 use nalgebra::DMatrix;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// What BC did.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct BcReport {
     pub epochs: usize,
     pub best_epoch: usize,

@@ -9,6 +9,7 @@
 
 pub mod bc;
 pub mod cg;
+pub mod checkpoint;
 pub mod config;
 pub mod data;
 pub mod eval;

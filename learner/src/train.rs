@@ -45,6 +45,8 @@ pub enum TrainError {
     },
     #[error("fitting {what} failed: {why}")]
     Fit { what: &'static str, why: String },
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
     #[error("demo file {path} was recorded with another simulator config than this run's")]
     DemoMismatch { path: String },
 }
@@ -59,6 +61,9 @@ pub struct TrainOptions {
     pub no_reward_aug: bool,
     pub no_local_memory: bool,
     pub no_global_memory: bool,
+    /// Continue from the newest valid checkpoint in `run_dir/checkpoints` (GAIL variants);
+    /// starts afresh, with a warning, when there is none.
+    pub resume: bool,
 }
 
 /// Progress events for a progress bar.
@@ -96,13 +101,9 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     }
 }
 
-/// Writes `bytes` to `path` atomically: temporary file, fsync, rename.
+/// Writes `bytes` to `path` atomically: temporary file, fsync, rename, fsync of the directory.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    let tmp = path.with_extension("tmp");
-    let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
-    f.write_all(bytes).map_err(io_err(&tmp))?;
-    f.sync_all().map_err(io_err(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))
+    crate::checkpoint::write_atomic(path, bytes).map_err(io_err(path))
 }
 
 /// The variant's name: the algorithm plus any ablation.
@@ -161,7 +162,12 @@ pub fn setup(
     )?;
 
     progress(Progress::Stage("demonstrations"));
-    let demos = match &opts.demos {
+    let saved = dir.join("demos.bin");
+    let demos_path = match &opts.demos {
+        None if opts.resume && saved.exists() => Some(saved.clone()),
+        other => other.clone(),
+    };
+    let demos = match &demos_path {
         Some(path) => {
             let set = DemoSet::load(path)?;
             if set.meta.sim != cfg.sim {
@@ -173,7 +179,9 @@ pub fn setup(
         }
         None => generate(&cfg.sim, &Style::ALL, cfg.demos_per_style, cfg.seed, |_| {})?,
     };
-    demos.save(&dir.join("demos.bin"))?;
+    if demos_path.as_deref() != Some(saved.as_path()) {
+        demos.save(&saved)?;
+    }
     let data = ExpertData::from_demos(&demos);
     let track = Arc::new(cfg.sim.build_track()?);
 
@@ -345,12 +353,31 @@ pub fn train(
             )?
         }
         _ => {
-            let (mut policy, report) = pretrain(&setup, dir, progress)?;
-            bc_report = Some(report);
+            let resumed = match opts.algo.is_gail() && opts.resume {
+                true => resume(&setup, dir)?,
+                false => None,
+            };
+            let mut policy;
+            let mut start = None;
+            match resumed {
+                Some((state, bc)) => {
+                    policy = state.policy.clone();
+                    bc_report = bc;
+                    start = Some(state);
+                }
+                None => {
+                    let (p, report) = pretrain(&setup, dir, progress)?;
+                    policy = p;
+                    bc_report = Some(report);
+                }
+            }
             if opts.algo.is_gail() {
-                let mut state = GailState::new(policy, cfg);
+                let mut state = match start {
+                    Some(s) => s,
+                    None => GailState::new(policy, cfg),
+                };
                 let mut log = open_metrics_log(dir)?;
-                for it in 0..cfg.gail.iterations {
+                for it in state.iteration..cfg.gail.iterations {
                     let stats = gail_iteration(&mut state, data, cfg, track)?;
                     log_iteration(&mut log, dir, &stats)?;
                     tracing::debug!(iteration = it, kl = stats.trpo.kl, "iteration done");
@@ -360,9 +387,10 @@ pub fn train(
                     });
                     iterations = it + 1;
                     if checkpoint_due(cfg, iterations) {
-                        checkpoint(dir, &state, iterations, cfg.keep_checkpoints)?;
+                        checkpoint(dir, &state, cfg.keep_checkpoints)?;
                     }
                 }
+                iterations = state.iteration;
                 policy = state.policy;
             } else {
                 let snap = Snapshot::from_policy(&policy, 0);
@@ -389,37 +417,58 @@ pub fn train(
     finish(&setup, opts, bc_report, iterations, eval)
 }
 
-/// Writes a checkpoint of the policy, critic and value net and keeps the newest `keep`.
-pub fn checkpoint(
+/// Writes a checkpoint of the whole learner state and keeps the newest `keep`.
+pub fn checkpoint(dir: &Path, state: &GailState, keep: usize) -> Result<PathBuf, TrainError> {
+    crate::checkpoint::save(dir, state, keep).map_err(|e| TrainError::Checkpoint(e.to_string()))
+}
+
+/// For `--resume`: the newest valid checkpoint's state and the BC report of the run, with
+/// `metrics.jsonl` cut back to the iterations the checkpoint includes. `None` (after a
+/// warning) when there is no usable checkpoint, so the run starts afresh.
+pub fn resume(
+    setup: &Setup,
     dir: &Path,
-    state: &GailState,
-    iteration: usize,
-    keep: usize,
-) -> Result<(), TrainError> {
-    let mut snap = Snapshot::from_policy(&state.policy, state.version);
-    snap.add_module("critic", &state.critic);
-    snap.add_module("value", &state.value);
-    snap.extra = serde_json::json!({ "iteration": iteration }).to_string();
-    let bytes = snap.to_bytes().map_err(|e| TrainError::Fit {
-        what: "checkpoint",
-        why: e.to_string(),
-    })?;
-    let ckpts = dir.join("checkpoints");
-    write_atomic(
-        &ckpts.join(format!("ckpt-{iteration:06}.safetensors")),
-        &bytes,
-    )?;
-    let mut existing: Vec<PathBuf> = std::fs::read_dir(&ckpts)
-        .map_err(io_err(&ckpts))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+) -> Result<Option<(GailState, Option<BcReport>)>, TrainError> {
+    let found = crate::checkpoint::latest_valid(dir, &setup.cfg)
+        .map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+    let Some((path, state)) = found else {
+        tracing::warn!(
+            "asked to resume, but {} holds no valid checkpoint; starting from the beginning",
+            dir.join("checkpoints").display()
+        );
+        return Ok(None);
+    };
+    tracing::info!(
+        "resuming from {}: {} iterations done, policy version {}",
+        path.display(),
+        state.iteration,
+        state.version
+    );
+    let bc = std::fs::read(dir.join("bc.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<BcReport>(&b).ok());
+    truncate_metrics_log(dir, state.iteration)?;
+    Ok(Some((state, bc)))
+}
+
+/// Keeps only the lines of `metrics.jsonl` of iterations before `iterations` (a resumed run
+/// rewrites the later ones).
+fn truncate_metrics_log(dir: &Path, iterations: usize) -> Result<(), TrainError> {
+    let path = dir.join("metrics.jsonl");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["iteration"].as_u64())
+                .is_some_and(|i| (i as usize) < iterations)
+        })
+        .map(|l| format!("{l}\n"))
         .collect();
-    existing.sort();
-    while existing.len() > keep.max(1) {
-        let old = existing.remove(0);
-        std::fs::remove_file(&old).map_err(io_err(&old))?;
-    }
-    Ok(())
+    write_atomic(&path, kept.as_bytes())
 }
 
 #[cfg(test)]
@@ -434,6 +483,7 @@ mod tests {
             no_reward_aug: false,
             no_local_memory: false,
             no_global_memory: false,
+            resume: false,
         }
     }
 
@@ -492,6 +542,66 @@ mod tests {
                     .count();
                 assert!((1..=3).contains(&ckpts), "{ckpts} checkpoints");
             }
+        }
+    }
+
+    /// Drops the wall-clock fields of a metrics line, which legitimately differ between runs.
+    fn without_timings(line: &str) -> serde_json::Value {
+        let mut v: serde_json::Value = serde_json::from_str(line).expect("json line");
+        if let Some(m) = v.as_object_mut() {
+            m.retain(|k, _| !k.ends_with("_seconds"));
+        }
+        v
+    }
+
+    /// Train 3 iterations; then "crash" after iteration 1 (newer checkpoints gone, the
+    /// newest one cut short, metrics.jsonl still holding the lost iterations) and resume:
+    /// the resumed run ends with a byte-identical checkpoint (weights, optimiser moments,
+    /// RNG, version), identical per-iteration figures and identical evaluation.
+    #[test]
+    fn resume_after_a_crash_continues_exactly() {
+        for algo in [Algo::MaGail, Algo::InfoGail] {
+            let base = tempfile::tempdir().expect("tmp");
+            let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+            cfg.gail.iterations = 3;
+            cfg.checkpoint_every = 1;
+            cfg.keep_checkpoints = 3;
+            let o = opts(algo, &base.path().join("run"));
+            let full = train(cfg.clone(), &o, &mut |_| {}).expect("full run");
+            let ck = o.run_dir.join("checkpoints");
+            let final_bytes = std::fs::read(ck.join("ckpt-000003.safetensors")).expect("ckpt 3");
+            let full_log = std::fs::read_to_string(o.run_dir.join("metrics.jsonl")).expect("log");
+            // The crash: iteration 3's checkpoint never made it, iteration 2's is truncated.
+            std::fs::remove_file(ck.join("ckpt-000003.safetensors")).expect("rm");
+            let b2 = std::fs::read(ck.join("ckpt-000002.safetensors")).expect("ckpt 2");
+            std::fs::write(ck.join("ckpt-000002.safetensors"), &b2[..b2.len() - 100])
+                .expect("truncate");
+            std::fs::remove_file(o.run_dir.join("eval.json")).expect("rm eval");
+            let mut r = o.clone();
+            r.resume = true;
+            let resumed = train(cfg.clone(), &r, &mut |_| {}).expect("resumed run");
+            let again = std::fs::read(ck.join("ckpt-000003.safetensors")).expect("ckpt 3 again");
+            crate::checkpoint::same_state(&again, &final_bytes)
+                .unwrap_or_else(|e| panic!("{}: final checkpoints differ: {e}", algo.name()));
+            let log = std::fs::read_to_string(o.run_dir.join("metrics.jsonl")).expect("log");
+            assert_eq!(log.lines().count(), 3, "{log}");
+            for (a, b) in full_log.lines().zip(log.lines()) {
+                assert_eq!(without_timings(a), without_timings(b));
+            }
+            let versions: Vec<u64> = log
+                .lines()
+                .map(|l| without_timings(l)["version"].as_u64().expect("version"))
+                .collect();
+            assert_eq!(versions, vec![1, 2, 3]);
+            assert_eq!(resumed.iterations, 3);
+            assert_eq!(
+                serde_json::to_value(&resumed.eval.kl).expect("kl"),
+                serde_json::to_value(&full.eval.kl).expect("kl")
+            );
+            assert!(
+                resumed.bc.is_some(),
+                "the BC report is carried over from bc.json"
+            );
         }
     }
 

@@ -35,6 +35,26 @@ impl Rng {
         }
     }
 
+    /// The complete generator state: the four xoshiro words and the cached second normal (as
+    /// its f64 bits), so a checkpoint can continue the stream exactly.
+    pub fn state(&self) -> ([u64; 4], Option<u64>) {
+        (self.s, self.spare_normal.map(f64::to_bits))
+    }
+
+    /// A generator continuing exactly where the one that returned `state` left off. An
+    /// all-zero state (which xoshiro never leaves) is refused.
+    pub fn from_state(s: [u64; 4], spare_normal_bits: Option<u64>) -> Option<Self> {
+        if s == [0; 4] {
+            return None;
+        }
+        Some(Rng {
+            s,
+            spare_normal: spare_normal_bits
+                .map(f64::from_bits)
+                .filter(|z| z.is_finite()),
+        })
+    }
+
     /// A new generator whose stream is independent of this one (for sub-modules).
     pub fn fork(&mut self) -> Rng {
         Rng::new(self.next_u64())
@@ -114,5 +134,19 @@ mod tests {
         for h in hist {
             assert!((h as f64 - 10_000.0).abs() < 400.0, "{hist:?}");
         }
+    }
+
+    #[test]
+    fn saved_state_continues_the_stream_exactly() {
+        let mut a = Rng::new(9);
+        a.normal(); // leaves a cached second normal
+        let (s, spare) = a.state();
+        assert!(spare.is_some());
+        let mut b = Rng::from_state(s, spare).expect("valid state");
+        for _ in 0..50 {
+            assert_eq!(a.normal().to_bits(), b.normal().to_bits());
+            assert_eq!(a.next_u64(), b.next_u64());
+        }
+        assert!(Rng::from_state([0; 4], None).is_none());
     }
 }

@@ -54,7 +54,7 @@ use crate::eval::evaluate;
 use crate::gail::{GailState, gail_update};
 use crate::train::{
     Progress, TrainError, TrainOptions, TrainSummary, checkpoint, checkpoint_due, finish,
-    log_iteration, open_metrics_log, pretrain, setup, variant_name,
+    log_iteration, open_metrics_log, pretrain, resume, setup, variant_name,
 };
 use state::{Broadcast, Published, Shared, lock};
 
@@ -310,25 +310,38 @@ impl BoundLearner {
             ))
         });
 
+        // The training task watches `stop` itself, so that a shutdown can checkpoint first.
+        let (stop_tx, stop_rx) = watch::channel(false);
         let training = training(
             Arc::clone(&shared),
             cfg,
             opts.train.clone(),
             health_reporter.clone(),
+            stop_rx,
         );
         tokio::pin!(shutdown);
+        tokio::pin!(training);
+        let mut stopped = false;
         let outcome = tokio::select! {
-            r = training => r,
+            r = &mut training => r,
             () = &mut shutdown => {
-                tracing::info!("asked to stop; telling the actors and shutting down");
-                shared.broadcast.send_modify(|b| {
-                    b.goodbye = Some((GoodbyeReason::ShuttingDown, "the learner is shutting down".into()));
-                });
-                Ok(ServiceOutcome::Interrupted {
-                    iterations: shared.iteration.load(Ordering::Relaxed) as usize,
-                })
+                stopped = true;
+                tracing::info!("asked to stop: finishing the update in progress, if any, and writing a checkpoint");
+                let _ = stop_tx.send(true);
+                training.await
             }
         };
+        if stopped || matches!(outcome, Ok(ServiceOutcome::Interrupted { .. }) | Err(_)) {
+            tracing::info!("telling the actors the learner is shutting down");
+            shared.broadcast.send_modify(|b| {
+                if b.goodbye.is_none() {
+                    b.goodbye = Some((
+                        GoodbyeReason::ShuttingDown,
+                        "the learner is shutting down".into(),
+                    ));
+                }
+            });
+        }
         if matches!(outcome, Ok(ServiceOutcome::Finished(_)))
             && !opts.serve_after_training.is_zero()
         {
@@ -336,9 +349,11 @@ impl BoundLearner {
                 "still answering Status, Evaluate and /metrics for {:.0}s (or until stopped)",
                 opts.serve_after_training.as_secs_f64()
             );
-            tokio::select! {
-                () = tokio::time::sleep(opts.serve_after_training) => {}
-                () = &mut shutdown => {}
+            if !stopped {
+                tokio::select! {
+                    () = tokio::time::sleep(opts.serve_after_training) => {}
+                    () = &mut shutdown => {}
+                }
             }
         }
         health_reporter
@@ -440,32 +455,91 @@ fn to_rollout(p: TrajectoryParts) -> magail_actor::Trajectory {
     }
 }
 
-/// The training task: setup and BC, then one GAIL update per full batch, then the final
-/// evaluation.
+/// Runs `f` on a blocking thread unless `stop` turns true first (then `None`; the thread's
+/// work is abandoned).
+async fn blocking_or_stop<T: Send + 'static>(
+    stop: &mut watch::Receiver<bool>,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<Option<T>, ServiceError> {
+    tokio::select! {
+        r = blocking(f) => r.map(Some),
+        _ = stop.wait_for(|s| *s) => Ok(None),
+    }
+}
+
+/// Writes the checkpoint of `state` on a blocking thread (for a shutdown).
+async fn checkpoint_now(
+    state: GailState,
+    dir: PathBuf,
+    keep: usize,
+) -> Result<GailState, ServiceError> {
+    let (state, path) = blocking(move || {
+        let r = checkpoint(&dir, &state, keep);
+        (state, r)
+    })
+    .await?;
+    let path = path?;
+    tracing::info!(
+        "wrote checkpoint {} ({} iterations done, policy version {}); `magail learner --resume` continues from it",
+        path.display(),
+        state.iteration,
+        state.version
+    );
+    Ok(state)
+}
+
+/// The training task: setup and BC (or the newest valid checkpoint with `--resume`), then one
+/// GAIL update per full batch, then the final evaluation. When `stop` turns true it abandons
+/// setup, BC, collection or the evaluation, lets an update in progress finish, writes a
+/// checkpoint of the last completed iteration and returns `Interrupted`.
 async fn training(
     shared: Arc<Shared>,
     cfg: TrainConfig,
     topts: TrainOptions,
     health: tonic_health::server::HealthReporter,
+    mut stop: watch::Receiver<bool>,
 ) -> Result<ServiceOutcome, ServiceError> {
     shared.set_phase(Phase::Pretraining);
     let o = topts.clone();
-    let (setup, policy, bc) = blocking(move || {
+    let started = blocking_or_stop(&mut stop, move || {
         let s = setup(cfg, &o, &mut log_progress)?;
-        let (p, bc) = pretrain(&s, &o.run_dir, &mut log_progress)?;
-        Ok::<_, TrainError>((s, p, bc))
+        let resumed = if o.resume {
+            resume(&s, &o.run_dir)?
+        } else {
+            None
+        };
+        let (state, bc) = match resumed {
+            Some((state, bc)) => (state, bc),
+            None => {
+                let (p, bc) = pretrain(&s, &o.run_dir, &mut log_progress)?;
+                (GailState::new(p, &s.cfg), Some(bc))
+            }
+        };
+        Ok::<_, TrainError>((s, state, bc))
     })
-    .await??;
+    .await?;
+    let Some(started) = started else {
+        tracing::info!("stopped before training started; nothing to checkpoint");
+        return Ok(ServiceOutcome::Interrupted { iterations: 0 });
+    };
+    let (setup, mut state, bc) = started?;
     let setup = Arc::new(setup);
     let gcfg = setup.cfg.gail.clone();
-    let mut state = GailState::new(policy, &setup.cfg);
+    let keep = setup.cfg.keep_checkpoints;
     let mut log = open_metrics_log(&topts.run_dir)?;
-    publish(&shared, Arc::new(state.policy.clone()), state.version).await?;
+    let mut iterations = state.iteration;
+    shared.iteration.store(iterations as u64, Ordering::Relaxed);
+    if iterations < gcfg.iterations {
+        publish(&shared, Arc::new(state.policy.clone()), state.version).await?;
+    } else {
+        *lock(&shared.policy) = Some((state.version, Arc::new(state.policy.clone())));
+        shared.version.store(state.version, Ordering::Release);
+    }
     health
         .set_service_status(SERVICE_NAME, tonic_health::ServingStatus::Serving)
         .await;
-    let mut iterations = 0;
-    for it in 0..gcfg.iterations {
+    let first = state.iteration;
+    for it in first..gcfg.iterations {
         let span = tracing::info_span!("iteration", n = it + 1, version = state.version);
         shared.set_phase(Phase::Collecting);
         let t0 = Instant::now();
@@ -478,6 +552,16 @@ async fn training(
             if held >= needed {
                 break;
             }
+            if *stop.borrow() {
+                shared.take_batch();
+                tracing::info!(
+                    "stopping during iteration {}: dropping the {held} collected episode(s) of version {}",
+                    it + 1,
+                    state.version
+                );
+                checkpoint_now(state, topts.run_dir.clone(), keep).await?;
+                return Ok(ServiceOutcome::Interrupted { iterations });
+            }
             if last_note.elapsed() > Duration::from_secs(15) {
                 tracing::info!(
                     "iteration {}: holding {held} of {needed} episodes of version {} from {} connected actor(s)",
@@ -487,7 +571,10 @@ async fn training(
                 );
                 last_note = Instant::now();
             }
-            let _ = tokio::time::timeout(Duration::from_secs(1), notified).await;
+            tokio::select! {
+                _ = tokio::time::timeout(Duration::from_secs(1), notified) => {}
+                _ = stop.wait_for(|s| *s) => {}
+            }
         }
         let collect_seconds = t0.elapsed().as_secs_f64();
         let trajs: Vec<magail_actor::Trajectory> = shared
@@ -499,15 +586,16 @@ async fn training(
         shared.set_phase(Phase::Training);
         let (s, d, dir) = (Arc::clone(&setup), topts.run_dir.clone(), it + 1);
         let inner = span.clone();
-        let (st, stats) = blocking(move || {
+        let (st, stats, checkpointed) = blocking(move || {
             let _entered = inner.enter();
             let mut state = state;
             let mut stats = gail_update(&mut state, &s.data, &s.cfg, &trajs);
             stats.rollout_seconds = collect_seconds;
-            if checkpoint_due(&s.cfg, dir) {
-                checkpoint(&d, &state, dir, s.cfg.keep_checkpoints)?;
+            let due = checkpoint_due(&s.cfg, dir);
+            if due {
+                checkpoint(&d, &state, s.cfg.keep_checkpoints)?;
             }
-            Ok::<_, TrainError>((state, stats))
+            Ok::<_, TrainError>((state, stats, due))
         })
         .await??;
         state = st;
@@ -537,6 +625,13 @@ async fn training(
             g.last = Some(stats);
         }
         shared.iteration.store(iterations as u64, Ordering::Relaxed);
+        if *stop.borrow() {
+            tracing::info!("stopping after finishing iteration {iterations}");
+            if !checkpointed {
+                checkpoint_now(state, topts.run_dir.clone(), keep).await?;
+            }
+            return Ok(ServiceOutcome::Interrupted { iterations });
+        }
         if iterations < gcfg.iterations {
             publish(&shared, Arc::new(state.policy.clone()), state.version)
                 .instrument(span)
@@ -557,7 +652,7 @@ async fn training(
     tracing::info!("training finished after {iterations} iterations; evaluating on held-out seeds");
     shared.set_phase(Phase::Training);
     let policy = state.policy;
-    let summary = blocking(move || {
+    let summary = blocking_or_stop(&mut stop, move || {
         let eval = evaluate(
             &variant_name(&topts),
             Agent::Policy(&policy),
@@ -566,9 +661,16 @@ async fn training(
             &setup.seeds,
             &setup.reference,
         )?;
-        finish(&setup, &topts, Some(bc), iterations, eval)
+        finish(&setup, &topts, bc, iterations, eval)
     })
-    .await??;
+    .await?;
+    let Some(summary) = summary else {
+        tracing::info!(
+            "stopped during the final evaluation; the checkpoint of iteration {iterations} is on disk"
+        );
+        return Ok(ServiceOutcome::Interrupted { iterations });
+    };
+    let summary = summary?;
     shared.set_phase(Phase::Finished);
     tracing::info!(
         "wrote {} ({} episodes, {:.1}s in all)",
