@@ -627,7 +627,12 @@ async fn training(
         shared.iteration.store(iterations as u64, Ordering::Relaxed);
         if *stop.borrow() {
             tracing::info!("stopping after finishing iteration {iterations}");
-            if !checkpointed {
+            if checkpointed {
+                tracing::info!(
+                    "the checkpoint of iteration {iterations} (policy version {}) is on disk; `magail learner --resume` continues from it",
+                    state.version
+                );
+            } else {
                 checkpoint_now(state, topts.run_dir.clone(), keep).await?;
             }
             return Ok(ServiceOutcome::Interrupted { iterations });

@@ -1,0 +1,320 @@
+//! Fault and shutdown tests of the distributed service with real `magail` processes on
+//! 127.0.0.1: an actor killed with SIGKILL mid-stream, the learner killed with SIGKILL
+//! mid-iteration and resumed on the same port, and a graceful SIGTERM. Every wait is bounded
+//! and every child is killed when a test fails.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::Path;
+use std::time::Duration;
+
+use common::*;
+use magail_proto::v1::Phase;
+
+/// Episodes per batch in these tests: enough that an iteration lasts a few tenths of a
+/// second with the tiny model, so a kill lands mid-iteration.
+const BATCH: u64 = 24;
+
+fn slow_config(dir: &Path) {
+    std::fs::write(
+        dir.join("slow.toml"),
+        format!("[gail]\nbatch_episodes = {BATCH}\n"),
+    )
+    .unwrap();
+}
+
+fn learner_args<'a>(iterations: &'a str, listen: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut v = vec![
+        "learner",
+        "--preset",
+        "tiny",
+        "--config",
+        "slow.toml",
+        "--iterations",
+        iterations,
+        "--run-dir",
+        "run",
+        "--listen",
+        listen,
+    ];
+    v.extend_from_slice(extra);
+    v
+}
+
+fn actor(name: &'static str, url: &str, dir: &Path) -> Proc {
+    Proc::spawn(
+        name,
+        &[
+            "actor",
+            "--learner",
+            url,
+            "--name",
+            name,
+            "--give-up-after",
+            "60",
+        ],
+        dir,
+        Some(TOKEN),
+    )
+}
+
+/// (iteration, version, episodes) of every line of `metrics.jsonl`.
+fn metrics_log(run: &Path) -> Vec<(u64, u64, u64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (
+                v["iteration"].as_u64().unwrap(),
+                v["version"].as_u64().unwrap(),
+                v["episodes"].as_u64().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// The policy version of the last "now acting with policy version N" line.
+fn acting_version(p: &Proc) -> u64 {
+    p.text()
+        .lines()
+        .filter_map(|l| l.split("now acting with policy version ").nth(1))
+        .next_back()
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(0)
+}
+
+#[tokio::test(flavor = "current_thread")]
+async fn an_actor_killed_mid_stream_is_survived_and_a_restarted_one_rejoins() {
+    let dir = tempfile::tempdir().unwrap();
+    slow_config(dir.path());
+    let iterations = 14u64;
+    let it = iterations.to_string();
+    let mut learner = Proc::spawn(
+        "learner",
+        &learner_args(&it, "127.0.0.1:0", &["--serve-after-training", "60"]),
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = learner.wait_line("listening on ", Duration::from_secs(30));
+    let url = format!("http://{addr}");
+    let mut c = client(&addr, Some(TOKEN)).await;
+    let mut a1 = actor("actor-1", &url, dir.path());
+    let mut a2 = actor("actor-2", &url, dir.path());
+    let s = wait_status(&mut c, Duration::from_secs(40), "version 3", |s| {
+        s.policy_version >= 3
+    })
+    .await;
+    // Both are streaming all the time (the batch is never full for long): SIGKILL one.
+    assert!(a1.running() && a2.running());
+    a1.kill9();
+    let killed_at = s.policy_version;
+    let s = wait_status(
+        &mut c,
+        Duration::from_secs(40),
+        "two more versions with one actor",
+        |s| s.policy_version >= killed_at + 2 || s.phase() == Phase::Finished,
+    )
+    .await;
+    assert_ne!(s.phase(), Phase::Finished, "trained too fast for the test");
+    let current = s.policy_version;
+    // A restarted actor rejoins and is sent the current snapshot.
+    let a1b = actor("actor-1b", &url, dir.path());
+    a1b.wait_text("now acting with policy version", Duration::from_secs(20));
+    assert!(
+        acting_version(&a1b) >= current,
+        "the restarted actor got version {} but {current} was current:\n{}",
+        acting_version(&a1b),
+        a1b.text()
+    );
+    let done = wait_status(&mut c, Duration::from_secs(90), "training finished", |s| {
+        s.phase() == Phase::Finished
+    })
+    .await;
+    assert_eq!(done.iteration, iterations);
+    // Nothing counted twice, nothing lost: every accepted episode was trained exactly once.
+    let log = metrics_log(&dir.path().join("run"));
+    let trained: u64 = log.iter().map(|(_, _, e)| e).sum();
+    let counters = done.counters.unwrap();
+    assert_eq!(counters.accepted, trained, "{counters:?}");
+    assert_eq!(trained, iterations * BATCH);
+    assert_eq!(
+        log.iter().map(|(_, v, _)| *v).collect::<Vec<_>>(),
+        (1..=iterations).collect::<Vec<_>>()
+    );
+    let mut a1b = a1b;
+    for a in [&mut a2, &mut a1b] {
+        let st = a.wait_exit(Duration::from_secs(20));
+        assert!(st.success(), "{} failed:\n{}", a.name, a.text());
+        assert!(
+            a.text().contains("the learner said goodbye"),
+            "{}",
+            a.text()
+        );
+    }
+    drop(c);
+    learner.terminate();
+    let st = learner.wait_exit(Duration::from_secs(15));
+    assert!(st.success(), "learner:\n{}", learner.text());
+}
+
+#[tokio::test(flavor = "current_thread")]
+async fn a_learner_killed_mid_iteration_resumes_on_the_same_port_and_actors_reconnect() {
+    let dir = tempfile::tempdir().unwrap();
+    slow_config(dir.path());
+    let iterations = 12u64;
+    let it = iterations.to_string();
+    let mut l1 = Proc::spawn(
+        "learner",
+        &learner_args(&it, "127.0.0.1:0", &[]),
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = l1.wait_line("listening on ", Duration::from_secs(30));
+    let url = format!("http://{addr}");
+    let mut c = client(&addr, Some(TOKEN)).await;
+    let mut actors = [
+        actor("actor-1", &url, dir.path()),
+        actor("actor-2", &url, dir.path()),
+    ];
+    let s = wait_status(&mut c, Duration::from_secs(40), "version 4", |s| {
+        s.policy_version >= 4
+    })
+    .await;
+    assert_ne!(s.phase(), Phase::Finished);
+    l1.kill9();
+    drop(c);
+    // The actors back off and retry; neither exits.
+    for a in &actors {
+        a.wait_text("lost the learner", Duration::from_secs(10));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    for a in &mut actors {
+        assert!(a.running(), "{} exited:\n{}", a.name, a.text());
+    }
+    // Same port, same run directory, --resume.
+    let mut l2 = Proc::spawn(
+        "learner-resumed",
+        &learner_args(&it, &addr, &["--resume", "--serve-after-training", "60"]),
+        dir.path(),
+        Some(TOKEN),
+    );
+    let again = l2.wait_line("listening on ", Duration::from_secs(30));
+    assert_eq!(again, addr);
+    l2.wait_text("resuming from", Duration::from_secs(30));
+    let line = l2
+        .text()
+        .lines()
+        .find(|l| l.contains("resuming from"))
+        .unwrap()
+        .to_string();
+    // "...: K iterations done, policy version V"
+    let k: u64 = line
+        .split(": ")
+        .last()
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("cannot read the resume line {line:?}"));
+    assert!(
+        line.contains(&format!("policy version {}", k + 1)),
+        "{line}"
+    );
+    assert!(k >= 2, "resumed from iteration {k}: {line}");
+    let mut c = client(&addr, Some(TOKEN)).await;
+    let done = wait_status(&mut c, Duration::from_secs(90), "training finished", |s| {
+        s.phase() == Phase::Finished
+    })
+    .await;
+    assert_eq!(done.iteration, iterations);
+    // Version numbering continued: one line per iteration, versions 1..=N without a gap or a
+    // repeat, and the resumed learner accepted exactly the episodes it trained.
+    let log = metrics_log(&dir.path().join("run"));
+    assert_eq!(
+        log.iter().map(|(i, v, _)| (*i, *v)).collect::<Vec<_>>(),
+        (0..iterations).map(|i| (i, i + 1)).collect::<Vec<_>>()
+    );
+    let counters = done.counters.unwrap();
+    assert_eq!(counters.accepted, (iterations - k) * BATCH, "{counters:?}");
+    for a in &mut actors {
+        let st = a.wait_exit(Duration::from_secs(20));
+        let t = a.text();
+        assert!(st.success(), "{} failed:\n{t}", a.name);
+        assert!(
+            t.matches("joined the learner").count() >= 2,
+            "{} never rejoined:\n{t}",
+            a.name
+        );
+        assert!(
+            t.contains(&format!("now acting with policy version {}", k + 1)),
+            "{} never got the resumed version {}:\n{t}",
+            a.name,
+            k + 1
+        );
+    }
+    drop(c);
+    l2.terminate();
+    let st = l2.wait_exit(Duration::from_secs(15));
+    assert!(st.success(), "learner:\n{}", l2.text());
+}
+
+#[tokio::test(flavor = "current_thread")]
+async fn sigterm_checkpoints_says_goodbye_and_everyone_exits_0() {
+    let dir = tempfile::tempdir().unwrap();
+    slow_config(dir.path());
+    let mut learner = Proc::spawn(
+        "learner",
+        &learner_args("500", "127.0.0.1:0", &[]),
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = learner.wait_line("listening on ", Duration::from_secs(30));
+    let url = format!("http://{addr}");
+    let mut c = client(&addr, Some(TOKEN)).await;
+    let mut actors = [
+        actor("actor-1", &url, dir.path()),
+        actor("actor-2", &url, dir.path()),
+    ];
+    let mut third = actor("actor-3", &url, dir.path());
+    wait_status(&mut c, Duration::from_secs(40), "version 3", |s| {
+        s.policy_version >= 3
+    })
+    .await;
+    // An actor's own SIGTERM: it leaves and exits 0.
+    third.terminate();
+    let st = third.wait_exit(Duration::from_secs(15));
+    assert!(st.success(), "actor-3:\n{}", third.text());
+    // The learner's SIGTERM: checkpoint, goodbye, exit 0. (The test's own client goes first:
+    // this thread blocks below, so its connection could not answer the server's GOAWAY.)
+    drop(c);
+    learner.terminate();
+    let st = learner.wait_exit(Duration::from_secs(30));
+    let t = learner.text();
+    assert!(st.success(), "learner:\n{t}");
+    let n: u64 = t
+        .lines()
+        .find_map(|l| l.strip_prefix("stopped after "))
+        .and_then(|r| r.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no `stopped after N iterations` line:\n{t}"));
+    assert!(n >= 2, "{t}");
+    assert!(
+        t.contains("`magail learner --resume` continues from it"),
+        "{t}"
+    );
+    let ckpt = dir
+        .path()
+        .join(format!("run/checkpoints/ckpt-{n:06}.safetensors"));
+    let snap =
+        magail_model::snapshot::Snapshot::from_bytes(&std::fs::read(&ckpt).unwrap()).unwrap();
+    assert_eq!(snap.version, n + 1, "the checkpoint holds the next version");
+    for a in &mut actors {
+        let st = a.wait_exit(Duration::from_secs(15));
+        let at = a.text();
+        assert!(st.success(), "{} failed:\n{at}", a.name);
+        assert!(
+            at.contains("the learner said goodbye: the learner is shutting down"),
+            "{at}"
+        );
+    }
+}
