@@ -124,6 +124,9 @@ pub struct ActorOptions {
     pub give_up_after: Option<Duration>,
     /// Seeds the jitter and the action noise (with the actor id).
     pub seed: u64,
+    /// PEM certificate(s) of the authority that signed the learner's TLS certificate; the
+    /// learner URL must then be `https://`. `None`: plaintext.
+    pub tls_ca: Option<Vec<u8>>,
 }
 
 impl Default for ActorOptions {
@@ -137,6 +140,30 @@ impl Default for ActorOptions {
             max_backoff: Duration::from_secs(10),
             give_up_after: Some(Duration::from_secs(300)),
             seed: 0,
+            tls_ca: None,
+        }
+    }
+}
+
+/// The endpoint of `url`, with TLS trusting `tls_ca` (PEM) when given. Shared by the actor
+/// and `magail eval --remote`.
+pub fn learner_endpoint(url: &str, tls_ca: Option<&[u8]>) -> Result<Endpoint, String> {
+    let endpoint =
+        Endpoint::from_shared(url.to_string()).map_err(|e| format!("learner URL {url:?}: {e}"))?;
+    match tls_ca {
+        None => Ok(endpoint),
+        Some(ca) => {
+            if !url.starts_with("https://") {
+                return Err(format!(
+                    "with a TLS CA the learner URL must start with https:// (got {url:?})"
+                ));
+            }
+            endpoint
+                .tls_config(
+                    tonic::transport::ClientTlsConfig::new()
+                        .ca_certificate(tonic::transport::Certificate::from_pem(ca)),
+                )
+                .map_err(|e| format!("TLS configuration for {url}: {e}"))
         }
     }
 }
@@ -301,8 +328,8 @@ pub async fn run(
     }
     let auth = ClientAuth::new(opts.auth_token.as_deref())
         .map_err(|e| ActorError::Options(e.to_string()))?;
-    let endpoint = Endpoint::from_shared(opts.learner.clone())
-        .map_err(|e| ActorError::Options(format!("learner URL {:?}: {e}", opts.learner)))?
+    let endpoint = learner_endpoint(&opts.learner, opts.tls_ca.as_deref())
+        .map_err(ActorError::Options)?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(20))

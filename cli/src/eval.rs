@@ -38,6 +38,10 @@ pub struct EvalArgs {
     /// With --remote: the learner's shared token (or set MAGAIL_TOKEN).
     #[arg(long, env = "MAGAIL_TOKEN", hide_env_values = true)]
     pub auth_token: Option<String>,
+    /// With --remote: PEM file of the CA that signed the learner's TLS certificate (the URL
+    /// is then `https://...`).
+    #[arg(long, requires = "remote")]
+    pub tls_ca: Option<PathBuf>,
 }
 
 /// `magail eval --remote`: the client of the learner's Evaluate RPC.
@@ -68,8 +72,15 @@ fn run_remote(args: &EvalArgs, url: &str) -> Result<()> {
         .build()
         .context("cannot start the async runtime")?;
     let response = rt.block_on(async {
-        let endpoint = tonic::transport::Endpoint::from_shared(url.to_string())
-            .with_context(|| format!("{url} is not a valid learner URL"))?
+        let ca = match &args.tls_ca {
+            Some(p) => Some(
+                std::fs::read(p)
+                    .with_context(|| format!("cannot read the TLS CA {}", p.display()))?,
+            ),
+            None => None,
+        };
+        let endpoint = magail_actor::client::learner_endpoint(url, ca.as_deref())
+            .map_err(|e| anyhow!(e))?
             .connect_timeout(std::time::Duration::from_secs(10));
         let channel = endpoint
             .connect()

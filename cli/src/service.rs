@@ -73,6 +73,18 @@ pub struct LearnerArgs {
     /// numbering, optimiser and RNG state); corrupt checkpoints are skipped with a warning.
     #[arg(long)]
     pub resume: bool,
+    /// Serve TLS with this PEM certificate chain (needs --tls-key).
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Most episodes one Evaluate request may ask for.
+    #[arg(long, default_value_t = 50)]
+    pub max_eval_episodes: u32,
+    /// Evaluations running at once; more are refused with RESOURCE_EXHAUSTED.
+    #[arg(long, default_value_t = 1)]
+    pub eval_concurrency: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -98,6 +110,10 @@ pub struct ActorArgs {
     /// Seed of the reconnect jitter and action noise (mixed with the process id).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// PEM file of the CA that signed the learner's TLS certificate (the learner URL is then
+    /// `https://...`).
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -198,6 +214,16 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
     opts.auth_token = token(args.auth_token);
     opts.max_actors = args.max_actors;
     opts.eval_threads = args.eval_threads;
+    opts.max_eval_episodes = args.max_eval_episodes;
+    opts.eval_concurrency = args.eval_concurrency;
+    if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
+        opts.tls = Some(service::TlsIdentity {
+            cert_pem: std::fs::read(cert)
+                .with_context(|| format!("cannot read the TLS certificate {}", cert.display()))?,
+            key_pem: std::fs::read(key)
+                .with_context(|| format!("cannot read the TLS key {}", key.display()))?,
+        });
+    }
     opts.serve_after_training = Duration::from_secs(args.serve_after_training);
     let rt = runtime()?;
     let outcome = rt.block_on(async {
@@ -240,6 +266,13 @@ pub fn actor(args: ActorArgs) -> Result<()> {
         lockstep: args.lockstep,
         give_up_after: (args.give_up_after > 0).then(|| Duration::from_secs(args.give_up_after)),
         seed: args.seed,
+        tls_ca: match &args.tls_ca {
+            Some(p) => Some(
+                std::fs::read(p)
+                    .with_context(|| format!("cannot read the TLS CA {}", p.display()))?,
+            ),
+            None => None,
+        },
         ..ActorOptions::default()
     };
     let rt = runtime()?;

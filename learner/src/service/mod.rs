@@ -87,6 +87,9 @@ pub struct ServiceOptions {
     pub metrics_addr: Option<SocketAddr>,
     /// Shared token required from every caller of `magail.v1.Learner`.
     pub auth_token: Option<String>,
+    /// Serve TLS with this certificate chain and private key (both PEM); `None` serves
+    /// plaintext HTTP/2.
+    pub tls: Option<TlsIdentity>,
     /// Most actors registered at once.
     pub max_actors: usize,
     /// Evaluations running at once, and the threads of their pool.
@@ -108,6 +111,7 @@ impl ServiceOptions {
             listen,
             metrics_addr: None,
             auth_token: None,
+            tls: None,
             max_actors: 256,
             eval_concurrency: 1,
             eval_threads: 1,
@@ -115,6 +119,42 @@ impl ServiceOptions {
             linger: Duration::from_secs(5),
             serve_after_training: Duration::ZERO,
         }
+    }
+}
+
+/// The learner's TLS identity: certificate chain and private key, PEM.
+#[derive(Clone)]
+pub struct TlsIdentity {
+    pub cert_pem: Vec<u8>,
+    pub key_pem: Vec<u8>,
+}
+
+impl std::fmt::Debug for TlsIdentity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never print key material.
+        f.debug_struct("TlsIdentity")
+            .field("cert_pem", &format_args!("{} bytes", self.cert_pem.len()))
+            .field("key_pem", &"<redacted>")
+            .finish()
+    }
+}
+
+fn server_builder(tls: Option<&TlsIdentity>) -> Result<tonic::transport::Server, ServiceError> {
+    let builder = tonic::transport::Server::builder();
+    match tls {
+        None => Ok(builder),
+        Some(t) => builder
+            .tls_config(tonic::transport::ServerTlsConfig::new().identity(
+                tonic::transport::Identity::from_pem(&t.cert_pem, &t.key_pem),
+            ))
+            .map_err(|e| {
+                ServiceError::Options(format!(
+                    "the TLS certificate or key is not usable: {e}{}",
+                    std::error::Error::source(&e)
+                        .map(|s| format!(" ({s})"))
+                        .unwrap_or_default()
+                ))
+            }),
     }
 }
 
@@ -165,6 +205,8 @@ pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner
     }
     let auth = ServerAuth::new(opts.auth_token.as_deref())
         .map_err(|e| ServiceError::Options(format!("auth token: {e}")))?;
+    // Refuse an unusable certificate or key before anything listens.
+    server_builder(opts.tls.as_ref())?;
     let grpc = tokio::net::TcpListener::bind(opts.listen)
         .await
         .map_err(|source| ServiceError::Bind {
@@ -283,8 +325,9 @@ impl BoundLearner {
         .max_decoding_message_size(shared.max_message_bytes);
         let svc = tonic::service::interceptor::InterceptedService::new(svc, auth);
         let (stop_server_tx, mut stop_server_rx) = watch::channel(false);
+        let builder = server_builder(opts.tls.as_ref())?;
         let server = tokio::spawn(
-            tonic::transport::Server::builder()
+            builder
                 .http2_keepalive_interval(Some(Duration::from_secs(30)))
                 .add_service(health)
                 .add_service(reflection)
@@ -296,7 +339,14 @@ impl BoundLearner {
                     },
                 ),
         );
-        tracing::info!("learner serving magail.v1.Learner, health and reflection on {addr}");
+        tracing::info!(
+            "learner serving magail.v1.Learner, health and reflection on {addr} ({})",
+            if opts.tls.is_some() {
+                "TLS"
+            } else {
+                "plaintext; no TLS"
+            }
+        );
         let metrics_task = metrics.map(|(listener, a)| {
             tracing::info!("metrics at http://{a}/metrics");
             let s = Arc::clone(&shared);
