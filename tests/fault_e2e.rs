@@ -318,3 +318,48 @@ async fn sigterm_checkpoints_says_goodbye_and_everyone_exits_0() {
         );
     }
 }
+
+#[test]
+fn bench_load_acknowledges_every_episode_and_the_learner_stays_responsive() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_magail"))
+        .args([
+            "bench",
+            "load",
+            "--clients",
+            "6",
+            "--seconds",
+            "3",
+            "--json",
+            "load.json",
+        ])
+        .current_dir(dir.path())
+        .env_remove("MAGAIL_TOKEN")
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{text}");
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("load.json")).unwrap()).unwrap();
+    let n = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k} in {r}"));
+    let rejected: u64 = r["rejected"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(n("unacknowledged"), 0, "{r}");
+    assert_eq!(n("sent"), n("accepted") + rejected, "{r}");
+    assert_eq!(n("accepted"), n("learner_accepted"), "{r}");
+    assert!(n("accepted") > 0 && n("sent_invalid") > 0, "{r}");
+    for reason in ["NON_FINITE", "BAD_DIMENSIONS", "UNKNOWN_ACTOR"] {
+        assert!(
+            r["rejected"][reason].as_u64().unwrap_or(0) > 0,
+            "{reason}: {r}"
+        );
+    }
+    assert!(n("health_checks") > 0 && n("metrics_scrapes") > 0, "{r}");
+    assert!(r["health_max_ms"].as_f64().unwrap() < 1000.0, "{r}");
+    assert!(r["peak_rss_mb"].as_f64().unwrap() > 0.0, "{r}");
+}

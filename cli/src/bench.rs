@@ -28,6 +28,9 @@ pub enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// A load generator against a real learner: concurrent actor connections streaming valid
+    /// and malformed episodes; reports throughput, ack latency, responsiveness and peak RSS.
+    Load(crate::load::LoadArgs),
     /// Policy steps per second per core and the global-memory read rate against plain gemm.
     Model {
         /// Size presets to measure.
@@ -174,6 +177,7 @@ fn bench_model(
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
+        BenchCommand::Load(args) => crate::load::run(args),
         BenchCommand::Model {
             presets,
             batch,
