@@ -97,6 +97,8 @@ async fn tls_learner_serves_trusted_clients_only_and_enforces_evaluate_limits() 
             "40",
             "--eval-concurrency",
             "1",
+            "--metrics-addr",
+            "127.0.0.1:0",
             "--serve-after-training",
             "60",
         ],
@@ -104,8 +106,16 @@ async fn tls_learner_serves_trusted_clients_only_and_enforces_evaluate_limits() 
         Some(TOKEN),
     );
     let addr = learner.wait_line("listening on ", Duration::from_secs(30));
+    let metrics = learner.wait_line("metrics on http://", Duration::from_secs(5));
+    let metrics = metrics.trim_end_matches("/metrics").to_string();
     let url = format!("https://{addr}");
     learner.wait_text("(TLS)", Duration::from_secs(5));
+    // Nothing listens but the two configured addresses.
+    if std::path::Path::new("/proc/net/tcp").exists() {
+        let mut want = vec![addr.clone(), metrics.clone()];
+        want.sort();
+        assert_eq!(learner.listening(), want);
+    }
 
     // Plaintext to the TLS port fails; so does TLS trusting another CA.
     let plain = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))

@@ -110,6 +110,9 @@ async fn an_actor_killed_mid_stream_is_survived_and_a_restarted_one_rejoins() {
     assert!(a1.running() && a2.running());
     a1.kill9();
     let killed_at = s.policy_version;
+    // The learner notices the broken stream; a message cut off mid-way never becomes an
+    // episode (only whole, validated messages are acknowledged or held).
+    learner.wait_text("broke off", Duration::from_secs(10));
     let s = wait_status(
         &mut c,
         Duration::from_secs(40),
@@ -280,8 +283,8 @@ async fn sigterm_checkpoints_says_goodbye_and_everyone_exits_0() {
         s.policy_version >= 3
     })
     .await;
-    // An actor's own SIGTERM: it leaves and exits 0.
-    third.terminate();
+    // An actor's own Ctrl-C (SIGINT): it leaves and exits 0.
+    third.signal("-INT");
     let st = third.wait_exit(Duration::from_secs(15));
     assert!(st.success(), "actor-3:\n{}", third.text());
     // The learner's SIGTERM: checkpoint, goodbye, exit 0. (The test's own client goes first:

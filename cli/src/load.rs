@@ -38,6 +38,10 @@ pub struct LoadArgs {
     /// Configuration preset of the learner under load.
     #[arg(long, default_value = "tiny")]
     pub preset: String,
+    /// TOML file overriding preset values of the learner (e.g. `[bc] epochs = 1` to reach
+    /// the load phase sooner).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Run directory of the learner (default: a fresh directory under the system temp dir,
     /// removed afterwards).
     #[arg(long)]
@@ -70,6 +74,10 @@ pub struct LoadReport {
     pub metrics_max_ms: f64,
     pub probe_failures: u64,
     pub peak_rss_mb: f64,
+    /// The learner's resident set when the clients started (after setup and BC).
+    pub rss_at_start_mb: f64,
+    /// ... and when they stopped.
+    pub rss_at_end_mb: f64,
     pub client_errors: Vec<String>,
 }
 
@@ -427,7 +435,7 @@ fn print_report(r: &LoadReport) {
         r.learner_iterations
     );
     println!(
-        "ack latency p50 {:.1} ms, p99 {:.1} ms; health max {:.1} ms over {} checks, /metrics max {:.1} ms over {} scrapes, {} probe failures; learner peak RSS {:.1} MiB",
+        "ack latency p50 {:.1} ms, p99 {:.1} ms; health max {:.1} ms over {} checks, /metrics max {:.1} ms over {} scrapes, {} probe failures; learner RSS {:.1} MiB at the start, {:.1} MiB at the end, peak {:.1} MiB",
         r.ack_p50_ms,
         r.ack_p99_ms,
         r.health_max_ms,
@@ -435,6 +443,8 @@ fn print_report(r: &LoadReport) {
         r.metrics_max_ms,
         r.metrics_scrapes,
         r.probe_failures,
+        r.rss_at_start_mb,
+        r.rss_at_end_mb,
         r.peak_rss_mb
     );
     for e in &r.client_errors {
@@ -446,15 +456,13 @@ async fn load(args: &LoadArgs, run_dir: &Path) -> Result<LoadReport> {
     let exe = std::env::current_exe().context("cannot find this executable")?;
     let log = std::fs::File::create(run_dir.join("learner.log"))
         .with_context(|| format!("cannot create {}", run_dir.join("learner.log").display()))?;
-    let mut child = tokio::process::Command::new(exe)
-        .args([
-            "learner",
-            "--preset",
-            &args.preset,
-            "--iterations",
-            "1000000",
-            "--run-dir",
-        ])
+    let mut cmd = tokio::process::Command::new(exe);
+    cmd.args(["learner", "--preset", &args.preset]);
+    if let Some(c) = &args.config {
+        cmd.arg("--config").arg(c);
+    }
+    let mut child = cmd
+        .args(["--iterations", "1000000", "--run-dir"])
         .arg(run_dir.join("run"))
         .args([
             "--listen",
@@ -508,7 +516,8 @@ async fn load(args: &LoadArgs, run_dir: &Path) -> Result<LoadReport> {
         .await
         .with_context(|| format!("cannot reach the learner at {addr}"))?;
     let mut status = LearnerClient::new(channel.clone());
-    let deadline = Instant::now() + Duration::from_secs(120);
+    // Setup and BC pretraining come first (seconds for `tiny`, minutes for `quick`).
+    let deadline = Instant::now() + Duration::from_secs(1800);
     let first = loop {
         let s = status
             .status(v1::StatusRequest {})
@@ -518,7 +527,7 @@ async fn load(args: &LoadArgs, run_dir: &Path) -> Result<LoadReport> {
             break s.into_inner();
         }
         if Instant::now() > deadline {
-            bail!("the learner published no policy within 120 s");
+            bail!("the learner published no policy within 30 min");
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
@@ -526,6 +535,7 @@ async fn load(args: &LoadArgs, run_dir: &Path) -> Result<LoadReport> {
         "learner {addr} (pid {pid}) serving policy version {}; {} clients streaming for {}s",
         first.policy_version, args.clients, args.seconds
     );
+    let rss_at_start = rss_mib(pid).map_or(0.0, |(_, rss)| rss);
     let stop = Arc::new(AtomicBool::new(false));
     let probes = tokio::spawn(monitor(
         channel.clone(),
@@ -549,9 +559,12 @@ async fn load(args: &LoadArgs, run_dir: &Path) -> Result<LoadReport> {
     let t0 = Instant::now();
     tokio::time::sleep(Duration::from_secs(args.seconds)).await;
     stop.store(true, Ordering::Relaxed);
+    let rss_at_end = rss_mib(pid).map_or(0.0, |(_, rss)| rss);
     let mut report = LoadReport {
         clients: args.clients,
         seconds: t0.elapsed().as_secs_f64(),
+        rss_at_start_mb: rss_at_start,
+        rss_at_end_mb: rss_at_end,
         ..LoadReport::default()
     };
     let mut latencies = Vec::new();

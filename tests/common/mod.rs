@@ -107,9 +107,60 @@ impl Proc {
     }
 
     pub fn terminate(&self) {
+        self.signal("-TERM");
+    }
+
+    /// Sends a signal by name, e.g. `-INT` (what Ctrl-C sends).
+    pub fn signal(&self, sig: &str) {
         let _ = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
+            .args([sig, &self.child.id().to_string()])
             .status();
+    }
+
+    /// The TCP addresses this process listens on (Linux: its socket inodes in /proc/PID/fd
+    /// matched against the LISTEN rows of /proc/net/tcp and tcp6), as `ip:port` strings.
+    pub fn listening(&self) -> Vec<String> {
+        let pid = self.child.id();
+        let inodes: Vec<String> = std::fs::read_dir(format!("/proc/{pid}/fd"))
+            .map(|rd| {
+                rd.filter_map(|e| e.ok())
+                    .filter_map(|e| std::fs::read_link(e.path()).ok())
+                    .filter_map(|l| {
+                        l.to_str()
+                            .and_then(|s| s.strip_prefix("socket:["))
+                            .map(|s| s.trim_end_matches(']').to_string())
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let mut out = Vec::new();
+        for table in ["/proc/net/tcp", "/proc/net/tcp6"] {
+            let Ok(text) = std::fs::read_to_string(table) else {
+                continue;
+            };
+            for row in text.lines().skip(1) {
+                let f: Vec<&str> = row.split_whitespace().collect();
+                if f.len() < 10 || f[3] != "0A" || !inodes.iter().any(|i| i == f[9]) {
+                    continue;
+                }
+                out.push(decode_proc_addr(f[1]));
+            }
+        }
+        out.sort();
+        out
+    }
+}
+
+/// `0100007F:1F90` (little-endian IPv4 hex, port hex) → `127.0.0.1:8080`; IPv6 rows are
+/// rendered as the hex they are.
+fn decode_proc_addr(s: &str) -> String {
+    let (ip, port) = s.split_once(':').unwrap_or((s, "0"));
+    let port = u16::from_str_radix(port, 16).unwrap_or(0);
+    if ip.len() == 8 {
+        let v = u32::from_str_radix(ip, 16).unwrap_or(0).to_le_bytes();
+        format!("{}.{}.{}.{}:{port}", v[0], v[1], v[2], v[3])
+    } else {
+        format!("[{ip}]:{port}")
     }
 }
 

@@ -161,19 +161,31 @@ impl Learner for LearnerService {
         tokio::spawn(
             async move {
                 let mut guard: Option<StreamGuard> = None;
+                let mut actor = None;
                 while let Some(item) = inbound.next().await {
                     let msg = match item {
                         Ok(msg) => msg,
                         Err(status) => {
                             // E.g. OUT_OF_RANGE for a message over the decoding limit, or the
                             // actor vanished mid-message: its partial episode is simply gone.
-                            tracing::debug!("a trajectory stream ended: {}", status.message());
+                            match actor {
+                                Some(id) => tracing::info!(
+                                    actor = id,
+                                    "the trajectory stream of actor {id} broke off ({}); an episode it was in the middle of sending is dropped",
+                                    status.message()
+                                ),
+                                None => tracing::info!(
+                                    "a trajectory stream broke off before its first episode ({})",
+                                    status.message()
+                                ),
+                            }
                             let _ = tx.send(Err(status)).await;
                             break;
                         }
                     };
                     if guard.is_none() {
                         guard = Some(StreamGuard::open(&shared, msg.actor_id));
+                        actor = Some(msg.actor_id);
                     }
                     let t0 = Instant::now();
                     let ack = shared.receive(msg);
