@@ -146,6 +146,22 @@ fn issue_6_same_seed_gives_the_same_tables_and_a_rerun_reuses_trained_methods() 
     let t = report(tmp.path(), "a");
     assert!(t.contains("1 trained now, 8 reused"), "{t}");
     assert!(t.contains("eval-frames.csv"), "the reason is named: {t}");
+    assert!(t.contains("resuming"), "{t}");
+    assert_eq!(tables(&tmp.path().join("a")), first);
+    // An interrupted GAIL run (no eval.json, newest checkpoint lost) continues from the
+    // checkpoint before it, and resumption is exact: the same tables.
+    let run = tmp.path().join("a/gail-gru");
+    std::fs::remove_file(run.join("eval.json")).expect("rm eval");
+    let mut ckpts: Vec<_> = std::fs::read_dir(run.join("checkpoints"))
+        .expect("ckpts")
+        .map(|e| e.expect("entry").path())
+        .collect();
+    ckpts.sort();
+    assert!(ckpts.len() >= 2, "{ckpts:?}");
+    std::fs::remove_file(ckpts.last().expect("newest")).expect("rm ckpt");
+    let t = report(tmp.path(), "a");
+    assert!(t.contains("1 trained now, 8 reused"), "{t}");
+    assert!(t.contains("resuming from"), "{t}");
     assert_eq!(tables(&tmp.path().join("a")), first);
     // Another seed is another experiment.
     let o = magail(

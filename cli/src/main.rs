@@ -5,6 +5,7 @@ mod config;
 mod demos;
 mod eval;
 mod figures;
+mod load;
 mod report;
 mod service;
 mod train;

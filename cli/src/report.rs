@@ -82,6 +82,7 @@ impl Method {
             no_reward_aug: self.no_reward_aug,
             no_local_memory: self.no_local_memory,
             no_global_memory: self.no_global_memory,
+            resume: false,
         }
     }
 }
@@ -298,7 +299,7 @@ fn train_or_reuse(
     demos: &Path,
 ) -> Result<MethodResult> {
     let dir = out.join(m.variant);
-    let opts = m.options(dir.clone(), demos.to_path_buf());
+    let mut opts = m.options(dir.clone(), demos.to_path_buf());
     debug_assert_eq!(variant_name(&opts), m.variant);
     let resolved = cfg.clone().for_algo(
         m.algo,
@@ -319,13 +320,26 @@ fn train_or_reuse(
                 return Ok(r);
             }
             Err(why) => {
-                tracing::info!(
-                    "{}: {} cannot be reused ({why}); training again",
-                    m.label,
-                    dir.display()
-                );
-                std::fs::remove_dir_all(&dir)
-                    .with_context(|| format!("cannot clear {}", dir.display()))?;
+                let same_config =
+                    std::fs::read_to_string(dir.join("config.json")).is_ok_and(|c| c == expected);
+                if same_config && m.algo.is_gail() {
+                    // An interrupted (or damaged) GAIL run of this very config continues from
+                    // its newest valid checkpoint; resumption is exact, so the tables are too.
+                    tracing::info!(
+                        "{}: {} is not finished ({why}); resuming it",
+                        m.label,
+                        dir.display()
+                    );
+                    opts.resume = true;
+                } else {
+                    tracing::info!(
+                        "{}: {} cannot be reused ({why}); training again",
+                        m.label,
+                        dir.display()
+                    );
+                    std::fs::remove_dir_all(&dir)
+                        .with_context(|| format!("cannot clear {}", dir.display()))?;
+                }
             }
         }
     }

@@ -73,6 +73,22 @@ pub struct LearnerArgs {
     /// print what would run, and exit without listening or writing anything.
     #[arg(long)]
     pub check: bool,
+    /// Continue from the newest valid checkpoint in the run directory (same version
+    /// numbering, optimiser and RNG state); corrupt checkpoints are skipped with a warning.
+    #[arg(long)]
+    pub resume: bool,
+    /// Serve TLS with this PEM certificate chain (needs --tls-key).
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Most episodes one Evaluate request may ask for.
+    #[arg(long, default_value_t = 50)]
+    pub max_eval_episodes: u32,
+    /// Evaluations running at once; more are refused with RESOURCE_EXHAUSTED.
+    #[arg(long, default_value_t = 1)]
+    pub eval_concurrency: usize,
 }
 
 #[derive(Debug, clap::Args)]
@@ -102,6 +118,10 @@ pub struct ActorArgs {
     /// without connecting or listening.
     #[arg(long)]
     pub check: bool,
+    /// PEM file of the CA that signed the learner's TLS certificate (the learner URL is then
+    /// `https://...`).
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -195,12 +215,23 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
         no_reward_aug: false,
         no_local_memory: false,
         no_global_memory: false,
+        resume: args.resume,
     };
     let mut opts = ServiceOptions::new(train, args.listen);
     opts.metrics_addr = args.metrics_addr;
     opts.auth_token = token(args.auth_token);
     opts.max_actors = args.max_actors;
     opts.eval_threads = args.eval_threads;
+    opts.max_eval_episodes = args.max_eval_episodes;
+    opts.eval_concurrency = args.eval_concurrency;
+    if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
+        opts.tls = Some(service::TlsIdentity {
+            cert_pem: std::fs::read(cert)
+                .with_context(|| format!("cannot read the TLS certificate {}", cert.display()))?,
+            key_pem: std::fs::read(key)
+                .with_context(|| format!("cannot read the TLS key {}", key.display()))?,
+        });
+    }
     opts.serve_after_training = Duration::from_secs(args.serve_after_training);
     if args.check {
         return check_learner(&cfg, &opts, &args.preset, args.config.as_deref());
@@ -286,6 +317,13 @@ pub fn actor(args: ActorArgs) -> Result<()> {
         lockstep: args.lockstep,
         give_up_after: (args.give_up_after > 0).then(|| Duration::from_secs(args.give_up_after)),
         seed: args.seed,
+        tls_ca: match &args.tls_ca {
+            Some(p) => Some(
+                std::fs::read(p)
+                    .with_context(|| format!("cannot read the TLS CA {}", p.display()))?,
+            ),
+            None => None,
+        },
         ..ActorOptions::default()
     };
     client::check_options(&opts).map_err(|e| anyhow!(e))?;
