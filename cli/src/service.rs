@@ -147,9 +147,10 @@ pub struct LaunchArgs {
     /// GAIL iterations (overrides the config).
     #[arg(long)]
     pub iterations: Option<usize>,
-    /// Episodes each actor steps in lockstep.
-    #[arg(long, default_value_t = 2)]
-    pub lockstep: usize,
+    /// Episodes each actor steps in lockstep (default: the GAIL batch split evenly over the
+    /// actors, so each iteration's batch is one lockstep round per actor).
+    #[arg(long)]
+    pub lockstep: Option<usize>,
     /// Where the learner serves `/metrics` (default: an ephemeral loopback port).
     #[arg(long, default_value = "127.0.0.1:0")]
     pub metrics_addr: SocketAddr,
@@ -487,11 +488,16 @@ pub fn launch(args: LaunchArgs, log: &str) -> Result<()> {
     // Fail on a bad config here, before any process starts.
     let cfg = crate::config::load(&args.preset, args.config.as_deref())?;
     let iterations = args.iterations.unwrap_or(cfg.gail.iterations);
+    let lockstep = match args.lockstep {
+        Some(0) => bail!("--lockstep must be at least 1"),
+        Some(n) => n,
+        None => cfg.gail.batch_episodes.div_ceil(args.actors.max(1)),
+    };
     std::fs::create_dir_all(&args.run_dir)
         .with_context(|| format!("cannot create {}", args.run_dir.display()))?;
     let exe = std::env::current_exe().context("cannot find this executable")?;
     let rt = runtime()?;
-    let r = rt.block_on(launch_async(args, log.to_string(), exe, iterations));
+    let r = rt.block_on(launch_async(args, log.to_string(), exe, iterations, lockstep));
     rt.shutdown_timeout(Duration::from_secs(2));
     r
 }
@@ -501,6 +507,7 @@ async fn launch_async(
     log: String,
     exe: PathBuf,
     iterations: usize,
+    lockstep: usize,
 ) -> Result<()> {
     let started = Instant::now();
     let token = launch_token();
@@ -573,7 +580,7 @@ async fn launch_async(
             "--name".into(),
             format!("actor-{k}"),
             "--lockstep".into(),
-            args.lockstep.to_string(),
+            lockstep.to_string(),
             "--give-up-after".into(),
             "60".into(),
             "--seed".into(),
