@@ -46,6 +46,26 @@ pub enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// One TRPO iteration of the learner on a fixed synthetic batch, and the ratio to one
+    /// forward+backward pass of the policy over the same batch.
+    Learner {
+        /// Only the MLP-only work (sb3-contrib TRPO's: 64×64 tanh policy and value net);
+        /// without it, a quick-preset MA-GAIL iteration is measured as well.
+        #[arg(long)]
+        mlp_only: bool,
+        /// Frames in the batch (episodes of the configured length, 500).
+        #[arg(long, default_value_t = 8_000)]
+        samples: usize,
+        /// Timed repeats per figure (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Threads of the learner's rayon pool.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Also write the results as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 /// One measured figure.
@@ -172,8 +192,136 @@ fn bench_model(
     })
 }
 
+#[derive(Debug, Serialize)]
+struct LearnerReport {
+    machine: Machine,
+    threads: usize,
+    works: Vec<LearnerWorkReport>,
+}
+
+#[derive(Debug, Serialize)]
+struct LearnerWorkReport {
+    work: String,
+    policy_params: usize,
+    samples: usize,
+    cg_iters: usize,
+    value_steps: usize,
+    critic_steps: usize,
+    iteration_seconds: Figure,
+    forward_backward_seconds: Figure,
+    samples_per_sec: Figure,
+    /// One iteration / one forward+backward pass, per repeat.
+    ratio: Figure,
+    /// Repeats whose TRPO step was accepted by the line search.
+    accepted: usize,
+    kl: f64,
+    backtracks: usize,
+}
+
+fn bench_learner(
+    mlp_only: bool,
+    samples: usize,
+    repeats: usize,
+    threads: usize,
+) -> Result<LearnerReport> {
+    use magail_learner::bench::{LearnerBench, LearnerWork, with_threads};
+    if samples == 0 || repeats == 0 || threads == 0 {
+        anyhow::bail!("--samples, --repeats and --threads must be positive");
+    }
+    let works: &[LearnerWork] = if mlp_only {
+        &[LearnerWork::MlpOnly]
+    } else {
+        &[LearnerWork::MlpOnly, LearnerWork::MagailQuick]
+    };
+    let mut out = Vec::new();
+    for &work in works {
+        let bench = LearnerBench::new(work, samples);
+        let runs = with_threads(threads, || {
+            bench.time_once(); // warm-up: page in, size the allocator's pools
+            (0..repeats).map(|_| bench.time_once()).collect::<Vec<_>>()
+        })
+        .map_err(anyhow::Error::msg)?;
+        let fig = |n: &str, u: &str, f: &dyn Fn(&magail_learner::bench::LearnerTiming) -> f64| {
+            Figure::from_samples(n, u, runs.iter().map(f).collect())
+        };
+        let n = bench.samples() as f64;
+        out.push(LearnerWorkReport {
+            work: work.name().into(),
+            policy_params: bench.policy_params(),
+            samples: bench.samples(),
+            cg_iters: bench.cfg.trpo.cg_iters,
+            value_steps: bench.cfg.gail.value_epochs,
+            critic_steps: bench.cfg.gail.n_critic,
+            iteration_seconds: fig("one TRPO iteration", "s", &|r| r.iteration_seconds),
+            forward_backward_seconds: fig("one forward+backward pass", "s", &|r| {
+                r.forward_backward_seconds
+            }),
+            samples_per_sec: fig("learner samples/s", "samples/s", &|r| {
+                n / r.iteration_seconds
+            }),
+            ratio: fig("iteration / forward+backward", "ratio", &|r| r.ratio()),
+            accepted: runs.iter().filter(|r| r.trpo.accepted).count(),
+            kl: runs[0].trpo.kl,
+            backtracks: runs[0].trpo.backtracks,
+        });
+    }
+    Ok(LearnerReport {
+        machine: machine(),
+        threads,
+        works: out,
+    })
+}
+
+fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Result<()> {
+    if let Some(path) = path {
+        std::fs::write(&path, serde_json::to_string_pretty(report)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
+        BenchCommand::Learner {
+            mlp_only,
+            samples,
+            repeats,
+            threads,
+            json,
+        } => {
+            let report = bench_learner(mlp_only, samples, repeats, threads)?;
+            println!(
+                "machine: {} cores, {}\nlearner (f64), {} thread(s), one iteration on a fixed synthetic batch:",
+                report.machine.cores, report.machine.cpu, report.threads
+            );
+            for w in &report.works {
+                println!(
+                    "  {} ({} policy parameters, {} samples, {} critic steps, {} value steps, {} CG iterations; TRPO step accepted in {}/{} repeats, KL {:.4}, {} backtracks):",
+                    w.work,
+                    w.policy_params,
+                    w.samples,
+                    w.critic_steps,
+                    w.value_steps,
+                    w.cg_iters,
+                    w.accepted,
+                    w.ratio.repeats,
+                    w.kl,
+                    w.backtracks
+                );
+                for f in [
+                    &w.iteration_seconds,
+                    &w.forward_backward_seconds,
+                    &w.samples_per_sec,
+                    &w.ratio,
+                ] {
+                    println!(
+                        "    {:<30} {:>12.4} {} (min {:.4}, max {:.4}, {} repeats)",
+                        f.name, f.median, f.unit, f.min, f.max, f.repeats
+                    );
+                }
+            }
+            write_json(json, &report)
+        }
         BenchCommand::Model {
             presets,
             batch,
@@ -335,4 +483,82 @@ fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Resu
         frames_per_repeat: frames,
         figures,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct Args {
+        #[command(subcommand)]
+        command: BenchCommand,
+    }
+
+    fn parse(args: &[&str]) -> Result<BenchCommand, clap::Error> {
+        Args::try_parse_from(std::iter::once("bench").chain(args.iter().copied()))
+            .map(|a| a.command)
+    }
+
+    #[test]
+    fn learner_arguments_parse_with_defaults_and_overrides() {
+        match parse(&["learner"]).unwrap() {
+            BenchCommand::Learner {
+                mlp_only,
+                samples,
+                repeats,
+                threads,
+                json,
+            } => {
+                assert!(!mlp_only);
+                assert_eq!((samples, repeats, threads), (8_000, 3, 1));
+                assert_eq!(json, None);
+            }
+            other => panic!("parsed as {other:?}"),
+        }
+        match parse(&[
+            "learner",
+            "--mlp-only",
+            "--samples",
+            "600",
+            "--repeats",
+            "2",
+            "--threads",
+            "2",
+            "--json",
+            "l.json",
+        ])
+        .unwrap()
+        {
+            BenchCommand::Learner {
+                mlp_only,
+                samples,
+                repeats,
+                threads,
+                json,
+            } => {
+                assert!(mlp_only);
+                assert_eq!((samples, repeats, threads), (600, 2, 2));
+                assert_eq!(json, Some(PathBuf::from("l.json")));
+            }
+            other => panic!("parsed as {other:?}"),
+        }
+        assert!(parse(&["learner", "--samples", "many"]).is_err());
+        assert!(parse(&["learner", "--bogus"]).is_err());
+    }
+
+    #[test]
+    fn learner_bench_reports_the_mlp_only_work_and_rejects_zero_sizes() {
+        let r = bench_learner(true, 600, 1, 1).unwrap();
+        assert_eq!(r.works.len(), 1);
+        let w = &r.works[0];
+        assert_eq!((w.work.as_str(), w.samples), ("mlp-only", 600));
+        assert_eq!((w.cg_iters, w.value_steps, w.critic_steps), (10, 10, 0));
+        assert!(w.samples_per_sec.median > 0.0 && w.ratio.median.is_finite());
+        let json: serde_json::Value = serde_json::to_value(&r).unwrap();
+        assert!(json["works"][0]["samples_per_sec"]["median"].is_number());
+        assert!(bench_learner(true, 0, 1, 1).is_err());
+        assert!(bench_learner(true, 10, 0, 1).is_err());
+    }
 }

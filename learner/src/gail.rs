@@ -14,7 +14,9 @@ use magail_model::gaussian;
 use magail_model::nets::{Critic, Policy, PolicyCache, Posterior, ValueNet};
 use magail_model::optim::{Adam, RmsProp, clip_weights};
 use magail_model::params::ModuleExt;
-use magail_model::policy::{GaussianPolicy, SeqBatch, fisher_vector_product, surrogate};
+use magail_model::policy::{
+    GaussianPolicy, SeqBatch, fisher_vector_product, surrogate, weighted_log_prob_grad,
+};
 use magail_sim::Track;
 use nalgebra::DMatrix;
 use rayon::prelude::*;
@@ -117,6 +119,7 @@ pub fn train_seeds(base: u64, iteration: usize, n: usize) -> Vec<u64> {
 }
 
 /// Episodes of equal length batched in lockstep, with everything TRPO needs at the old θ.
+#[derive(Debug)]
 struct Group {
     batch: SeqBatch<f64>,
     /// Actions as sampled (the log-probabilities refer to these).
@@ -255,181 +258,138 @@ pub fn gail_iteration(
     Ok(stats)
 }
 
-/// The learner's half of an iteration: critic, rewards, GAE, TRPO and the global-memory
-/// refresh, from on-policy trajectories of the current version (however they were collected).
-pub fn gail_update(
-    state: &mut GailState,
-    data: &ExpertData,
-    cfg: &TrainConfig,
-    trajs: &[Trajectory],
-) -> IterationStats {
-    let g = &cfg.gail;
-    let mut stats = IterationStats {
-        iteration: state.iteration,
-        version: state.version,
-        ..IterationStats::default()
-    };
-    if trajs.iter().all(|t| t.frames() == 0) {
-        return stats;
-    }
-    stats.episodes = trajs.len();
-    let n_frames: usize = trajs.iter().map(|t| t.frames()).sum();
-    stats.mean_episode_frames = n_frames as f64 / trajs.len().max(1) as f64;
-    let all_info = trajs.iter().flat_map(|t| t.info.iter());
-    stats.mean_speed =
-        all_info.clone().map(|f| f.speed as f64).sum::<f64>() / n_frames.max(1) as f64;
-    stats.collisions =
-        all_info.clone().map(|f| f.collisions as f64).sum::<f64>() / trajs.len().max(1) as f64;
-    stats.offroad_frames =
-        all_info.map(|f| f.offroad as f64).sum::<f64>() / trajs.len().max(1) as f64;
-    stats.distance_km = trajs
-        .iter()
-        .map(|t| t.info.last().map_or(0.0, |f| f.distance as f64))
-        .sum::<f64>()
-        / 1000.0
-        / trajs.len().max(1) as f64;
+/// On-policy trajectories batched for the learner: shards of a few equal-length episodes in
+/// lockstep (the unit of parallel work on the rayon pool), each with the policy's forward pass
+/// at the old θ, plus the states and executed actions the critic and the value net see. Every
+/// per-frame vector of the update (rewards, values, advantages) runs in *batch order*: shard
+/// after shard, column `t·batch + b` within a shard.
+#[derive(Debug)]
+pub struct PolicyBatch {
+    groups: Vec<Group>,
+    /// Critic and value-net inputs (s̀ or the normalised observation), batch order.
+    pub states: DMatrix<f64>,
+    /// Actions as executed (clamped into range), batch order.
+    pub executed: DMatrix<f64>,
+}
 
-    // 2. Forward passes at the old θ.
-    let t1 = Instant::now();
-    let code_dim = state.policy.config().code_dim;
-    // Shards of a few equal-length episodes: the unit of parallel work on the rayon pool.
-    let shards: Vec<(Vec<usize>, usize)> = group_trajectories(trajs)
-        .into_iter()
-        .flat_map(|(members, steps)| {
-            members
-                .chunks(g.shard_episodes.max(1))
-                .map(|c| (c.to_vec(), steps))
-                .collect::<Vec<_>>()
-        })
-        .collect();
-    let policy = &state.policy;
-    let groups: Vec<Group> = shards
-        .into_par_iter()
-        .map(|(members, steps)| build_group(policy, trajs, members, steps))
-        .collect();
-    let mut expert_idx: Vec<usize> = (0..data.episodes.len()).collect();
-    shuffle(&mut expert_idx, &mut state.rng);
-    expert_idx.truncate(g.expert_episodes.max(1));
-    let (esb, eact) =
-        crate::bc::episode_batch(data, &expert_idx, code_dim, &vec![0; expert_idx.len()]);
-    let (_, ecache) = state.policy.forward(&esb);
-    let expert_states = critic_states(&state.policy, &esb, &ecache);
-    let policy_states = crate::data::hcat(groups.iter().map(|gr| &gr.critic_states));
-    let policy_actions = crate::data::hcat(groups.iter().map(|gr| &gr.executed));
-
-    // 3. WGAN critic.
-    let mut last_loss = 0.0;
-    for _ in 0..g.n_critic {
-        let pi: Vec<usize> = (0..g.critic_batch)
-            .map(|_| state.rng.below(policy_states.ncols()))
+impl PolicyBatch {
+    /// Groups `trajs` by length into shards of at most `shard_episodes` episodes and runs the
+    /// policy forward on every shard (in parallel). Empty trajectories are skipped.
+    pub fn new(policy: &Policy<f64>, trajs: &[Trajectory], shard_episodes: usize) -> PolicyBatch {
+        let shards: Vec<(Vec<usize>, usize)> = group_trajectories(trajs)
+            .into_iter()
+            .flat_map(|(members, steps)| {
+                members
+                    .chunks(shard_episodes.max(1))
+                    .map(|c| (c.to_vec(), steps))
+                    .collect::<Vec<_>>()
+            })
             .collect();
-        let ei: Vec<usize> = (0..g.critic_batch)
-            .map(|_| state.rng.below(expert_states.ncols()))
+        let groups: Vec<Group> = shards
+            .into_par_iter()
+            .map(|(members, steps)| build_group(policy, trajs, members, steps))
             .collect();
-        last_loss = state.critic.wgan_loss_grad(
-            &select_columns(&policy_states, &pi),
-            &select_columns(&policy_actions, &pi),
-            &select_columns(&expert_states, &ei),
-            &select_columns(&eact, &ei),
-        );
-        state.critic_opt.step_module(&mut state.critic);
-        if g.weight_clip > 0.0 {
-            clip_weights(&mut state.critic, g.weight_clip);
+        let states = crate::data::hcat(groups.iter().map(|gr| &gr.critic_states));
+        let executed = crate::data::hcat(groups.iter().map(|gr| &gr.executed));
+        PolicyBatch {
+            groups,
+            states,
+            executed,
         }
     }
-    stats.critic_loss = last_loss;
-    stats.expert_score = state.critic.score(&expert_states, &eact).0.mean();
-    stats.critic_seconds = t1.elapsed().as_secs_f64();
 
-    // 4. Rewards, values, advantages.
-    let t2 = Instant::now();
-    let mut scores: Vec<f64> = state
-        .critic
-        .score(&policy_states, &policy_actions)
-        .0
-        .iter()
-        .copied()
-        .collect();
-    stats.policy_score = scores.iter().sum::<f64>() / scores.len().max(1) as f64;
-    standardise(&mut scores);
-    let values_all = state.value.predict(&policy_states);
-    let mut advantages = vec![0.0; scores.len()];
-    let mut returns = vec![0.0; scores.len()];
-    let (mut ra_total, mut info_total) = (0.0, 0.0);
+    /// Frames in the batch.
+    pub fn frames(&self) -> usize {
+        self.groups.iter().map(|gr| gr.batch.len()).sum()
+    }
+
+    /// Shards (lockstep groups of equal-length episodes).
+    pub fn shards(&self) -> usize {
+        self.groups.len()
+    }
+
+    /// One forward and one backward pass of the policy's log-likelihood over every shard (in
+    /// parallel, like the update), returning the mean log-likelihood of the sampled actions.
+    /// This is the unit `magail bench learner` measures a whole iteration against.
+    pub fn forward_backward(&self, policy: &Policy<f64>) -> f64 {
+        let n = self.frames().max(1) as f64;
+        self.groups
+            .par_iter()
+            .map(|gr| {
+                let mut p = policy.clone();
+                let w = vec![1.0 / n; gr.batch.len()];
+                let (lp, _) = weighted_log_prob_grad(&mut p, &gr.batch, &gr.actions, &w);
+                lp.iter().sum::<f64>() / n
+            })
+            .sum()
+    }
+}
+
+/// What the policy half of an iteration did.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PolicyUpdate {
+    /// Value-net loss at the last fitting step.
+    pub value_loss: f64,
+    pub trpo: TrpoStats,
+}
+
+/// The policy half of an iteration, the same for every GAIL variant: GAE with the value net's
+/// predictions (episodes cut at the configured episode length are bootstrapped), standardised
+/// advantages, `value_epochs` full-batch Adam steps of the value net on the returns, and the
+/// TRPO step (surrogate gradient, CG on Fisher-vector products of every k-th shard, KL line
+/// search) on the rayon pool. `rewards` holds one reward per frame in batch order.
+///
+/// Panics if `rewards.len()` differs from `batch.frames()` (a programming error).
+pub fn policy_update(
+    state: &mut GailState,
+    cfg: &TrainConfig,
+    batch: &PolicyBatch,
+    rewards: &[f64],
+) -> PolicyUpdate {
+    assert_eq!(
+        rewards.len(),
+        batch.frames(),
+        "policy_update: one reward per frame of the batch"
+    );
+    let g = &cfg.gail;
+    let groups = &batch.groups;
+    let policy_states = &batch.states;
+    let values_all = state.value.predict(policy_states);
+    let mut advantages = vec![0.0; rewards.len()];
+    let mut returns = vec![0.0; rewards.len()];
     let mut offset = 0;
-    for gr in &groups {
-        let (steps, batch) = (gr.batch.steps, gr.batch.batch);
-        let info_logq = match (&state.posterior, g.lambda_info > 0.0) {
-            (Some((q, _)), true) => {
-                let mut x = gr.batch.obs.clone();
-                if state.policy.normalizer().dim() == x.nrows() {
-                    state.policy.normalizer().apply(&mut x);
-                }
-                Some(q.log_probs(&x, &gr.executed))
-            }
-            _ => None,
-        };
-        for b in 0..batch {
-            let mut r = vec![0.0; steps];
-            let mut v = vec![0.0; steps];
-            for t in 0..steps {
-                let col = t * batch + b;
-                r[t] = scores[offset + col];
-                v[t] = values_all[offset + col];
-                if let (Some(m), true, true) = (&gr.local_reads, g.lambda_ra > 0.0, t > 0) {
-                    let ra = -g.lambda_ra * (1.0 - cosine(m.column(col), m.column(col - batch)));
-                    r[t] += ra;
-                    ra_total += ra;
-                }
-                if let Some(lq) = &info_logq {
-                    let term = g.lambda_info * lq[(gr.codes[b], col)];
-                    r[t] += term;
-                    info_total += term;
-                }
-            }
+    for gr in groups {
+        let (steps, nb) = (gr.batch.steps, gr.batch.batch);
+        for b in 0..nb {
+            let r: Vec<f64> = (0..steps).map(|t| rewards[offset + t * nb + b]).collect();
+            let v: Vec<f64> = (0..steps)
+                .map(|t| values_all[offset + t * nb + b])
+                .collect();
             let truncated = steps >= cfg.sim.episode_frames;
             let bootstrap = if truncated { v[steps - 1] } else { 0.0 };
             let (a, ret) = gae(&r, &v, bootstrap, g.gamma, g.gae_lambda);
             for t in 0..steps {
-                advantages[offset + t * batch + b] = a[t];
-                returns[offset + t * batch + b] = ret[t];
+                advantages[offset + t * nb + b] = a[t];
+                returns[offset + t * nb + b] = ret[t];
             }
-            stats.mean_reward += r.iter().sum::<f64>();
         }
-        offset += steps * batch;
+        offset += steps * nb;
     }
-    let nf = scores.len().max(1) as f64;
-    stats.mean_reward /= nf;
-    stats.smoothness_reward = ra_total / nf;
-    stats.info_reward = info_total / nf;
     standardise(&mut advantages);
+    let mut out = PolicyUpdate::default();
     for _ in 0..g.value_epochs {
-        stats.value_loss = state.value.mse_grad(&policy_states, &returns);
+        out.value_loss = state.value.mse_grad(policy_states, &returns);
         state.value_opt.step_module(&mut state.value);
     }
-    if let Some((q, opt)) = &mut state.posterior {
-        for gr in &groups {
-            let mut x = gr.batch.obs.clone();
-            if state.policy.normalizer().dim() == x.nrows() {
-                state.policy.normalizer().apply(&mut x);
-            }
-            let codes: Vec<usize> = (0..gr.batch.len())
-                .map(|col| gr.codes[col % gr.batch.batch])
-                .collect();
-            for _ in 0..5 {
-                q.nll_grad(&x, &gr.executed, &codes);
-                opt.step_module(q);
-            }
-        }
-    }
 
-    // 5. TRPO on the surrogate, summed over the shards with frame weights; Fisher-vector
+    // TRPO on the surrogate, summed over the shards with frame weights; Fisher-vector
     // products on every k-th shard (k = 1 / fvp_fraction), all on the rayon pool.
+    let nf = rewards.len().max(1) as f64;
     let theta = state.policy.flat_params();
     let weights: Vec<f64> = groups.iter().map(|gr| gr.batch.len() as f64 / nf).collect();
     let mut offsets = Vec::with_capacity(groups.len());
     let mut acc = 0;
-    for gr in &groups {
+    for gr in groups {
         offsets.push(acc);
         acc += gr.batch.len();
     }
@@ -514,7 +474,152 @@ pub fn gail_update(
     if trpo.accepted {
         let _ = state.policy.set_flat_params(&next);
     }
-    stats.trpo = trpo;
+    out.trpo = trpo;
+    out
+}
+
+/// The learner's half of an iteration: critic, rewards, GAE, TRPO and the global-memory
+/// refresh, from on-policy trajectories of the current version (however they were collected).
+pub fn gail_update(
+    state: &mut GailState,
+    data: &ExpertData,
+    cfg: &TrainConfig,
+    trajs: &[Trajectory],
+) -> IterationStats {
+    let g = &cfg.gail;
+    let mut stats = IterationStats {
+        iteration: state.iteration,
+        version: state.version,
+        ..IterationStats::default()
+    };
+    if trajs.iter().all(|t| t.frames() == 0) {
+        return stats;
+    }
+    stats.episodes = trajs.len();
+    let n_frames: usize = trajs.iter().map(|t| t.frames()).sum();
+    stats.mean_episode_frames = n_frames as f64 / trajs.len().max(1) as f64;
+    let all_info = trajs.iter().flat_map(|t| t.info.iter());
+    stats.mean_speed =
+        all_info.clone().map(|f| f.speed as f64).sum::<f64>() / n_frames.max(1) as f64;
+    stats.collisions =
+        all_info.clone().map(|f| f.collisions as f64).sum::<f64>() / trajs.len().max(1) as f64;
+    stats.offroad_frames =
+        all_info.map(|f| f.offroad as f64).sum::<f64>() / trajs.len().max(1) as f64;
+    stats.distance_km = trajs
+        .iter()
+        .map(|t| t.info.last().map_or(0.0, |f| f.distance as f64))
+        .sum::<f64>()
+        / 1000.0
+        / trajs.len().max(1) as f64;
+
+    // 2. Forward passes at the old θ.
+    let t1 = Instant::now();
+    let code_dim = state.policy.config().code_dim;
+    let batch = PolicyBatch::new(&state.policy, trajs, g.shard_episodes);
+    let mut expert_idx: Vec<usize> = (0..data.episodes.len()).collect();
+    shuffle(&mut expert_idx, &mut state.rng);
+    expert_idx.truncate(g.expert_episodes.max(1));
+    let (esb, eact) =
+        crate::bc::episode_batch(data, &expert_idx, code_dim, &vec![0; expert_idx.len()]);
+    let (_, ecache) = state.policy.forward(&esb);
+    let expert_states = critic_states(&state.policy, &esb, &ecache);
+    let policy_states = &batch.states;
+    let policy_actions = &batch.executed;
+
+    // 3. WGAN critic.
+    let mut last_loss = 0.0;
+    for _ in 0..g.n_critic {
+        let pi: Vec<usize> = (0..g.critic_batch)
+            .map(|_| state.rng.below(policy_states.ncols()))
+            .collect();
+        let ei: Vec<usize> = (0..g.critic_batch)
+            .map(|_| state.rng.below(expert_states.ncols()))
+            .collect();
+        last_loss = state.critic.wgan_loss_grad(
+            &select_columns(policy_states, &pi),
+            &select_columns(policy_actions, &pi),
+            &select_columns(&expert_states, &ei),
+            &select_columns(&eact, &ei),
+        );
+        state.critic_opt.step_module(&mut state.critic);
+        if g.weight_clip > 0.0 {
+            clip_weights(&mut state.critic, g.weight_clip);
+        }
+    }
+    stats.critic_loss = last_loss;
+    stats.expert_score = state.critic.score(&expert_states, &eact).0.mean();
+    stats.critic_seconds = t1.elapsed().as_secs_f64();
+
+    // 4. Rewards: standardised critic scores + memory smoothness + InfoGAIL term.
+    let t2 = Instant::now();
+    let mut rewards: Vec<f64> = state
+        .critic
+        .score(policy_states, policy_actions)
+        .0
+        .iter()
+        .copied()
+        .collect();
+    stats.policy_score = rewards.iter().sum::<f64>() / rewards.len().max(1) as f64;
+    standardise(&mut rewards);
+    let (mut ra_total, mut info_total) = (0.0, 0.0);
+    let mut offset = 0;
+    for gr in &batch.groups {
+        let (steps, nb) = (gr.batch.steps, gr.batch.batch);
+        let info_logq = match (&state.posterior, g.lambda_info > 0.0) {
+            (Some((q, _)), true) => {
+                let mut x = gr.batch.obs.clone();
+                if state.policy.normalizer().dim() == x.nrows() {
+                    state.policy.normalizer().apply(&mut x);
+                }
+                Some(q.log_probs(&x, &gr.executed))
+            }
+            _ => None,
+        };
+        for b in 0..nb {
+            let mut episode_reward = 0.0;
+            for t in 0..steps {
+                let col = t * nb + b;
+                let r = &mut rewards[offset + col];
+                if let (Some(m), true, true) = (&gr.local_reads, g.lambda_ra > 0.0, t > 0) {
+                    let ra = -g.lambda_ra * (1.0 - cosine(m.column(col), m.column(col - nb)));
+                    *r += ra;
+                    ra_total += ra;
+                }
+                if let Some(lq) = &info_logq {
+                    let term = g.lambda_info * lq[(gr.codes[b], col)];
+                    *r += term;
+                    info_total += term;
+                }
+                episode_reward += *r;
+            }
+            stats.mean_reward += episode_reward;
+        }
+        offset += steps * nb;
+    }
+    let nf = rewards.len().max(1) as f64;
+    stats.mean_reward /= nf;
+    stats.smoothness_reward = ra_total / nf;
+    stats.info_reward = info_total / nf;
+    if let Some((q, opt)) = &mut state.posterior {
+        for gr in &batch.groups {
+            let mut x = gr.batch.obs.clone();
+            if state.policy.normalizer().dim() == x.nrows() {
+                state.policy.normalizer().apply(&mut x);
+            }
+            let codes: Vec<usize> = (0..gr.batch.len())
+                .map(|col| gr.codes[col % gr.batch.batch])
+                .collect();
+            for _ in 0..5 {
+                q.nll_grad(&x, &gr.executed, &codes);
+                opt.step_module(q);
+            }
+        }
+    }
+
+    // 5. Values, advantages, value fit and the TRPO step.
+    let update = policy_update(state, cfg, &batch, &rewards);
+    stats.value_loss = update.value_loss;
+    stats.trpo = update.trpo;
     stats.policy_seconds = t2.elapsed().as_secs_f64();
 
     // 6. Refresh the global memory, bump the version.
@@ -578,5 +683,61 @@ mod tests {
         }
         assert!(crate::eval::eval_seeds(3, 100).iter().all(|s| s >> 63 == 1));
         assert_ne!(train_seeds(3, 0, 4), train_seeds(3, 1, 4));
+    }
+    /// The policy half on its own: with reward = the sampled steering action and no
+    /// discounting, the TRPO step moves the mean steering up, inside the trust region.
+    #[test]
+    fn policy_update_follows_the_rewards_within_the_trust_region() {
+        let mut cfg = crate::bench::mlp_only_config();
+        cfg.gail.gamma = 0.0;
+        cfg.gail.gae_lambda = 0.0;
+        let trajs = crate::bench::synthetic_trajectories(cfg.model.obs_dim(), 1_000, 250, 4);
+        let mut state = GailState::new(Policy::new(&cfg.model), &cfg);
+        let batch = PolicyBatch::new(&state.policy, &trajs, 2);
+        assert_eq!((batch.frames(), batch.shards()), (1_000, 2));
+        assert_eq!(batch.states.shape(), (cfg.model.obs_dim(), 1_000));
+        // Rewards in batch order: shard after shard, column t·batch + b.
+        let mut rewards = Vec::new();
+        for shard in trajs.chunks(2) {
+            for t in 0..250 {
+                for tr in shard {
+                    rewards.push(tr.actions[t * 3] as f64);
+                }
+            }
+        }
+        let mean_steer = |p: &Policy<f64>| {
+            let (m, _) = p.forward(&batch.groups[0].batch);
+            m.row(0).mean()
+        };
+        let loglik = batch.forward_backward(&state.policy);
+        let lp = gaussian::log_prob(
+            &batch.groups[0].old_means,
+            state.policy.log_std(),
+            &batch.groups[0].actions,
+        );
+        let lp1 = gaussian::log_prob(
+            &batch.groups[1].old_means,
+            state.policy.log_std(),
+            &batch.groups[1].actions,
+        );
+        let expected = (lp.iter().sum::<f64>() + lp1.iter().sum::<f64>()) / 1_000.0;
+        assert!((loglik - expected).abs() < 1e-9, "{loglik} vs {expected}");
+        let before = mean_steer(&state.policy);
+        let out = policy_update(&mut state, &cfg, &batch, &rewards);
+        assert!(out.trpo.accepted, "{:?}", out.trpo);
+        assert!(out.trpo.kl <= cfg.trpo.kl_slack * cfg.trpo.max_kl);
+        assert!(out.value_loss.is_finite());
+        let after = mean_steer(&state.policy);
+        assert!(after > before, "mean steering {before} -> {after}");
+    }
+
+    #[test]
+    #[should_panic(expected = "one reward per frame")]
+    fn policy_update_rejects_a_reward_vector_of_the_wrong_length() {
+        let cfg = crate::bench::mlp_only_config();
+        let trajs = crate::bench::synthetic_trajectories(cfg.model.obs_dim(), 20, 10, 4);
+        let mut state = GailState::new(Policy::new(&cfg.model), &cfg);
+        let batch = PolicyBatch::new(&state.policy, &trajs, 2);
+        policy_update(&mut state, &cfg, &batch, &[0.0; 19]);
     }
 }

@@ -8,6 +8,7 @@
 //! the gRPC learner that trains with remote actors.
 
 pub mod bc;
+pub mod bench;
 pub mod cg;
 pub mod config;
 pub mod data;

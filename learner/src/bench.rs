@@ -1,0 +1,288 @@
+//! Benchmark support for `magail bench learner`: one learner iteration on a fixed, seeded
+//! synthetic batch, timed in the same run as one forward+backward pass of the policy over the
+//! same batch. The iteration runs the training code itself ([`gail_update`], or
+//! [`PolicyBatch::new`] + [`policy_update`] for the MLP-only work); only the data is made up.
+
+use crate::config::{Algo, TrainConfig};
+use crate::data::{ExpertData, ExpertEpisode};
+use crate::gail::{GailState, PolicyBatch, gail_update, policy_update};
+use crate::trpo::TrpoStats;
+use magail_actor::Trajectory;
+use magail_model::Rng;
+use magail_model::config::{FEATURES_DIM, ModelConfig, ObsSpec, PolicyKind};
+use magail_model::layers::Act;
+use magail_model::nets::Policy;
+use magail_model::params::ModuleExt;
+use magail_sim::FrameInfo;
+use nalgebra::DMatrix;
+use std::time::Instant;
+
+/// Which iteration to time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LearnerWork {
+    /// The work of sb3-contrib's TRPO `train()` on one batch: a 64×64 tanh MLP Gaussian
+    /// policy and a 64×64 tanh value net on 73-dim observations and 3-dim actions; 10 value
+    /// steps (full batch), surrogate gradient, 10 CG iterations on Fisher-vector products of
+    /// the whole batch (damping 0.1), line search at max KL 0.01. No critic.
+    MlpOnly,
+    /// A whole MA-GAIL iteration at the `quick` preset (`gail_update`): WGAN critic steps,
+    /// rewards with the memory-smoothness term, value fit, CG and line search.
+    MagailQuick,
+}
+
+impl LearnerWork {
+    pub fn name(self) -> &'static str {
+        match self {
+            LearnerWork::MlpOnly => "mlp-only",
+            LearnerWork::MagailQuick => "ma-gail-quick",
+        }
+    }
+}
+
+/// The configuration of the MLP-only work (see [`LearnerWork::MlpOnly`]).
+pub fn mlp_only_config() -> TrainConfig {
+    let mut cfg =
+        TrainConfig::preset("quick")
+            .unwrap_or_default()
+            .for_algo(Algo::Bc, false, false, false);
+    cfg.model = ModelConfig {
+        name: "mlp-64x64".into(),
+        kind: PolicyKind::Mlp,
+        obs: ObsSpec::Features { dim: FEATURES_DIM },
+        enc_hidden: vec![64],
+        head_hidden: vec![64],
+        value_hidden: vec![64, 64],
+        act: Act::Tanh,
+        code_dim: 0,
+        ..ModelConfig::quick()
+    };
+    cfg.gail.value_epochs = 10;
+    cfg.gail.fvp_fraction = 1.0;
+    cfg.gail.n_critic = 0;
+    cfg.trpo.cg_iters = 10;
+    cfg.trpo.damping = 0.1;
+    cfg.trpo.max_kl = 0.01;
+    cfg
+}
+
+/// The configuration of the MA-GAIL work: the `quick` preset as `magail train` uses it.
+pub fn magail_quick_config() -> TrainConfig {
+    TrainConfig::preset("quick")
+        .unwrap_or_default()
+        .for_algo(Algo::MaGail, false, false, false)
+}
+
+/// `samples` frames of made-up on-policy data as episodes of `episode_frames` frames (the
+/// last one shorter if needed): standard-normal observations, actions N(0, 0.6²), seeded.
+pub fn synthetic_trajectories(
+    obs_dim: usize,
+    samples: usize,
+    episode_frames: usize,
+    seed: u64,
+) -> Vec<Trajectory> {
+    let mut rng = Rng::new(seed);
+    let len = episode_frames.max(1);
+    let mut out = Vec::new();
+    let mut left = samples;
+    while left > 0 {
+        let frames = left.min(len);
+        left -= frames;
+        out.push(Trajectory {
+            seed: out.len() as u64,
+            version: 1,
+            obs: (0..frames * obs_dim).map(|_| rng.normal() as f32).collect(),
+            obs_dim,
+            actions: (0..frames * 3).map(|_| 0.6 * rng.normal() as f32).collect(),
+            logp: vec![0.0; frames],
+            info: vec![FrameInfo::default(); frames],
+            code: None,
+        });
+    }
+    out
+}
+
+/// `episodes` made-up expert episodes of `frames` frames (standard-normal observations,
+/// actions in the simulator's ranges), seeded.
+pub fn synthetic_expert_data(
+    obs_dim: usize,
+    episodes: usize,
+    frames: usize,
+    seed: u64,
+) -> ExpertData {
+    let mut rng = Rng::new(seed);
+    let episodes = (0..episodes)
+        .map(|i| ExpertEpisode {
+            obs: DMatrix::from_fn(obs_dim, frames, |_, _| rng.normal()),
+            actions: DMatrix::from_fn(3, frames, |k, _| {
+                let u = rng.uniform();
+                if k == 0 { 2.0 * u - 1.0 } else { u }
+            }),
+            style: i % 3,
+        })
+        .collect();
+    ExpertData { episodes }
+}
+
+/// Everything one timed iteration starts from; cloned afresh for every repeat so that every
+/// repeat does the same work.
+#[derive(Clone, Debug)]
+pub struct LearnerBench {
+    pub work: LearnerWork,
+    pub cfg: TrainConfig,
+    pub state: GailState,
+    pub trajs: Vec<Trajectory>,
+    pub data: ExpertData,
+    /// Per-frame rewards of the MLP-only work (batch order).
+    pub rewards: Vec<f64>,
+}
+
+impl LearnerBench {
+    /// Builds the policy, value net (and critic), and a seeded synthetic batch of `samples`
+    /// frames in episodes of the configured length.
+    pub fn new(work: LearnerWork, samples: usize) -> LearnerBench {
+        let cfg = match work {
+            LearnerWork::MlpOnly => mlp_only_config(),
+            LearnerWork::MagailQuick => magail_quick_config(),
+        };
+        let frames = cfg.sim.episode_frames;
+        let obs_dim = cfg.model.obs_dim();
+        let trajs = synthetic_trajectories(obs_dim, samples, frames, 0xBE0C);
+        let data = synthetic_expert_data(obs_dim, cfg.gail.expert_episodes.max(8), frames, 0xE4);
+        let mut policy = Policy::<f64>::new(&cfg.model);
+        let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut Rng::new(3));
+        policy.rebuild_global(&gobs, n);
+        let state = GailState::new(policy, &cfg);
+        let mut rng = Rng::new(0x5E7A);
+        let rewards = (0..trajs.iter().map(|t| t.frames()).sum::<usize>())
+            .map(|_| rng.normal())
+            .collect();
+        LearnerBench {
+            work,
+            cfg,
+            state,
+            trajs,
+            data,
+            rewards,
+        }
+    }
+
+    /// Frames in the batch.
+    pub fn samples(&self) -> usize {
+        self.rewards.len()
+    }
+
+    /// Parameters of the policy.
+    pub fn policy_params(&self) -> usize {
+        self.state.policy.num_params()
+    }
+
+    /// Times one forward+backward pass over the batch, then one iteration, from a fresh copy
+    /// of the starting state.
+    pub fn time_once(&self) -> LearnerTiming {
+        let mut state = self.state.clone();
+        let batch = PolicyBatch::new(&state.policy, &self.trajs, self.cfg.gail.shard_episodes);
+        let t = Instant::now();
+        let loglik = batch.forward_backward(&state.policy);
+        let forward_backward_seconds = t.elapsed().as_secs_f64();
+        drop(batch);
+        let t = Instant::now();
+        let trpo = match self.work {
+            LearnerWork::MlpOnly => {
+                let batch =
+                    PolicyBatch::new(&state.policy, &self.trajs, self.cfg.gail.shard_episodes);
+                policy_update(&mut state, &self.cfg, &batch, &self.rewards).trpo
+            }
+            LearnerWork::MagailQuick => {
+                gail_update(&mut state, &self.data, &self.cfg, &self.trajs).trpo
+            }
+        };
+        let iteration_seconds = t.elapsed().as_secs_f64();
+        std::hint::black_box(loglik);
+        LearnerTiming {
+            iteration_seconds,
+            forward_backward_seconds,
+            trpo,
+        }
+    }
+}
+
+/// One timed repeat.
+#[derive(Clone, Copy, Debug)]
+pub struct LearnerTiming {
+    /// Wall time of the whole iteration.
+    pub iteration_seconds: f64,
+    /// Wall time of one forward+backward pass of the policy over the same batch.
+    pub forward_backward_seconds: f64,
+    /// What the TRPO step did (accepted, KL, CG iterations, backtracks).
+    pub trpo: TrpoStats,
+}
+
+impl LearnerTiming {
+    /// Iteration time / forward+backward time.
+    pub fn ratio(&self) -> f64 {
+        self.iteration_seconds / self.forward_backward_seconds.max(1e-12)
+    }
+}
+
+/// Runs `f` on a rayon pool of `threads` threads (the learner's parallel work follows it).
+pub fn with_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> Result<R, String> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .build()
+        .map(|pool| pool.install(f))
+        .map_err(|e| format!("cannot start a pool of {threads} threads: {e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn synthetic_batches_have_the_requested_sizes_and_are_seeded() {
+        let t = synthetic_trajectories(5, 23, 10, 1);
+        assert_eq!(
+            t.iter().map(|x| x.frames()).collect::<Vec<_>>(),
+            [10, 10, 3]
+        );
+        assert!(t.iter().all(|x| x.obs.len() == 5 * x.frames()));
+        assert!(t.iter().all(|x| x.actions.len() == 3 * x.frames()));
+        assert_eq!(t, synthetic_trajectories(5, 23, 10, 1));
+        assert_ne!(t[0].obs, synthetic_trajectories(5, 23, 10, 2)[0].obs);
+        let d = synthetic_expert_data(5, 4, 7, 1);
+        assert_eq!(d.episodes.len(), 4);
+        assert!(d.episodes.iter().all(|e| e.obs.shape() == (5, 7)));
+        assert!(d.episodes.iter().all(|e| {
+            e.actions.row(0).iter().all(|a| (-1.0..=1.0).contains(a))
+                && e.actions.rows(1, 2).iter().all(|a| (0.0..=1.0).contains(a))
+        }));
+    }
+
+    #[test]
+    fn mlp_only_work_matches_the_peer_configuration() {
+        let cfg = mlp_only_config();
+        let p = Policy::<f64>::new(&cfg.model);
+        // 73·64 + 64 + 64·64 + 64 + 64·3 + 3 weights and biases, + 3 log-std.
+        assert_eq!(p.num_params(), 73 * 64 + 64 + 64 * 64 + 64 + 64 * 3 + 3 + 3);
+        assert_eq!(cfg.model.value_hidden, [64, 64]);
+        assert_eq!(cfg.model.act, Act::Tanh);
+        assert_eq!((cfg.trpo.cg_iters, cfg.gail.value_epochs), (10, 10));
+        assert_eq!((cfg.trpo.damping, cfg.trpo.max_kl), (0.1, 0.01));
+        assert_eq!(cfg.gail.fvp_fraction, 1.0);
+    }
+
+    #[test]
+    fn a_timed_repeat_runs_the_real_update_and_leaves_the_start_untouched() {
+        let bench = LearnerBench::new(LearnerWork::MlpOnly, 1_200);
+        assert_eq!(bench.samples(), 1_200);
+        let before = bench.state.policy.flat_params();
+        let a = bench.time_once();
+        let b = bench.time_once();
+        assert!(a.iteration_seconds > 0.0 && a.forward_backward_seconds > 0.0);
+        assert_eq!(a.trpo.cg_iterations, 10);
+        assert!(a.trpo.accepted && a.trpo.kl <= 1.5 * 0.01);
+        // Every repeat starts from the same state, so it does the same work.
+        assert_eq!(a.trpo, b.trpo);
+        assert_eq!(bench.state.policy.flat_params(), before);
+        assert_eq!(with_threads(1, rayon::current_num_threads), Ok(1));
+    }
+}
