@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use magail_sim::demo::record_episode;
-use magail_sim::{Action, Env, N_FEATURES, SimConfig, Style};
+use magail_sim::{Action, Env, Expert, N_FEATURES, SimConfig, Style};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -397,6 +397,24 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     }
 }
 
+/// Drives one episode with a scripted expert and returns the actions it executed.
+fn executed_actions(
+    cfg: &SimConfig,
+    track: &Arc<magail_sim::Track>,
+    style: Style,
+    seed: u64,
+) -> Result<Vec<Action>> {
+    let mut env = Env::with_track(cfg.clone(), Arc::clone(track), seed)?;
+    let mut expert = Expert::new(style, &env, seed);
+    let mut actions = Vec::with_capacity(cfg.episode_frames);
+    while !env.done() {
+        let a = expert.act(&env);
+        env.step(a)?;
+        actions.push(a);
+    }
+    Ok(actions)
+}
+
 fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Result<SimReport> {
     let cfg = SimConfig {
         traffic_cars: cars,
@@ -405,18 +423,16 @@ fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Resu
         ..SimConfig::default()
     };
     let track = Arc::new(cfg.build_track()?);
-    // Actions recorded from the normal expert, replayed so the timing measures the simulator
-    // alone (replaying the same actions from the same seed reproduces the same states).
+    // The actions the experts executed (their commands plus the perturbations they drive
+    // with), replayed so the timing measures the simulator alone: replaying the executed
+    // actions from the same seed reproduces the same states.
     let mut scripts = Vec::with_capacity(episodes);
     for i in 0..episodes {
         let seed = 1_000 + i as u64;
-        let ep = record_episode(&cfg, &track, Style::ALL[i % 3], seed)?;
-        let actions: Vec<Action> = ep
-            .actions
-            .chunks_exact(3)
-            .map(Action::clamped)
-            .collect::<Result<_, _>>()?;
-        scripts.push((seed, actions));
+        scripts.push((
+            seed,
+            executed_actions(&cfg, &track, Style::ALL[i % 3], seed)?,
+        ));
     }
     let frames: usize = scripts.iter().map(|s| s.1.len()).sum();
     let mut env = Env::with_track(cfg.clone(), Arc::clone(&track), 0)?;
@@ -499,6 +515,20 @@ mod tests {
     fn parse(args: &[&str]) -> Result<BenchCommand, clap::Error> {
         Args::try_parse_from(std::iter::once("bench").chain(args.iter().copied()))
             .map(|a| a.command)
+    }
+
+    #[test]
+    fn replaying_the_executed_expert_actions_reproduces_the_episode() {
+        let cfg = SimConfig::default();
+        let track = Arc::new(cfg.build_track().unwrap());
+        let actions = executed_actions(&cfg, &track, Style::Aggressive, 1_001).unwrap();
+        let recorded = record_episode(&cfg, &track, Style::Aggressive, 1_001).unwrap();
+        assert_eq!(actions.len(), recorded.frames());
+        let mut env = Env::with_track(cfg.clone(), Arc::clone(&track), 0).unwrap();
+        env.reset(1_001);
+        let replayed: Vec<_> = actions.iter().map(|&a| *env.step(a).unwrap()).collect();
+        assert!(env.done());
+        assert_eq!(replayed, recorded.info);
     }
 
     #[test]
