@@ -66,6 +66,12 @@ pub enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// `sim`, `model` and `learner` with their default settings, one after the other.
+    All {
+        /// Also write all results as one JSON object (`sim`, `model`, `learner`).
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 /// One measured figure.
@@ -280,8 +286,114 @@ fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Result<()> {
     Ok(())
 }
 
+fn print_learner(report: &LearnerReport) {
+    println!(
+        "machine: {} cores, {}\nlearner (f64), {} thread(s), one iteration on a fixed synthetic batch:",
+        report.machine.cores, report.machine.cpu, report.threads
+    );
+    for w in &report.works {
+        println!(
+            "  {} ({} policy parameters, {} samples, {} critic steps, {} value steps, {} CG iterations; TRPO step accepted in {}/{} repeats, KL {:.4}, {} backtracks):",
+            w.work,
+            w.policy_params,
+            w.samples,
+            w.critic_steps,
+            w.value_steps,
+            w.cg_iters,
+            w.accepted,
+            w.ratio.repeats,
+            w.kl,
+            w.backtracks
+        );
+        for f in [
+            &w.iteration_seconds,
+            &w.forward_backward_seconds,
+            &w.samples_per_sec,
+            &w.ratio,
+        ] {
+            println!(
+                "    {:<30} {:>12.4} {} (min {:.4}, max {:.4}, {} repeats)",
+                f.name, f.median, f.unit, f.min, f.max, f.repeats
+            );
+        }
+    }
+}
+
+fn print_model(report: &ModelReport) {
+    println!(
+        "machine: {} cores, {}\npolicy acting (f32, one thread), lockstep batch {}:",
+        report.machine.cores, report.machine.cpu, report.batch
+    );
+    for p in &report.presets {
+        println!(
+            "  {} (l = {}, k_L = {}, k_G = {}, {} parameters):",
+            p.preset, p.embed_dim, p.local_slots, p.global_slots, p.params
+        );
+        for f in [
+            &p.policy_steps_per_sec,
+            &p.global_read_gflops,
+            &p.plain_gemm_gflops,
+            &p.global_read_ratio,
+        ] {
+            println!(
+                "    {:<28} {:>10.2} {} (min {:.2}, max {:.2}, {} repeats)",
+                f.name, f.median, f.unit, f.min, f.max, f.repeats
+            );
+        }
+    }
+}
+
+fn print_sim(report: &SimReport) {
+    println!(
+        "machine: {} cores, {}\nsimulator, {} traffic cars, layout {}, {} frames per repeat, one thread:",
+        report.machine.cores,
+        report.machine.cpu,
+        report.traffic_cars,
+        report.layout,
+        report.frames_per_repeat
+    );
+    for f in &report.figures {
+        println!(
+            "  {:<40} {:>12.0} {} (min {:.0}, max {:.0}, {} repeats)",
+            f.name, f.median, f.unit, f.min, f.max, f.repeats
+        );
+    }
+    let base = report.figures[0].median;
+    for f in &report.figures[1..] {
+        println!(
+            "  ratio {} / {}: {:.3}",
+            f.name,
+            report.figures[0].name,
+            f.median / base
+        );
+    }
+}
+
+#[derive(Debug, Serialize)]
+struct AllReport {
+    sim: SimReport,
+    model: ModelReport,
+    learner: LearnerReport,
+}
+
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
+        BenchCommand::All { json } => {
+            let sim = bench_sim(20, 5, 40, "circuit")?;
+            print_sim(&sim);
+            let model = bench_model(&["quick".into(), "paper".into()], 16, 200, 3)?;
+            print_model(&model);
+            let learner = bench_learner(false, 8_000, 3, 1)?;
+            print_learner(&learner);
+            write_json(
+                json,
+                &AllReport {
+                    sim,
+                    model,
+                    learner,
+                },
+            )
+        }
         BenchCommand::Learner {
             mlp_only,
             samples,
@@ -290,36 +402,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             json,
         } => {
             let report = bench_learner(mlp_only, samples, repeats, threads)?;
-            println!(
-                "machine: {} cores, {}\nlearner (f64), {} thread(s), one iteration on a fixed synthetic batch:",
-                report.machine.cores, report.machine.cpu, report.threads
-            );
-            for w in &report.works {
-                println!(
-                    "  {} ({} policy parameters, {} samples, {} critic steps, {} value steps, {} CG iterations; TRPO step accepted in {}/{} repeats, KL {:.4}, {} backtracks):",
-                    w.work,
-                    w.policy_params,
-                    w.samples,
-                    w.critic_steps,
-                    w.value_steps,
-                    w.cg_iters,
-                    w.accepted,
-                    w.ratio.repeats,
-                    w.kl,
-                    w.backtracks
-                );
-                for f in [
-                    &w.iteration_seconds,
-                    &w.forward_backward_seconds,
-                    &w.samples_per_sec,
-                    &w.ratio,
-                ] {
-                    println!(
-                        "    {:<30} {:>12.4} {} (min {:.4}, max {:.4}, {} repeats)",
-                        f.name, f.median, f.unit, f.min, f.max, f.repeats
-                    );
-                }
-            }
+            print_learner(&report);
             write_json(json, &report)
         }
         BenchCommand::Model {
@@ -330,32 +413,8 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             json,
         } => {
             let report = bench_model(&presets, batch, iters, repeats)?;
-            println!(
-                "machine: {} cores, {}\npolicy acting (f32, one thread), lockstep batch {}:",
-                report.machine.cores, report.machine.cpu, report.batch
-            );
-            for p in &report.presets {
-                println!(
-                    "  {} (l = {}, k_L = {}, k_G = {}, {} parameters):",
-                    p.preset, p.embed_dim, p.local_slots, p.global_slots, p.params
-                );
-                for f in [
-                    &p.policy_steps_per_sec,
-                    &p.global_read_gflops,
-                    &p.plain_gemm_gflops,
-                    &p.global_read_ratio,
-                ] {
-                    println!(
-                        "    {:<28} {:>10.2} {} (min {:.2}, max {:.2}, {} repeats)",
-                        f.name, f.median, f.unit, f.min, f.max, f.repeats
-                    );
-                }
-            }
-            if let Some(path) = json {
-                std::fs::write(&path, serde_json::to_string_pretty(&report)?)
-                    .with_context(|| format!("cannot write {}", path.display()))?;
-            }
-            Ok(())
+            print_model(&report);
+            write_json(json, &report)
         }
         BenchCommand::Sim {
             cars,
@@ -365,34 +424,8 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             json,
         } => {
             let report = bench_sim(cars, repeats.max(1), episodes.max(1), &layout)?;
-            println!(
-                "machine: {} cores, {}\nsimulator, {} traffic cars, layout {}, {} frames per repeat, one thread:",
-                report.machine.cores,
-                report.machine.cpu,
-                report.traffic_cars,
-                report.layout,
-                report.frames_per_repeat
-            );
-            for f in &report.figures {
-                println!(
-                    "  {:<40} {:>12.0} {} (min {:.0}, max {:.0}, {} repeats)",
-                    f.name, f.median, f.unit, f.min, f.max, f.repeats
-                );
-            }
-            let base = report.figures[0].median;
-            for f in &report.figures[1..] {
-                println!(
-                    "  ratio {} / {}: {:.3}",
-                    f.name,
-                    report.figures[0].name,
-                    f.median / base
-                );
-            }
-            if let Some(path) = json {
-                std::fs::write(&path, serde_json::to_string_pretty(&report)?)
-                    .with_context(|| format!("cannot write {}", path.display()))?;
-            }
-            Ok(())
+            print_sim(&report);
+            write_json(json, &report)
         }
     }
 }
@@ -575,6 +608,14 @@ mod tests {
             other => panic!("parsed as {other:?}"),
         }
         assert!(parse(&["learner", "--samples", "many"]).is_err());
+        match parse(&["all", "--json", "all.json"]).unwrap() {
+            BenchCommand::All { json } => assert_eq!(json, Some(PathBuf::from("all.json"))),
+            other => panic!("parsed as {other:?}"),
+        }
+        assert!(matches!(
+            parse(&["all"]).unwrap(),
+            BenchCommand::All { json: None }
+        ));
         assert!(parse(&["learner", "--bogus"]).is_err());
     }
 

@@ -30,7 +30,7 @@ impl Act {
         let z = T::c(0.0);
         match self {
             Act::Identity => {}
-            Act::Tanh => m.apply(|v| *v = v.tanh()),
+            Act::Tanh => T::tanh_inplace(m.as_mut_slice()),
             Act::Relu => m.apply(|v| {
                 if *v < z {
                     *v = z

@@ -73,32 +73,58 @@ pub fn gemm_slices<T: Real>(
         cv.gemm(alpha, &av, &bv, beta);
         return;
     }
-    if m > 5 && k > 5 && n <= 5 {
-        // Few columns (a batch of ≤ 5 sequences): pad B and C to 6 columns so the product
-        // still runs in matrixmultiply's kernel (≈10× the plain loops); A, the large operand,
-        // is not copied.
-        const NP: usize = 6;
-        let mut bp = vec![T::c(0.0); k * NP];
-        for j in 0..n {
-            for p in 0..k {
-                bp[p + j * k] = if tb == Tr::N {
-                    b[p + j * br]
-                } else {
-                    b[j + p * br]
-                };
-            }
-        }
-        let mut cp = vec![T::c(0.0); m * NP];
-        if beta != T::c(0.0) {
-            cp[..m * n].copy_from_slice(&c[..m * n]);
-        }
-        let bv = view(&bp, k, NP, Tr::N);
-        let mut cv = DMatrixViewMut::from_slice(&mut cp, m, NP);
-        cv.gemm(alpha, &av, &bv, beta);
-        c[..m * n].copy_from_slice(&cp[..m * n]);
+    if usize::from(m > 5) + usize::from(n > 5) + usize::from(k > 5) == 2 {
+        // One thin dimension (a 3-wide action head, a 1-wide value output, a batch of ≤ 5
+        // sequences): pad it to 6 with zeros so the product still runs in matrixmultiply's
+        // kernel (≈10× the plain loops). Only the operands that carry the thin dimension
+        // are copied, and C goes through a scratch buffer only when m or n is padded.
+        padded_gemm(beta, c, m, n, k, alpha, &av, &bv);
         return;
     }
     small_gemm(beta, c, m, n, k, alpha, a, ar, ta, b, br, tb);
+}
+
+/// `C = beta*C + alpha * A B` for views whose one thin dimension (≤ 5) is padded to 6.
+#[allow(clippy::too_many_arguments)]
+fn padded_gemm<T: Real>(
+    beta: T,
+    c: &mut [T],
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: T,
+    av: &StridedView<'_, T>,
+    bv: &StridedView<'_, T>,
+) {
+    const P: usize = 6;
+    let (mp, np, kp) = (m.max(P), n.max(P), k.max(P));
+    let pad = |v: &StridedView<'_, T>, r: usize, cl: usize| {
+        let mut out = DMatrix::zeros(r, cl);
+        out.view_mut((0, 0), (v.nrows(), v.ncols())).copy_from(v);
+        out
+    };
+    let ap = (mp != m || kp != k).then(|| pad(av, mp, kp));
+    let bp = (kp != k || np != n).then(|| pad(bv, kp, np));
+    let a = ap
+        .as_ref()
+        .map_or_else(|| *av, |x| view(x.as_slice(), mp, kp, Tr::N));
+    let b = bp
+        .as_ref()
+        .map_or_else(|| *bv, |x| view(x.as_slice(), kp, np, Tr::N));
+    if mp == m && np == n {
+        let mut cv = DMatrixViewMut::from_slice(c, m, n);
+        cv.gemm(alpha, &a, &b, beta);
+        return;
+    }
+    let mut cp = DMatrix::<T>::zeros(mp, np);
+    cp.gemm(alpha, &a, &b, T::c(0.0));
+    for j in 0..n {
+        for i in 0..m {
+            let v = cp[(i, j)];
+            let o = &mut c[i + j * m];
+            *o = if beta == T::c(0.0) { v } else { beta * *o + v };
+        }
+    }
 }
 
 /// Loops for shapes with a dimension ≤ 5 (batch-of-few steps, 3-wide action heads), ordered so
@@ -296,6 +322,11 @@ mod tests {
             (1, 6, 6),
             (9, 7, 3),
             (12, 40, 1),
+            (3, 64, 40),
+            (40, 3, 50),
+            (40, 64, 3),
+            (1, 500, 64),
+            (64, 2, 7),
         ] {
             for (ta, tb) in [
                 (Tr::N, Tr::N),

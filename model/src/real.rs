@@ -27,6 +27,14 @@ pub trait Real: RealField + Copy + Default + Send + Sync + std::fmt::Debug + 'st
             *x = x.exp();
         }
     }
+    /// `x ← tanh(x)` over a slice (the hidden activation of every MLP). f32 uses libm; f64
+    /// uses [`fast_tanh`] (within a few ulp of libm, branch-free so the loop vectorises):
+    /// libm's `tanh` + `expm1` were ~30 % of a learner iteration on the 64×64 MLP.
+    fn tanh_inplace(xs: &mut [Self]) {
+        for x in xs {
+            *x = x.tanh();
+        }
+    }
 }
 
 impl Real for f32 {
@@ -84,6 +92,53 @@ impl Real for f64 {
     fn push_le(self, out: &mut Vec<u8>) {
         out.extend_from_slice(&self.to_le_bytes());
     }
+    fn tanh_inplace(xs: &mut [Self]) {
+        for x in xs {
+            *x = fast_tanh(*x);
+        }
+    }
+}
+
+/// tanh for f64 without a libm call: tanh|x| = −m / (2 + m) with m = expm1(−2|x|) ∈ (−1, 0].
+/// expm1 by range reduction u = n·ln 2 + r, |r| ≤ ln 2 / 2 (Cody–Waite split of ln 2), and the
+/// degree-13 Taylor polynomial of expm1(r) (truncation < 1e-17 relative), recombined as
+/// 2ⁿ·expm1(r) + (2ⁿ − 1): exact for n = 0 (small |x|, no cancellation), and |m| > 0.29
+/// otherwise. |x| is capped at 20 (tanh 20 rounds to 1); NaN stays NaN.
+#[inline(always)]
+pub fn fast_tanh(x: f64) -> f64 {
+    const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+    const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
+    // 1.5·2⁵²: adding it rounds to an integer held in the low mantissa bits.
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    let a = x.abs();
+    let a = if a < 20.0 { a } else { 20.0 };
+    let u = -2.0 * a;
+    let t = u * std::f64::consts::LOG2_E + MAGIC;
+    let n = t - MAGIC;
+    let r = (u - n * LN2_HI) - n * LN2_LO;
+    let mut p = 1.0 / 6_227_020_800.0; // 1/13!
+    for d in [
+        479_001_600.0, // 12!
+        39_916_800.0,
+        3_628_800.0,
+        362_880.0,
+        40_320.0,
+        5_040.0,
+        720.0,
+        120.0,
+        24.0,
+        6.0,
+        2.0,
+        1.0,
+    ] {
+        p = p * r + 1.0 / d;
+    }
+    let p = p * r; // expm1(r)
+    let k = t.to_bits().wrapping_sub(MAGIC.to_bits()); // n as a two's-complement integer
+    let two_n = f64::from_bits(k.wrapping_add(1023) << 52);
+    let m = two_n * p + (two_n - 1.0);
+    let y = (-m / (2.0 + m)).copysign(x);
+    if x.is_nan() { x } else { y }
 }
 
 /// Logistic sigmoid, written to stay finite for large |x|.
@@ -110,5 +165,29 @@ mod tests {
             x += 0.013;
         }
         assert!(worst < 5e-7, "fast_expf max rel err {worst:e}");
+    }
+
+    #[test]
+    fn fast_tanh_matches_libm_to_a_few_ulp() {
+        let mut worst = 0.0f64;
+        let mut x = -25.0f64;
+        while x < 25.0 {
+            for v in [x, x * 1e-3, x * 1e-9] {
+                let e = v.tanh();
+                let rel = if e == 0.0 {
+                    super::fast_tanh(v).abs()
+                } else {
+                    (super::fast_tanh(v) - e).abs() / e.abs()
+                };
+                worst = worst.max(rel);
+            }
+            x += 0.000_731;
+        }
+        assert!(worst < 1e-15, "fast_tanh max rel err {worst:e}");
+        assert_eq!(super::fast_tanh(0.0), 0.0);
+        assert_eq!(super::fast_tanh(f64::INFINITY), 1.0);
+        assert_eq!(super::fast_tanh(f64::NEG_INFINITY), -1.0);
+        assert_eq!(super::fast_tanh(1e-300), 1e-300);
+        assert!(super::fast_tanh(f64::NAN).is_nan());
     }
 }
