@@ -73,16 +73,24 @@ pub fn gemm_slices<T: Real>(
         cv.gemm(alpha, &av, &bv, beta);
         return;
     }
-    if usize::from(m > 5) + usize::from(n > 5) + usize::from(k > 5) == 2 {
-        // One thin dimension (a 3-wide action head, a 1-wide value output, a batch of ≤ 5
-        // sequences): pad it to 6 with zeros so the product still runs in matrixmultiply's
-        // kernel (≈10× the plain loops). Only the operands that carry the thin dimension
-        // are copied, and C goes through a scratch buffer only when m or n is padded.
+    // One thin dimension: pad it to 6 with zeros so the product still runs in
+    // matrixmultiply's kernel (≈10× the plain loops); only the operands that carry the thin
+    // dimension are copied, and C goes through a scratch buffer only when m or n is padded.
+    // A thin n (a lockstep batch of ≤ 5 sequences while acting) always pays for the copies;
+    // a thin m or k (a 3-wide action head, a 1-wide value output) only on learner-sized
+    // batches, because the copies and scratch cost more than the loops on a few columns.
+    let thin_n = m > 5 && k > 5 && n <= 5;
+    let thin_mk = usize::from(m > 5) + usize::from(n > 5) + usize::from(k > 5) == 2
+        && m * n * k >= PADDED_MIN_MACS;
+    if thin_n || thin_mk {
         padded_gemm(beta, c, m, n, k, alpha, &av, &bv);
         return;
     }
     small_gemm(beta, c, m, n, k, alpha, a, ar, ta, b, br, tb);
 }
+
+/// Multiply-adds from which a product with a thin m or k is padded (see `gemm_slices`).
+const PADDED_MIN_MACS: usize = 1 << 15;
 
 /// `C = beta*C + alpha * A B` for views whose one thin dimension (≤ 5) is padded to 6.
 #[allow(clippy::too_many_arguments)]
@@ -323,7 +331,9 @@ mod tests {
             (9, 7, 3),
             (12, 40, 1),
             (3, 64, 40),
+            (3, 64, 400),
             (40, 3, 50),
+            (400, 3, 50),
             (40, 64, 3),
             (1, 500, 64),
             (64, 2, 7),
