@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use magail_sim::demo::record_episode;
-use magail_sim::{Action, Env, N_FEATURES, SimConfig, Style};
+use magail_sim::{Action, Env, Expert, N_FEATURES, SimConfig, Style};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -46,6 +46,32 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 3)]
         repeats: usize,
         /// Also write the results as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// One TRPO iteration of the learner on a fixed synthetic batch, and the ratio to one
+    /// forward+backward pass of the policy over the same batch.
+    Learner {
+        /// Only the MLP-only work (sb3-contrib TRPO's: 64×64 tanh policy and value net);
+        /// without it, a quick-preset MA-GAIL iteration is measured as well.
+        #[arg(long)]
+        mlp_only: bool,
+        /// Frames in the batch (episodes of the configured length, 500).
+        #[arg(long, default_value_t = 8_000)]
+        samples: usize,
+        /// Timed repeats per figure (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Threads of the learner's rayon pool.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Also write the results as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// `sim`, `model` and `learner` with their default settings, one after the other.
+    All {
+        /// Also write all results as one JSON object (`sim`, `model`, `learner`).
         #[arg(long)]
         json: Option<PathBuf>,
     },
@@ -175,9 +201,214 @@ fn bench_model(
     })
 }
 
+#[derive(Debug, Serialize)]
+struct LearnerReport {
+    machine: Machine,
+    threads: usize,
+    works: Vec<LearnerWorkReport>,
+}
+
+#[derive(Debug, Serialize)]
+struct LearnerWorkReport {
+    work: String,
+    policy_params: usize,
+    samples: usize,
+    cg_iters: usize,
+    value_steps: usize,
+    critic_steps: usize,
+    iteration_seconds: Figure,
+    forward_backward_seconds: Figure,
+    samples_per_sec: Figure,
+    /// One iteration / one forward+backward pass, per repeat.
+    ratio: Figure,
+    /// Repeats whose TRPO step was accepted by the line search.
+    accepted: usize,
+    kl: f64,
+    backtracks: usize,
+}
+
+fn bench_learner(
+    mlp_only: bool,
+    samples: usize,
+    repeats: usize,
+    threads: usize,
+) -> Result<LearnerReport> {
+    use magail_learner::bench::{LearnerBench, LearnerWork, with_threads};
+    if samples == 0 || repeats == 0 || threads == 0 {
+        anyhow::bail!("--samples, --repeats and --threads must be positive");
+    }
+    let works: &[LearnerWork] = if mlp_only {
+        &[LearnerWork::MlpOnly]
+    } else {
+        &[LearnerWork::MlpOnly, LearnerWork::MagailQuick]
+    };
+    let mut out = Vec::new();
+    for &work in works {
+        let bench = LearnerBench::new(work, samples);
+        let runs = with_threads(threads, || {
+            bench.time_once(); // warm-up: page in, size the allocator's pools
+            (0..repeats).map(|_| bench.time_once()).collect::<Vec<_>>()
+        })
+        .map_err(anyhow::Error::msg)?;
+        let fig = |n: &str, u: &str, f: &dyn Fn(&magail_learner::bench::LearnerTiming) -> f64| {
+            Figure::from_samples(n, u, runs.iter().map(f).collect())
+        };
+        let n = bench.samples() as f64;
+        out.push(LearnerWorkReport {
+            work: work.name().into(),
+            policy_params: bench.policy_params(),
+            samples: bench.samples(),
+            cg_iters: bench.cfg.trpo.cg_iters,
+            value_steps: bench.cfg.gail.value_epochs,
+            critic_steps: bench.cfg.gail.n_critic,
+            iteration_seconds: fig("one TRPO iteration", "s", &|r| r.iteration_seconds),
+            forward_backward_seconds: fig("one forward+backward pass", "s", &|r| {
+                r.forward_backward_seconds
+            }),
+            samples_per_sec: fig("learner samples/s", "samples/s", &|r| {
+                n / r.iteration_seconds
+            }),
+            ratio: fig("iteration / forward+backward", "ratio", &|r| r.ratio()),
+            accepted: runs.iter().filter(|r| r.trpo.accepted).count(),
+            kl: runs[0].trpo.kl,
+            backtracks: runs[0].trpo.backtracks,
+        });
+    }
+    Ok(LearnerReport {
+        machine: machine(),
+        threads,
+        works: out,
+    })
+}
+
+fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Result<()> {
+    if let Some(path) = path {
+        std::fs::write(&path, serde_json::to_string_pretty(report)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+fn print_learner(report: &LearnerReport) {
+    println!(
+        "machine: {} cores, {}\nlearner (f64), {} thread(s), one iteration on a fixed synthetic batch:",
+        report.machine.cores, report.machine.cpu, report.threads
+    );
+    for w in &report.works {
+        println!(
+            "  {} ({} policy parameters, {} samples, {} critic steps, {} value steps, {} CG iterations; TRPO step accepted in {}/{} repeats, KL {:.4}, {} backtracks):",
+            w.work,
+            w.policy_params,
+            w.samples,
+            w.critic_steps,
+            w.value_steps,
+            w.cg_iters,
+            w.accepted,
+            w.ratio.repeats,
+            w.kl,
+            w.backtracks
+        );
+        for f in [
+            &w.iteration_seconds,
+            &w.forward_backward_seconds,
+            &w.samples_per_sec,
+            &w.ratio,
+        ] {
+            println!(
+                "    {:<30} {:>12.4} {} (min {:.4}, max {:.4}, {} repeats)",
+                f.name, f.median, f.unit, f.min, f.max, f.repeats
+            );
+        }
+    }
+}
+
+fn print_model(report: &ModelReport) {
+    println!(
+        "machine: {} cores, {}\npolicy acting (f32, one thread), lockstep batch {}:",
+        report.machine.cores, report.machine.cpu, report.batch
+    );
+    for p in &report.presets {
+        println!(
+            "  {} (l = {}, k_L = {}, k_G = {}, {} parameters):",
+            p.preset, p.embed_dim, p.local_slots, p.global_slots, p.params
+        );
+        for f in [
+            &p.policy_steps_per_sec,
+            &p.global_read_gflops,
+            &p.plain_gemm_gflops,
+            &p.global_read_ratio,
+        ] {
+            println!(
+                "    {:<28} {:>10.2} {} (min {:.2}, max {:.2}, {} repeats)",
+                f.name, f.median, f.unit, f.min, f.max, f.repeats
+            );
+        }
+    }
+}
+
+fn print_sim(report: &SimReport) {
+    println!(
+        "machine: {} cores, {}\nsimulator, {} traffic cars, layout {}, {} frames per repeat, one thread:",
+        report.machine.cores,
+        report.machine.cpu,
+        report.traffic_cars,
+        report.layout,
+        report.frames_per_repeat
+    );
+    for f in &report.figures {
+        println!(
+            "  {:<40} {:>12.0} {} (min {:.0}, max {:.0}, {} repeats)",
+            f.name, f.median, f.unit, f.min, f.max, f.repeats
+        );
+    }
+    let base = report.figures[0].median;
+    for f in &report.figures[1..] {
+        println!(
+            "  ratio {} / {}: {:.3}",
+            f.name,
+            report.figures[0].name,
+            f.median / base
+        );
+    }
+}
+
+#[derive(Debug, Serialize)]
+struct AllReport {
+    sim: SimReport,
+    model: ModelReport,
+    learner: LearnerReport,
+}
+
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Load(args) => crate::load::run(args),
+        BenchCommand::All { json } => {
+            let sim = bench_sim(20, 5, 40, "circuit")?;
+            print_sim(&sim);
+            let model = bench_model(&["quick".into(), "paper".into()], 16, 200, 3)?;
+            print_model(&model);
+            let learner = bench_learner(false, 8_000, 3, 1)?;
+            print_learner(&learner);
+            write_json(
+                json,
+                &AllReport {
+                    sim,
+                    model,
+                    learner,
+                },
+            )
+        }
+        BenchCommand::Learner {
+            mlp_only,
+            samples,
+            repeats,
+            threads,
+            json,
+        } => {
+            let report = bench_learner(mlp_only, samples, repeats, threads)?;
+            print_learner(&report);
+            write_json(json, &report)
+        }
         BenchCommand::Model {
             presets,
             batch,
@@ -186,32 +417,8 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             json,
         } => {
             let report = bench_model(&presets, batch, iters, repeats)?;
-            println!(
-                "machine: {} cores, {}\npolicy acting (f32, one thread), lockstep batch {}:",
-                report.machine.cores, report.machine.cpu, report.batch
-            );
-            for p in &report.presets {
-                println!(
-                    "  {} (l = {}, k_L = {}, k_G = {}, {} parameters):",
-                    p.preset, p.embed_dim, p.local_slots, p.global_slots, p.params
-                );
-                for f in [
-                    &p.policy_steps_per_sec,
-                    &p.global_read_gflops,
-                    &p.plain_gemm_gflops,
-                    &p.global_read_ratio,
-                ] {
-                    println!(
-                        "    {:<28} {:>10.2} {} (min {:.2}, max {:.2}, {} repeats)",
-                        f.name, f.median, f.unit, f.min, f.max, f.repeats
-                    );
-                }
-            }
-            if let Some(path) = json {
-                std::fs::write(&path, serde_json::to_string_pretty(&report)?)
-                    .with_context(|| format!("cannot write {}", path.display()))?;
-            }
-            Ok(())
+            print_model(&report);
+            write_json(json, &report)
         }
         BenchCommand::Sim {
             cars,
@@ -221,36 +428,28 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             json,
         } => {
             let report = bench_sim(cars, repeats.max(1), episodes.max(1), &layout)?;
-            println!(
-                "machine: {} cores, {}\nsimulator, {} traffic cars, layout {}, {} frames per repeat, one thread:",
-                report.machine.cores,
-                report.machine.cpu,
-                report.traffic_cars,
-                report.layout,
-                report.frames_per_repeat
-            );
-            for f in &report.figures {
-                println!(
-                    "  {:<40} {:>12.0} {} (min {:.0}, max {:.0}, {} repeats)",
-                    f.name, f.median, f.unit, f.min, f.max, f.repeats
-                );
-            }
-            let base = report.figures[0].median;
-            for f in &report.figures[1..] {
-                println!(
-                    "  ratio {} / {}: {:.3}",
-                    f.name,
-                    report.figures[0].name,
-                    f.median / base
-                );
-            }
-            if let Some(path) = json {
-                std::fs::write(&path, serde_json::to_string_pretty(&report)?)
-                    .with_context(|| format!("cannot write {}", path.display()))?;
-            }
-            Ok(())
+            print_sim(&report);
+            write_json(json, &report)
         }
     }
+}
+
+/// Drives one episode with a scripted expert and returns the actions it executed.
+fn executed_actions(
+    cfg: &SimConfig,
+    track: &Arc<magail_sim::Track>,
+    style: Style,
+    seed: u64,
+) -> Result<Vec<Action>> {
+    let mut env = Env::with_track(cfg.clone(), Arc::clone(track), seed)?;
+    let mut expert = Expert::new(style, &env, seed);
+    let mut actions = Vec::with_capacity(cfg.episode_frames);
+    while !env.done() {
+        let a = expert.act(&env);
+        env.step(a)?;
+        actions.push(a);
+    }
+    Ok(actions)
 }
 
 fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Result<SimReport> {
@@ -261,18 +460,16 @@ fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Resu
         ..SimConfig::default()
     };
     let track = Arc::new(cfg.build_track()?);
-    // Actions recorded from the normal expert, replayed so the timing measures the simulator
-    // alone (replaying the same actions from the same seed reproduces the same states).
+    // The actions the experts executed (their commands plus the perturbations they drive
+    // with), replayed so the timing measures the simulator alone: replaying the executed
+    // actions from the same seed reproduces the same states.
     let mut scripts = Vec::with_capacity(episodes);
     for i in 0..episodes {
         let seed = 1_000 + i as u64;
-        let ep = record_episode(&cfg, &track, Style::ALL[i % 3], seed)?;
-        let actions: Vec<Action> = ep
-            .actions
-            .chunks_exact(3)
-            .map(Action::clamped)
-            .collect::<Result<_, _>>()?;
-        scripts.push((seed, actions));
+        scripts.push((
+            seed,
+            executed_actions(&cfg, &track, Style::ALL[i % 3], seed)?,
+        ));
     }
     let frames: usize = scripts.iter().map(|s| s.1.len()).sum();
     let mut env = Env::with_track(cfg.clone(), Arc::clone(&track), 0)?;
@@ -339,4 +536,104 @@ fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Resu
         frames_per_repeat: frames,
         figures,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct Args {
+        #[command(subcommand)]
+        command: BenchCommand,
+    }
+
+    fn parse(args: &[&str]) -> Result<BenchCommand, clap::Error> {
+        Args::try_parse_from(std::iter::once("bench").chain(args.iter().copied()))
+            .map(|a| a.command)
+    }
+
+    #[test]
+    fn replaying_the_executed_expert_actions_reproduces_the_episode() {
+        let cfg = SimConfig::default();
+        let track = Arc::new(cfg.build_track().unwrap());
+        let actions = executed_actions(&cfg, &track, Style::Aggressive, 1_001).unwrap();
+        let recorded = record_episode(&cfg, &track, Style::Aggressive, 1_001).unwrap();
+        assert_eq!(actions.len(), recorded.frames());
+        let mut env = Env::with_track(cfg.clone(), Arc::clone(&track), 0).unwrap();
+        env.reset(1_001);
+        let replayed: Vec<_> = actions.iter().map(|&a| *env.step(a).unwrap()).collect();
+        assert!(env.done());
+        assert_eq!(replayed, recorded.info);
+    }
+
+    #[test]
+    fn learner_arguments_parse_with_defaults_and_overrides() {
+        match parse(&["learner"]).unwrap() {
+            BenchCommand::Learner {
+                mlp_only,
+                samples,
+                repeats,
+                threads,
+                json,
+            } => {
+                assert!(!mlp_only);
+                assert_eq!((samples, repeats, threads), (8_000, 3, 1));
+                assert_eq!(json, None);
+            }
+            other => panic!("parsed as {other:?}"),
+        }
+        match parse(&[
+            "learner",
+            "--mlp-only",
+            "--samples",
+            "600",
+            "--repeats",
+            "2",
+            "--threads",
+            "2",
+            "--json",
+            "l.json",
+        ])
+        .unwrap()
+        {
+            BenchCommand::Learner {
+                mlp_only,
+                samples,
+                repeats,
+                threads,
+                json,
+            } => {
+                assert!(mlp_only);
+                assert_eq!((samples, repeats, threads), (600, 2, 2));
+                assert_eq!(json, Some(PathBuf::from("l.json")));
+            }
+            other => panic!("parsed as {other:?}"),
+        }
+        assert!(parse(&["learner", "--samples", "many"]).is_err());
+        match parse(&["all", "--json", "all.json"]).unwrap() {
+            BenchCommand::All { json } => assert_eq!(json, Some(PathBuf::from("all.json"))),
+            other => panic!("parsed as {other:?}"),
+        }
+        assert!(matches!(
+            parse(&["all"]).unwrap(),
+            BenchCommand::All { json: None }
+        ));
+        assert!(parse(&["learner", "--bogus"]).is_err());
+    }
+
+    #[test]
+    fn learner_bench_reports_the_mlp_only_work_and_rejects_zero_sizes() {
+        let r = bench_learner(true, 600, 1, 1).unwrap();
+        assert_eq!(r.works.len(), 1);
+        let w = &r.works[0];
+        assert_eq!((w.work.as_str(), w.samples), ("mlp-only", 600));
+        assert_eq!((w.cg_iters, w.value_steps, w.critic_steps), (10, 10, 0));
+        assert!(w.samples_per_sec.median > 0.0 && w.ratio.median.is_finite());
+        let json: serde_json::Value = serde_json::to_value(&r).unwrap();
+        assert!(json["works"][0]["samples_per_sec"]["median"].is_number());
+        assert!(bench_learner(true, 0, 1, 1).is_err());
+        assert!(bench_learner(true, 10, 0, 1).is_err());
+    }
 }

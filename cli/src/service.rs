@@ -497,7 +497,13 @@ pub fn launch(args: LaunchArgs, log: &str) -> Result<()> {
         .with_context(|| format!("cannot create {}", args.run_dir.display()))?;
     let exe = std::env::current_exe().context("cannot find this executable")?;
     let rt = runtime()?;
-    let r = rt.block_on(launch_async(args, log.to_string(), exe, iterations, lockstep));
+    let r = rt.block_on(launch_async(
+        args,
+        log.to_string(),
+        exe,
+        iterations,
+        lockstep,
+    ));
     rt.shutdown_timeout(Duration::from_secs(2));
     r
 }
