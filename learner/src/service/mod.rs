@@ -736,7 +736,7 @@ async fn training(
         ));
     });
     tracing::info!("training finished after {iterations} iterations; evaluating on held-out seeds");
-    shared.set_phase(Phase::Training);
+    shared.set_phase(Phase::Evaluating);
     let policy = state.policy;
     let summary = blocking_or_stop(&mut stop, move || {
         let (eval, episodes) = evaluate_episodes(

@@ -353,7 +353,7 @@ impl Shared {
         )
         .gauge(
             "magail_phase",
-            "What the learner does now (1 pretraining, 2 collecting, 3 training, 4 broadcasting, 5 finished).",
+            "What the learner does now (1 pretraining, 2 collecting, 3 training, 4 broadcasting, 5 finished, 6 final evaluation).",
             f64::from(self.phase.load(Ordering::Relaxed)),
         )
         .gauge(
