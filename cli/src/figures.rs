@@ -7,6 +7,7 @@ use magail_learner::eval::EvalEpisode;
 use magail_sim::env::FRAME_DT;
 use magail_sim::metrics::{Histogram, Quantity, Series};
 use magail_sim::{Style, Track};
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::OnceLock;
@@ -114,6 +115,25 @@ pub fn draw_all(
     Ok(figs)
 }
 
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// The legend entry of a line: a short thick stroke in its colour.
+fn swatch(c: RGBColor) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
+    move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3))
+}
+
+/// The legend box every figure uses.
+fn draw_legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, font_size: u32) -> DrawResult<()> {
+    chart
+        .configure_series_labels()
+        .label_font((FONT, font_size))
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .draw()?;
+    Ok(())
+}
+
 fn quantity_label(q: Quantity) -> &'static str {
     match q {
         Quantity::Speed => "speed (m/s)",
@@ -194,14 +214,9 @@ fn histogram(
         chart
             .draw_series(LineSeries::new(step_points(h), c.stroke_width(width)))?
             .label(*label)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+            .legend(swatch(c));
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 14))
-        .background_style(WHITE.mix(0.9))
-        .border_style(BLACK)
-        .draw()?;
+    draw_legend(&mut chart, 14)?;
     root.present()?;
     Ok(())
 }
@@ -254,16 +269,9 @@ fn traces(path: &Path, expert: &EvalEpisode, methods: &[&MethodResult]) -> DrawR
             chart
                 .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
                 .label(*label)
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3))
-                });
+                .legend(swatch(c));
         }
-        chart
-            .configure_series_labels()
-            .label_font((FONT, 13))
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .draw()?;
+        draw_legend(&mut chart, 13)?;
     }
     root.present()?;
     Ok(())
@@ -383,7 +391,7 @@ fn draw_track_panel(
         chart
             .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
             .label(*label)
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+            .legend(swatch(c));
         let hits = ep.info.iter().filter(|f| f.collisions > 0.0);
         chart.draw_series(
             hits.map(|f| Circle::new((f64::from(f.x), f64::from(f.y)), 6, c.stroke_width(2))),
@@ -393,12 +401,7 @@ fn draw_track_panel(
             off.map(|f| Cross::new((f64::from(f.x), f64::from(f.y)), 3, c.stroke_width(1))),
         )?;
     }
-    chart
-        .configure_series_labels()
-        .label_font((FONT, 14))
-        .background_style(WHITE.mix(0.9))
-        .border_style(BLACK)
-        .draw()?;
+    draw_legend(&mut chart, 14)?;
     Ok(())
 }
 
@@ -453,16 +456,9 @@ fn training_curves(path: &Path, methods: &[&MethodResult]) -> DrawResult<()> {
             chart
                 .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
                 .label(m.method.label)
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3))
-                });
+                .legend(swatch(c));
         }
-        chart
-            .configure_series_labels()
-            .label_font((FONT, 12))
-            .background_style(WHITE.mix(0.9))
-            .border_style(BLACK)
-            .draw()?;
+        draw_legend(&mut chart, 12)?;
     }
     root.present()?;
     Ok(())

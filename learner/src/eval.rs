@@ -42,8 +42,12 @@ pub fn eval_seeds(base: u64, n: usize) -> Vec<u64> {
 }
 
 /// Scores trajectories against the expert reference.
-pub fn score(agent: &str, frames: &[Vec<FrameInfo>], expert: &[Vec<FrameInfo>]) -> EvalReport {
-    let model_series: Vec<Series> = frames.iter().map(|f| Series::of(f)).collect();
+pub fn score<F: AsRef<[FrameInfo]>>(
+    agent: &str,
+    frames: &[F],
+    expert: &[Vec<FrameInfo>],
+) -> EvalReport {
+    let model_series: Vec<Series> = frames.iter().map(|f| Series::of(f.as_ref())).collect();
     let expert_series: Vec<Series> = expert.iter().map(|f| Series::of(f)).collect();
     let kl = Quantity::ALL
         .iter()
@@ -54,7 +58,12 @@ pub fn score(agent: &str, frames: &[Vec<FrameInfo>], expert: &[Vec<FrameInfo>]) 
             )
         })
         .collect();
-    let emergent = Emergent::mean(&frames.iter().map(|f| Emergent::of(f)).collect::<Vec<_>>());
+    let emergent = Emergent::mean(
+        &frames
+            .iter()
+            .map(|f| Emergent::of(f.as_ref()))
+            .collect::<Vec<_>>(),
+    );
     EvalReport {
         agent: agent.to_string(),
         episodes: frames.len(),
@@ -124,8 +133,7 @@ pub fn evaluate_episodes<T: Real>(
             info: t.info,
         })
         .collect();
-    let frames: Vec<Vec<FrameInfo>> = episodes.iter().map(|e| e.info.clone()).collect();
-    Ok((score(name, &frames, expert), episodes))
+    Ok((score(name, &episodes, expert), episodes))
 }
 
 /// One evaluated episode: the action chosen in every frame (before clamping into the
@@ -135,6 +143,12 @@ pub struct EvalEpisode {
     pub seed: u64,
     pub actions: Vec<[f32; 3]>,
     pub info: Vec<FrameInfo>,
+}
+
+impl AsRef<[FrameInfo]> for EvalEpisode {
+    fn as_ref(&self) -> &[FrameInfo] {
+        &self.info
+    }
 }
 
 /// The header of an evaluation-frames CSV file.
