@@ -6,7 +6,7 @@ use magail_model::Rng;
 use magail_model::nets::Policy;
 use magail_model::optim::{Adam, clip_grad_norm};
 use magail_model::params::ModuleExt;
-use magail_model::policy::{SeqBatch, bc_nll};
+use magail_model::policy::{GaussianPolicy, SeqBatch, bc_nll};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
@@ -102,6 +102,57 @@ fn mean_nll(
     total / frames
 }
 
+/// log σ is never refitted below this (σ ≈ 0.007): a near-deterministic expert dimension must
+/// not make the Gaussian degenerate.
+const MIN_LOG_STD: f64 = -5.0;
+
+/// Sets the state-independent log σ to its maximum-likelihood value given the current means:
+/// per action dimension, the log of the RMS residual over the episodes `idx`. Returns the new
+/// log σ. Why: with whole-episode minibatches a recurrent policy takes only tens of Adam steps
+/// per epoch, and log σ moves by about the step size per step, so it lags far behind the fit
+/// of the means; the stochastic rollouts that GAIL starts from are then dominated by noise,
+/// and noise on the clamped pedals is net braking (the car crawls).
+pub fn refit_log_std(
+    policy: &mut Policy<f64>,
+    data: &ExpertData,
+    idx: &[usize],
+    batch: usize,
+    code_dim: usize,
+    rng: &mut Rng,
+) -> Vec<f64> {
+    let act_dim = policy.act_dim();
+    let mut sq = vec![0.0; act_dim];
+    let mut n = 0.0;
+    for chunk in idx.chunks(batch.max(1)) {
+        let codes: Vec<usize> = chunk
+            .iter()
+            .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
+            .collect();
+        let (sb, act) = episode_batch(data, chunk, code_dim, &codes);
+        let (means, _) = policy.forward(&sb);
+        for (col_m, col_a) in means.column_iter().zip(act.column_iter()) {
+            for j in 0..act_dim {
+                let r = col_a[j] - col_m[j];
+                sq[j] += r * r;
+            }
+        }
+        n += sb.len() as f64;
+    }
+    let mut theta = policy.flat_params();
+    let log_std: Vec<f64> = sq
+        .iter()
+        .map(|s| (0.5 * (s / n.max(1.0)).ln()).max(MIN_LOG_STD))
+        .collect();
+    if n == 0.0 || log_std.iter().any(|v| !v.is_finite()) {
+        return policy.log_std().iter().copied().collect();
+    }
+    // log σ is the last `act_dim` entries of θ (GaussianPolicy invariant).
+    let tail = theta.len() - act_dim;
+    theta[tail..].copy_from_slice(&log_std);
+    let _ = policy.set_flat_params(&theta);
+    log_std
+}
+
 /// Trains `policy` to maximise the likelihood of the expert actions; keeps the parameters of
 /// the epoch with the best validation loss. InfoGAIL policies get a random code per episode.
 pub fn behavioural_cloning(
@@ -182,6 +233,9 @@ pub fn behavioural_cloning(
             policy.rebuild_global(&gobs, n);
         }
         let train_nll = epoch_loss / frames.max(1.0);
+        if cfg.refit_log_std {
+            refit_log_std(policy, data, &train, cfg.batch_episodes, code_dim, &mut rng);
+        }
         let val_nll = if val.is_empty() {
             train_nll
         } else {
@@ -220,6 +274,55 @@ mod tests {
     use crate::data::ExpertEpisode;
     use magail_model::config::{ModelConfig, PolicyKind};
     use magail_model::normalizer::Normalizer;
+
+    /// Actions = the policy's own means + Gaussian noise of known σ per dimension: the refit
+    /// recovers each σ, and the refitted log σ is the exact maximiser of the likelihood (any
+    /// nudge of one entry raises the NLL).
+    #[test]
+    fn refit_log_std_is_the_closed_form_maximum_likelihood() {
+        let mut cfg = ModelConfig::tiny();
+        cfg.kind = PolicyKind::Gru;
+        let mut policy = Policy::<f64>::new(&cfg);
+        policy.set_normalizer(Normalizer::identity(cfg.obs.dim()));
+        let sigma = [0.1, 0.3, 0.02];
+        let mut rng = Rng::new(7);
+        let episodes: Vec<ExpertEpisode> = (0..40)
+            .map(|_| {
+                let obs = DMatrix::from_fn(cfg.obs.dim(), 25, |_, _| rng.normal());
+                let (means, _) = policy.forward(&SeqBatch::episode(obs.clone()));
+                let actions =
+                    DMatrix::from_fn(3, 25, |i, t| means[(i, t)] + sigma[i] * rng.normal());
+                ExpertEpisode {
+                    obs,
+                    actions,
+                    style: 0,
+                }
+            })
+            .collect();
+        let data = ExpertData { episodes };
+        let idx: Vec<usize> = (0..40).collect();
+        let mut r = Rng::new(1);
+        let log_std = refit_log_std(&mut policy, &data, &idx, 8, 0, &mut r);
+        for (j, s) in sigma.iter().enumerate() {
+            let got = log_std[j].exp();
+            assert!((got / s - 1.0).abs() < 0.05, "dim {j}: σ {got} vs {s}");
+            assert_eq!(policy.log_std()[(j, 0)], log_std[j], "written into θ");
+        }
+        let nll = |p: &mut Policy<f64>| mean_nll(p, &data, &idx, 8, 0, &mut Rng::new(1));
+        let best = nll(&mut policy);
+        let theta = policy.flat_params();
+        let tail = theta.len() - 3;
+        for j in 0..3 {
+            for nudge in [-0.05, 0.05] {
+                let mut t = theta.clone();
+                t[tail + j] += nudge;
+                let mut q = policy.clone();
+                let _ = q.set_flat_params(&t);
+                let other = nll(&mut q);
+                assert!(other > best, "dim {j} nudged {nudge}: {other} <= {best}");
+            }
+        }
+    }
 
     /// A linear expert a = W x + b (plus tiny noise) on random features: BC must recover it.
     #[test]
@@ -264,6 +367,7 @@ mod tests {
             val_fraction: 0.1,
             patience: 40,
             grad_clip: 10.0,
+            refit_log_std: true,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, 3, |_, _, _| {});
         let best = report.val_nll[report.best_epoch];

@@ -88,6 +88,9 @@ pub struct BcConfig {
     /// Stop after this many epochs without a better validation loss.
     pub patience: usize,
     pub grad_clip: f64,
+    /// After each epoch, set log σ to its maximum-likelihood value given the means (the RMS
+    /// residual on the training split) instead of leaving it to Adam.
+    pub refit_log_std: bool,
 }
 
 impl Default for BcConfig {
@@ -100,6 +103,7 @@ impl Default for BcConfig {
             val_fraction: 0.1,
             patience: 5,
             grad_clip: 5.0,
+            refit_log_std: true,
         }
     }
 }
