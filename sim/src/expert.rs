@@ -58,6 +58,11 @@ pub struct StyleParams {
     /// recovers from small deviations (DART, Laskey et al. 2017). With 0.03 the experts stay
     /// collision-free and on the road; 0.06 is too much.
     pub recovery_steer: f64,
+    /// Standard deviation (m/s²) of the same kind of perturbation on the executed acceleration.
+    /// Without it every demonstration cruises at its style's desired speed, so the data never
+    /// shows the expert correcting a speed deficit; across styles the hold-speed throttle rises
+    /// with speed, and a clone learns "slower → less throttle" and decays to a crawl.
+    pub recovery_accel: f64,
 }
 
 impl Style {
@@ -142,6 +147,7 @@ impl Style {
             accel_noise: 0.08 * noise,
             steer_noise: 0.004 * noise,
             recovery_steer: 0.03,
+            recovery_accel: RECOVERY_ACCEL,
         }
     }
 }
@@ -187,11 +193,14 @@ pub struct Expert {
     accel_noise: f64,
     steer_noise: f64,
     recovery: f64,
+    recovery_accel: f64,
     command: Action,
 }
 
 const DECISION_PERIOD: usize = 10;
 const NOISE_TIME: f64 = 1.0;
+/// See [`StyleParams::recovery_accel`].
+pub const RECOVERY_ACCEL: f64 = 0.5;
 
 impl Expert {
     /// An expert of `style` for the episode `env` has just been reset to; `seed` drives its noise.
@@ -216,6 +225,7 @@ impl Expert {
             accel_noise: 0.0,
             steer_noise: 0.0,
             recovery: 0.0,
+            recovery_accel: 0.0,
             command: Action::default(),
         }
     }
@@ -330,19 +340,25 @@ impl Expert {
         let steer = (delta / cp.max_steer + self.steer_noise).clamp(-1.0, 1.0);
 
         let a_des = a_des + self.accel_noise;
-        let force = cp.mass * a_des + resistance(cp, v, Surface::ROAD);
-        let (throttle, brake) = if force >= 0.0 {
-            ((force / drive_force_limit(cp, v)).clamp(0.0, 1.0), 0.0)
-        } else {
-            (
-                0.0,
-                (-force / (cp.mass * cp.max_brake_decel)).clamp(0.0, 1.0),
-            )
+        let pedals = |a: f64| {
+            let force = cp.mass * a + resistance(cp, v, Surface::ROAD);
+            if force >= 0.0 {
+                ((force / drive_force_limit(cp, v)).clamp(0.0, 1.0), 0.0)
+            } else {
+                (
+                    0.0,
+                    (-force / (cp.mass * cp.max_brake_decel)).clamp(0.0, 1.0),
+                )
+            }
         };
+        let (throttle, brake) = pedals(a_des);
         self.command =
             Action::clamped(&[steer as f32, throttle as f32, brake as f32]).unwrap_or_default();
         self.recovery = rho * self.recovery + k * self.params.recovery_steer * self.rng.normal();
+        self.recovery_accel =
+            rho * self.recovery_accel + k * self.params.recovery_accel * self.rng.normal();
         let executed = (steer + self.recovery).clamp(-1.0, 1.0);
+        let (throttle, brake) = pedals(a_des + self.recovery_accel);
         Action::clamped(&[executed as f32, throttle as f32, brake as f32]).unwrap_or_default()
     }
 
@@ -534,15 +550,22 @@ mod tests {
     }
 
     #[test]
-    fn executed_steering_carries_the_recovery_perturbation_and_the_command_does_not() {
+    fn executed_action_carries_the_recovery_perturbations_and_the_command_does_not() {
         let mut env = Env::new(SimConfig::default(), 12).expect("env");
         let mut expert = Expert::new(Style::Normal, &env, 12);
         let mut max_gap = 0.0f32;
+        let mut pedal_frames = 0;
         while !env.done() {
             let executed = expert.act(&env);
             let command = expert.command();
-            assert_eq!(executed.accel(), command.accel());
-            assert_eq!(executed.brake(), command.brake());
+            if executed.accel() != command.accel() || executed.brake() != command.brake() {
+                pedal_frames += 1;
+            }
+            assert!(
+                executed.accel() * executed.brake() == 0.0
+                    && command.accel() * command.brake() == 0.0,
+                "never both pedals"
+            );
             max_gap = max_gap.max((executed.steer() - command.steer()).abs());
             env.step(executed).expect("step");
         }
@@ -550,6 +573,11 @@ mod tests {
         assert!(
             max_gap > 0.01 && max_gap < 0.2,
             "largest perturbation {max_gap}"
+        );
+        // The pedal perturbation acts on (almost) every frame, the command stays clean.
+        assert!(
+            pedal_frames > env.frame() * 9 / 10,
+            "{pedal_frames} perturbed frames"
         );
     }
 
