@@ -366,3 +366,109 @@ fn bench_load_acknowledges_every_episode_and_the_learner_stays_responsive() {
     assert!(r["health_max_ms"].as_f64().unwrap() < 1000.0, "{r}");
     assert!(r["peak_rss_mb"].as_f64().unwrap() > 0.0, "{r}");
 }
+
+/// Processes whose working directory is `dir` (Linux: /proc/PID/cwd).
+fn processes_in(dir: &Path) -> Vec<u32> {
+    let Ok(rd) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    let dir = dir.canonicalize().unwrap();
+    rd.filter_map(|e| e.ok())
+        .filter_map(|e| e.file_name().to_str().and_then(|n| n.parse::<u32>().ok()))
+        .filter(|pid| std::fs::read_link(format!("/proc/{pid}/cwd")).is_ok_and(|c| c == dir))
+        .collect()
+}
+
+#[test]
+fn a_launch_killed_with_sigkill_leaves_nothing_behind_and_launch_resume_finishes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    slow_config(dir.path());
+    let iterations = 10u64;
+    let it = iterations.to_string();
+    let launch = |name: &'static str, extra: &[&str]| {
+        let mut args = vec![
+            "launch",
+            "--preset",
+            "tiny",
+            "--config",
+            "slow.toml",
+            "--iterations",
+            &it,
+            "--actors",
+            "2",
+            "--run-dir",
+            "run",
+        ];
+        args.extend_from_slice(extra);
+        Proc::spawn(name, &args, dir.path(), None)
+    };
+    let mut first = launch("launch", &[]);
+    first.wait_text(
+        &format!("iteration 3/{iterations}"),
+        Duration::from_secs(60),
+    );
+    // SIGKILL: the launcher cannot stop its children; the kernel sends them SIGTERM (their
+    // parent-death signal), so the learner checkpoints and everyone exits.
+    first.kill9();
+    let deadline = std::time::Instant::now() + Duration::from_secs(40);
+    loop {
+        let left = processes_in(dir.path());
+        if left.is_empty() {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "processes {left:?} of the killed launch still run:\n{}",
+            first.text()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let run = dir.path().join("run");
+    let k = metrics_log(&run).len() as u64;
+    assert!(
+        (3..iterations).contains(&k),
+        "stopped after {k}:\n{}",
+        first.text()
+    );
+    assert!(!run.join("eval.json").exists());
+
+    let mut second = launch("launch-resumed", &["--resume"]);
+    let st = second.wait_exit(Duration::from_secs(90));
+    std::thread::sleep(Duration::from_millis(200)); // let the reader threads drain
+    let t = second.text();
+    assert!(st.success(), "{t}");
+    // The learner's SIGTERM checkpoint holds the last completed iteration: the resumed one
+    // continues right after it.
+    assert!(
+        t.contains(&format!("{k} iterations done, policy version {}", k + 1))
+            && t.contains("resuming from"),
+        "the learner did not resume from iteration {k}:\n{t}"
+    );
+    assert!(
+        !t.contains("BC epoch"),
+        "a resumed launch pretrains again:\n{t}"
+    );
+    // Fresh actors join the resumed learner, which sends its first version at once (at least
+    // one of them acts with it; the other may join just after the first update).
+    for name in ["[actor-1]", "[actor-2]"] {
+        assert!(
+            t.lines()
+                .any(|l| l.starts_with(name) && l.contains("joined the learner")),
+            "{name} never joined:\n{t}"
+        );
+    }
+    assert!(
+        t.contains(&format!("now acting with policy version {}", k + 1)),
+        "no actor acted with the resumed version {}:\n{t}",
+        k + 1
+    );
+    assert!(t.contains("launch: finished"), "{t}");
+    // One line per iteration, versions 1..=N without a gap or a repeat, each a full batch.
+    let log = metrics_log(&run);
+    assert_eq!(
+        log.iter().map(|(i, v, _)| (*i, *v)).collect::<Vec<_>>(),
+        (0..iterations).map(|i| (i, i + 1)).collect::<Vec<_>>()
+    );
+    assert!(log.iter().all(|(_, _, e)| *e == BATCH), "{log:?}");
+    assert!(run.join("eval.json").exists(), "{t}");
+}

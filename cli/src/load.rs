@@ -78,6 +78,9 @@ pub struct LoadReport {
     pub rss_at_start_mb: f64,
     /// ... and when they stopped.
     pub rss_at_end_mb: f64,
+    /// The highest resident set sampled in each third of the run (first, middle, last): a
+    /// bounded learner plateaus, so the last third is no higher than the middle one.
+    pub rss_peak_by_third_mb: Vec<f64>,
     pub client_errors: Vec<String>,
 }
 
@@ -306,11 +309,25 @@ struct Probes {
     scrape_max_ms: f64,
     failures: u64,
     peak_rss_mb: f64,
+    /// (seconds since the clients started, resident MiB) every probe round.
+    rss: Vec<(f64, f64)>,
+}
+
+/// The peak of the samples in each of `parts` equal time slices of `0..seconds`.
+fn peak_by_part(samples: &[(f64, f64)], seconds: f64, parts: usize) -> Vec<f64> {
+    let mut out = vec![0.0f64; parts];
+    for &(t, v) in samples {
+        let k = ((t / seconds.max(1e-9)) * parts as f64) as usize;
+        let k = k.min(parts - 1);
+        out[k] = out[k].max(v);
+    }
+    out
 }
 
 async fn monitor(channel: Channel, metrics: String, pid: u32, stop: Arc<AtomicBool>) -> Probes {
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
     let mut p = Probes::default();
+    let t0 = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         let t = Instant::now();
         let r = tokio::time::timeout(
@@ -335,8 +352,9 @@ async fn monitor(channel: Channel, metrics: String, pid: u32, stop: Arc<AtomicBo
             }
             _ => p.failures += 1,
         }
-        if let Some((hwm, _)) = rss_mib(pid) {
+        if let Some((hwm, rss)) = rss_mib(pid) {
             p.peak_rss_mb = p.peak_rss_mb.max(hwm);
+            p.rss.push((t0.elapsed().as_secs_f64(), rss));
         }
         tokio::time::sleep(Duration::from_millis(250)).await;
     }
@@ -446,6 +464,15 @@ fn print_report(r: &LoadReport) {
         r.rss_at_start_mb,
         r.rss_at_end_mb,
         r.peak_rss_mb
+    );
+    let thirds: Vec<String> = r
+        .rss_peak_by_third_mb
+        .iter()
+        .map(|m| format!("{m:.1}"))
+        .collect();
+    println!(
+        "learner RSS peak by third of the run: {} MiB",
+        thirds.join(" / ")
     );
     for e in &r.client_errors {
         println!("client error: {e}");
@@ -605,6 +632,7 @@ async fn load(args: &LoadArgs, run_dir: &Path) -> Result<LoadReport> {
     report.metrics_scrapes = p.scrapes;
     report.metrics_max_ms = p.scrape_max_ms;
     report.probe_failures = p.failures;
+    report.rss_peak_by_third_mb = peak_by_part(&p.rss, report.seconds, 3);
     report.peak_rss_mb = rss_mib(pid).map_or(p.peak_rss_mb, |(hwm, _)| hwm.max(p.peak_rss_mb));
     drop((status, channel));
     term(pid);
@@ -624,4 +652,23 @@ async fn load(args: &LoadArgs, run_dir: &Path) -> Result<LoadReport> {
         }
     }
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn peaks_by_third_take_the_maximum_of_each_time_slice() {
+        let samples = [
+            (0.0, 5.0),
+            (2.9, 7.0),
+            (3.1, 6.0),
+            (6.5, 9.0),
+            (9.0, 8.0),
+            (12.0, 1.0),
+        ];
+        assert_eq!(peak_by_part(&samples, 9.0, 3), vec![7.0, 6.0, 9.0]);
+        assert_eq!(peak_by_part(&[], 9.0, 3), vec![0.0, 0.0, 0.0]);
+    }
 }

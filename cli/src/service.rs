@@ -24,6 +24,34 @@ use tokio::process::{Child, Command};
 /// The environment variable carrying the shared token.
 pub const TOKEN_ENV: &str = "MAGAIL_TOKEN";
 
+/// Set by `launch` on its children: the launcher's process id. A child that sees it asks the
+/// kernel for SIGTERM when the launcher dies, so a launcher killed with SIGKILL leaves no
+/// learner or actor behind (the learner then checkpoints and exits as on any SIGTERM, and
+/// `launch --resume` can continue from it).
+const LAUNCH_PARENT_ENV: &str = "MAGAIL_LAUNCH_PARENT";
+
+/// In a child of `launch`: SIGTERM on the launcher's death (Linux), and an error if the
+/// launcher is already gone.
+fn follow_launch_parent() -> Result<()> {
+    let Some(parent) = std::env::var(LAUNCH_PARENT_ENV).ok() else {
+        return Ok(());
+    };
+    #[cfg(target_os = "linux")]
+    {
+        use rustix::process::{Signal, getppid, set_parent_process_death_signal};
+        set_parent_process_death_signal(Some(Signal::TERM))
+            .context("cannot ask for SIGTERM on the launcher's death")?;
+        // The launcher may have died between our fork and the call above.
+        let now = getppid().map_or(0, |p| p.as_raw_nonzero().get());
+        if parent.parse::<i32>().ok() != Some(now) {
+            bail!("the launching process {parent} is gone; not starting");
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = parent;
+    Ok(())
+}
+
 fn parse_algo(s: &str) -> Result<Algo, String> {
     s.parse()
 }
@@ -66,6 +94,10 @@ pub struct LearnerArgs {
     /// Threads of the evaluation pool (separate from training).
     #[arg(long, default_value_t = 1)]
     pub eval_threads: usize,
+    /// Threads decoding and validating trajectory streams, at lowered OS priority (default:
+    /// half the cores, at least 1). They cap the CPU ingest can take from training and probes.
+    #[arg(long)]
+    pub ingest_threads: Option<usize>,
     /// After training: keep answering Status, Evaluate and /metrics this many seconds.
     #[arg(long, default_value_t = 0)]
     pub serve_after_training: u64,
@@ -154,6 +186,11 @@ pub struct LaunchArgs {
     /// Where the learner serves `/metrics` (default: an ephemeral loopback port).
     #[arg(long, default_value = "127.0.0.1:0")]
     pub metrics_addr: SocketAddr,
+    /// Continue a stopped or crashed launch in the same run directory: the learner resumes
+    /// from the newest valid checkpoint (same version numbering, optimiser and RNG state) and
+    /// fresh actors join it. Pass the same preset, config, seed and iterations as before.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -202,6 +239,7 @@ fn say(line: &str) {
 }
 
 pub fn learner(args: LearnerArgs) -> Result<()> {
+    follow_launch_parent()?;
     let mut cfg = crate::config::load(&args.preset, args.config.as_deref())?;
     if let Some(seed) = args.seed {
         cfg.seed = seed;
@@ -223,6 +261,12 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
     opts.auth_token = token(args.auth_token);
     opts.max_actors = args.max_actors;
     opts.eval_threads = args.eval_threads;
+    if let Some(n) = args.ingest_threads {
+        if n == 0 {
+            bail!("--ingest-threads must be at least 1");
+        }
+        opts.ingest_threads = n;
+    }
     opts.max_eval_episodes = args.max_eval_episodes;
     opts.eval_concurrency = args.eval_concurrency;
     if let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) {
@@ -304,6 +348,7 @@ fn check_learner(
 }
 
 pub fn actor(args: ActorArgs) -> Result<()> {
+    follow_launch_parent()?;
     if args.lockstep == 0 {
         bail!("--lockstep must be at least 1");
     }
@@ -427,6 +472,7 @@ fn spawn_child(
     let mut child = Command::new(exe)
         .args(args)
         .env(TOKEN_ENV, token)
+        .env(LAUNCH_PARENT_ENV, std::process::id().to_string())
         .env("NO_COLOR", "1")
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
@@ -547,6 +593,9 @@ async fn launch_async(
     if let Some(n) = args.iterations {
         largs.extend(["--iterations".into(), n.to_string()]);
     }
+    if args.resume {
+        largs.push("--resume".into());
+    }
     let (lines_tx, mut lines_rx) = tokio::sync::mpsc::unbounded_channel();
     let mut learner = spawn_child(&exe, &largs, "learner", &token, &bar, Some(lines_tx))?;
     let addr = loop {
@@ -571,9 +620,10 @@ async fn launch_async(
     let url = format!("http://{addr}");
     bar.suspend(|| {
         eprintln!(
-            "launch: learner at {url}; starting {} actor(s); run directory {}",
+            "launch: learner at {url}; starting {} actor(s); run directory {}{}",
             args.actors,
-            args.run_dir.display()
+            args.run_dir.display(),
+            if args.resume { " (resumed)" } else { "" }
         )
     });
     let actor_args = |k: usize| -> Vec<String> {
@@ -624,7 +674,11 @@ async fn launch_async(
                 stop_all(std::slice::from_mut(&mut learner), Duration::from_secs(10)).await;
                 poller.abort();
                 bar.finish_and_clear();
-                bail!("interrupted; the run directory {} holds what was written so far", args.run_dir.display());
+                bail!(
+                    "interrupted; the run directory {} holds what was written so far (`magail launch --resume --run-dir {}` with the same options continues from its newest checkpoint)",
+                    args.run_dir.display(),
+                    args.run_dir.display()
+                );
             }
             _ = tick.tick() => {
                 for (k, p) in actors.iter_mut().enumerate() {

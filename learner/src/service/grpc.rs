@@ -154,12 +154,23 @@ impl Learner for LearnerService {
         &self,
         req: Request<Streaming<v1::Trajectory>>,
     ) -> Result<Response<Self::StreamTrajectoriesStream>, Status> {
+        let shared = Arc::clone(&self.shared);
+        let slot = Arc::clone(&shared.stream_slots)
+            .try_acquire_owned()
+            .map_err(|_| {
+                Status::resource_exhausted(format!(
+                    "{} trajectory streams are open (the limit, 2 x --max-actors); try again later",
+                    shared.max_streams
+                ))
+            })?;
         let mut inbound = req.into_inner();
         let (tx, rx) = mpsc::channel(ACK_BUFFER);
-        let shared = Arc::clone(&self.shared);
         let span = tracing::info_span!("rpc", method = "StreamTrajectories");
-        tokio::spawn(
+        // Decoding (inside `inbound.next()`) and validation happen on the ingest runtime, so
+        // they never delay health, Status or `/metrics` on this one.
+        shared.ingest.clone().spawn(
             async move {
+                let _slot = slot;
                 let mut guard: Option<StreamGuard> = None;
                 let mut actor = None;
                 while let Some(item) = inbound.next().await {

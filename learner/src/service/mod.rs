@@ -21,13 +21,22 @@
 //!   capped at the size of the largest legal episode, the snapshot broadcast is one shared
 //!   buffer whatever the number of watchers.
 //! - **The async server never blocks.** Setup, BC, `gail_update`, checkpoints, snapshot
-//!   encoding and evaluations run on blocking threads; evaluations additionally on their own
-//!   rayon pool behind a semaphore, so they never starve training's pool.
+//!   encoding and evaluations run on blocking threads (training's on its own fixed rayon
+//!   pool); evaluations additionally on their own rayon pool behind a semaphore, so they never
+//!   starve training's pool.
+//! - **Probes never queue behind trajectories.** Trajectory streams (decode, validation) run
+//!   on their own low-priority runtime (`threads.rs`); the runtime serving connections,
+//!   health, Status and `/metrics` does no heavy work.
+//! - **Bounded streams.** At most `2 × max_actors` trajectory streams are open at once (more
+//!   get RESOURCE_EXHAUSTED); HTTP/2 windows cap unread data per connection and stream.
 //! - Every episode is acknowledged with its reason; a slow watcher gets the newest snapshot
 //!   and skips the ones it was too slow for.
 
 mod grpc;
 mod state;
+mod threads;
+
+pub use threads::default_ingest_threads;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -97,6 +106,8 @@ pub struct ServiceOptions {
     pub eval_threads: usize,
     /// Most episodes one Evaluate request may ask for.
     pub max_eval_episodes: u32,
+    /// Worker threads decoding and validating trajectory streams (at lowered priority).
+    pub ingest_threads: usize,
     /// After training finishes: how long to wait for watchers to take their goodbye.
     pub linger: Duration,
     /// After training finishes: keep answering Status, Evaluate and `/metrics` this long (or
@@ -116,6 +127,7 @@ impl ServiceOptions {
             eval_concurrency: 1,
             eval_threads: 1,
             max_eval_episodes: 50,
+            ingest_threads: default_ingest_threads(),
             linger: Duration::from_secs(5),
             serve_after_training: Duration::ZERO,
         }
@@ -139,8 +151,16 @@ impl std::fmt::Debug for TlsIdentity {
     }
 }
 
+/// HTTP/2 flow-control windows of the gRPC server, set here rather than left to library
+/// defaults because they bound the unread data the learner buffers: at most
+/// `CONNECTION_WINDOW` per connection, `STREAM_WINDOW` per stream.
+pub const CONNECTION_WINDOW: u32 = 1 << 20;
+pub const STREAM_WINDOW: u32 = 1 << 20;
+
 fn server_builder(tls: Option<&TlsIdentity>) -> Result<tonic::transport::Server, ServiceError> {
-    let builder = tonic::transport::Server::builder();
+    let builder = tonic::transport::Server::builder()
+        .initial_connection_window_size(CONNECTION_WINDOW)
+        .initial_stream_window_size(STREAM_WINDOW);
     match tls {
         None => Ok(builder),
         Some(t) => builder
@@ -177,6 +197,8 @@ pub struct BoundLearner {
     addr: SocketAddr,
     metrics: Option<(tokio::net::TcpListener, SocketAddr)>,
     auth: ServerAuth,
+    /// Runs the trajectory streams; dropped (without blocking) when the learner stops.
+    ingest: threads::OwnedRuntime,
 }
 
 /// What [`check`] established: the options and configuration a learner would start with.
@@ -269,6 +291,11 @@ pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner
         .thread_name(|i| format!("magail-eval-{i}"))
         .build()
         .map_err(|e| ServiceError::Options(format!("evaluation pool: {e}")))?;
+    let train_pool =
+        threads::train_pool().map_err(|e| ServiceError::Options(format!("training pool: {e}")))?;
+    let ingest = threads::OwnedRuntime::ingest(opts.ingest_threads)
+        .map_err(|e| ServiceError::Options(format!("ingest runtime: {e}")))?;
+    let max_actors = opts.max_actors.max(1);
     let (broadcast, _) = watch::channel(Broadcast::default());
     let instance = format!(
         "{:016x}",
@@ -285,7 +312,7 @@ pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner
         obs_dim,
         max_frames,
         latent_codes: resolved.model.code_dim as u32,
-        max_actors: opts.max_actors.max(1),
+        max_actors,
         max_in_flight: grpc::MAX_IN_FLIGHT,
         max_message_bytes: max_trajectory_message_bytes(obs_dim, ACTION_DIM, max_frames),
         max_eval_episodes: opts.max_eval_episodes.max(1),
@@ -302,6 +329,11 @@ pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner
         eval_slots: Arc::new(tokio::sync::Semaphore::new(opts.eval_concurrency.max(1))),
         eval_concurrency: opts.eval_concurrency.max(1),
         eval_pool: Arc::new(eval_pool),
+        train_pool: Arc::new(train_pool),
+        ingest: ingest.handle().clone(),
+        stream_slots: Arc::new(tokio::sync::Semaphore::new(2 * max_actors)),
+        max_streams: 2 * max_actors,
+        rejection_log: Default::default(),
         counters: Default::default(),
         gauges: Default::default(),
         cfg: resolved,
@@ -314,6 +346,7 @@ pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner
         addr,
         metrics,
         auth,
+        ingest,
     })
 }
 
@@ -341,6 +374,7 @@ impl BoundLearner {
             addr,
             metrics,
             auth,
+            ingest,
         } = self;
         let (health_reporter, health) = tonic_health::server::health_reporter();
         health_reporter
@@ -455,6 +489,7 @@ impl BoundLearner {
         if let Some(m) = metrics_task {
             let _ = tokio::time::timeout(Duration::from_secs(1), m).await;
         }
+        drop(ingest);
         outcome
     }
 }
@@ -582,21 +617,24 @@ async fn training(
 ) -> Result<ServiceOutcome, ServiceError> {
     shared.set_phase(Phase::Pretraining);
     let o = topts.clone();
+    let pool = Arc::clone(&shared.train_pool);
     let started = blocking_or_stop(&mut stop, move || {
-        let s = setup(cfg, &o, &mut log_progress)?;
-        let resumed = if o.resume {
-            resume(&s, &o.run_dir)?
-        } else {
-            None
-        };
-        let (state, bc) = match resumed {
-            Some((state, bc)) => (state, bc),
-            None => {
-                let (p, bc) = pretrain(&s, &o.run_dir, &mut log_progress)?;
-                (GailState::new(p, &s.cfg), Some(bc))
-            }
-        };
-        Ok::<_, TrainError>((s, state, bc))
+        pool.install(|| {
+            let s = setup(cfg, &o, &mut log_progress)?;
+            let resumed = if o.resume {
+                resume(&s, &o.run_dir)?
+            } else {
+                None
+            };
+            let (state, bc) = match resumed {
+                Some((state, bc)) => (state, bc),
+                None => {
+                    let (p, bc) = pretrain(&s, &o.run_dir, &mut log_progress)?;
+                    (GailState::new(p, &s.cfg), Some(bc))
+                }
+            };
+            Ok::<_, TrainError>((s, state, bc))
+        })
     })
     .await?;
     let Some(started) = started else {
@@ -667,16 +705,19 @@ async fn training(
         shared.set_phase(Phase::Training);
         let (s, d, dir) = (Arc::clone(&setup), topts.run_dir.clone(), it + 1);
         let inner = span.clone();
+        let pool = Arc::clone(&shared.train_pool);
         let (st, stats, checkpointed) = blocking(move || {
-            let _entered = inner.enter();
-            let mut state = state;
-            let mut stats = gail_update(&mut state, &s.data, &s.cfg, &trajs);
-            stats.rollout_seconds = collect_seconds;
-            let due = checkpoint_due(&s.cfg, dir);
-            if due {
-                checkpoint(&d, &state, s.cfg.keep_checkpoints)?;
-            }
-            Ok::<_, TrainError>((state, stats, due))
+            pool.install(|| {
+                let _entered = inner.enter();
+                let mut state = state;
+                let mut stats = gail_update(&mut state, &s.data, &s.cfg, &trajs);
+                stats.rollout_seconds = collect_seconds;
+                let due = checkpoint_due(&s.cfg, dir);
+                if due {
+                    checkpoint(&d, &state, s.cfg.keep_checkpoints)?;
+                }
+                Ok::<_, TrainError>((state, stats, due))
+            })
         })
         .await??;
         state = st;
@@ -738,20 +779,23 @@ async fn training(
     tracing::info!("training finished after {iterations} iterations; evaluating on held-out seeds");
     shared.set_phase(Phase::Evaluating);
     let policy = state.policy;
+    let pool = Arc::clone(&shared.train_pool);
     let summary = blocking_or_stop(&mut stop, move || {
-        let (eval, episodes) = evaluate_episodes(
-            &variant_name(&topts),
-            Agent::Policy(&policy),
-            &setup.cfg.sim,
-            &setup.track,
-            &setup.seeds,
-            &setup.reference,
-        )?;
-        write_atomic(
-            &topts.run_dir.join("eval-frames.csv"),
-            write_frames_csv(&episodes).as_bytes(),
-        )?;
-        finish(&setup, &topts, bc, iterations, eval)
+        pool.install(|| {
+            let (eval, episodes) = evaluate_episodes(
+                &variant_name(&topts),
+                Agent::Policy(&policy),
+                &setup.cfg.sim,
+                &setup.track,
+                &setup.seeds,
+                &setup.reference,
+            )?;
+            write_atomic(
+                &topts.run_dir.join("eval-frames.csv"),
+                write_frames_csv(&episodes).as_bytes(),
+            )?;
+            finish(&setup, &topts, bc, iterations, eval)
+        })
     })
     .await?;
     let Some(summary) = summary else {

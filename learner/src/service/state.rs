@@ -56,6 +56,43 @@ pub(crate) struct ActorEntry {
     pub left: bool,
 }
 
+/// Rate limit of the per-episode rejection warnings: a flood of malformed episodes must not
+/// turn into a flood of log lines (each one a synchronous write). Every rejection is counted
+/// in the metrics and acknowledged with its reason whatever the log says.
+#[derive(Debug, Default)]
+pub(crate) struct LogBudget {
+    window_start: Option<Instant>,
+    logged: u32,
+    suppressed: u64,
+}
+
+impl LogBudget {
+    /// Warnings written per window.
+    pub const PER_WINDOW: u32 = 20;
+    pub const WINDOW: Duration = Duration::from_secs(10);
+
+    /// Whether to write this warning now, and how many were suppressed in the window that just
+    /// ended (to be reported once).
+    pub fn admit(&mut self, now: Instant) -> (bool, u64) {
+        let mut ended = 0;
+        match self.window_start {
+            Some(t) if now.duration_since(t) < Self::WINDOW => {}
+            _ => {
+                ended = std::mem::take(&mut self.suppressed);
+                self.window_start = Some(now);
+                self.logged = 0;
+            }
+        }
+        if self.logged < Self::PER_WINDOW {
+            self.logged += 1;
+            (true, ended)
+        } else {
+            self.suppressed += 1;
+            (false, ended)
+        }
+    }
+}
+
 /// The episodes of one version held for the next update.
 #[derive(Debug, Default)]
 pub(crate) struct Batch {
@@ -125,6 +162,14 @@ pub(crate) struct Shared {
     pub eval_slots: Arc<tokio::sync::Semaphore>,
     pub eval_concurrency: usize,
     pub eval_pool: Arc<rayon::ThreadPool>,
+    /// Setup, BC, GAIL updates and the final evaluation (`threads.rs`).
+    pub train_pool: Arc<rayon::ThreadPool>,
+    /// Where trajectory streams run (`threads.rs`).
+    pub ingest: tokio::runtime::Handle,
+    /// One permit per open trajectory stream.
+    pub stream_slots: Arc<tokio::sync::Semaphore>,
+    pub max_streams: usize,
+    pub rejection_log: Mutex<LogBudget>,
     pub counters: Counters,
     pub gauges: Mutex<Gauges>,
 }
@@ -211,7 +256,16 @@ impl Shared {
         let reject = |r: Rejection| {
             self.count_rejection(&r, actor_id);
             if r.is_malformed() || r.reason() == RejectReason::UnknownActor {
-                tracing::warn!(actor = actor_id, sequence, "rejected an episode: {}", r);
+                let (write, suppressed) = lock(&self.rejection_log).admit(Instant::now());
+                if suppressed > 0 {
+                    tracing::warn!(
+                        "{suppressed} more malformed episodes were rejected in the last {}s without a log line each (all are counted in magail_trajectories_rejected_total)",
+                        LogBudget::WINDOW.as_secs()
+                    );
+                }
+                if write {
+                    tracing::warn!(actor = actor_id, sequence, "rejected an episode: {}", r);
+                }
             } else {
                 tracing::debug!(actor = actor_id, sequence, "did not take an episode: {r}");
             }
@@ -360,6 +414,11 @@ impl Shared {
             "magail_connected_actors",
             "Actors with an open snapshot or trajectory stream.",
             self.connected_actors() as f64,
+        )
+        .gauge(
+            "magail_trajectory_streams",
+            "Open StreamTrajectories calls (at most 2 x --max-actors).",
+            self.max_streams.saturating_sub(self.stream_slots.available_permits()) as f64,
         )
         .counter(
             "magail_trajectories_accepted_total",
@@ -519,5 +578,22 @@ impl Drop for StreamGuard {
         if let Some(a) = lock(&self.shared.actors).get_mut(&self.actor_id) {
             a.open_streams = a.open_streams.saturating_sub(1);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_rejection_log_budget_writes_a_few_lines_per_window_and_reports_the_rest() {
+        let mut b = LogBudget::default();
+        let t0 = Instant::now();
+        let written = (0..100).filter(|_| b.admit(t0).0).count();
+        assert_eq!(written, LogBudget::PER_WINDOW as usize);
+        // The next window writes again and reports the 80 it did not write, once.
+        let t1 = t0 + LogBudget::WINDOW;
+        assert_eq!(b.admit(t1), (true, 100 - u64::from(LogBudget::PER_WINDOW)));
+        assert_eq!(b.admit(t1), (true, 0));
     }
 }
