@@ -367,15 +367,19 @@ fn bench_load_acknowledges_every_episode_and_the_learner_stays_responsive() {
     assert!(r["peak_rss_mb"].as_f64().unwrap() > 0.0, "{r}");
 }
 
-/// Processes whose working directory is `dir` (Linux: /proc/PID/cwd).
-fn processes_in(dir: &Path) -> Vec<u32> {
+/// Children of the launcher `parent` still alive (Linux: the `MAGAIL_LAUNCH_PARENT` that
+/// launch puts in its children's environment, read from /proc/PID/environ).
+fn children_of_launch(parent: u32) -> Vec<u32> {
     let Ok(rd) = std::fs::read_dir("/proc") else {
         return Vec::new();
     };
-    let dir = dir.canonicalize().unwrap();
+    let needle = format!("MAGAIL_LAUNCH_PARENT={parent}");
     rd.filter_map(|e| e.ok())
         .filter_map(|e| e.file_name().to_str().and_then(|n| n.parse::<u32>().ok()))
-        .filter(|pid| std::fs::read_link(format!("/proc/{pid}/cwd")).is_ok_and(|c| c == dir))
+        .filter(|pid| {
+            std::fs::read(format!("/proc/{pid}/environ"))
+                .is_ok_and(|env| env.split(|b| *b == 0).any(|kv| kv == needle.as_bytes()))
+        })
         .collect()
 }
 
@@ -409,10 +413,12 @@ fn a_launch_killed_with_sigkill_leaves_nothing_behind_and_launch_resume_finishes
     );
     // SIGKILL: the launcher cannot stop its children; the kernel sends them SIGTERM (their
     // parent-death signal), so the learner checkpoints and everyone exits.
+    let launcher = first.child.id();
+    assert_eq!(children_of_launch(launcher).len(), 3, "{}", first.text());
     first.kill9();
     let deadline = std::time::Instant::now() + Duration::from_secs(40);
     loop {
-        let left = processes_in(dir.path());
+        let left = children_of_launch(launcher);
         if left.is_empty() {
             break;
         }

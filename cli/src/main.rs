@@ -61,6 +61,9 @@ fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        // A child of `launch` outlives a killed launcher (it then checkpoints and exits) with
+        // its stderr a broken pipe: losing log lines is fine, a panic in the logger is not.
+        .log_internal_errors(false)
         .init();
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
