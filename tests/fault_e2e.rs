@@ -478,3 +478,122 @@ fn a_launch_killed_with_sigkill_leaves_nothing_behind_and_launch_resume_finishes
     assert!(log.iter().all(|(_, _, e)| *e == BATCH), "{log:?}");
     assert!(run.join("eval.json").exists(), "{t}");
 }
+
+#[tokio::test(flavor = "current_thread")]
+async fn an_episode_cut_off_mid_message_is_dropped_and_never_accepted() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut learner = Proc::spawn(
+        "learner",
+        &[
+            "learner",
+            "--preset",
+            "tiny",
+            "--iterations",
+            "2",
+            "--run-dir",
+            "run",
+            "--listen",
+            "127.0.0.1:0",
+            "--metrics-addr",
+            "127.0.0.1:0",
+        ],
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = learner.wait_line("listening on ", Duration::from_secs(30));
+    let metrics = learner.wait_line("metrics on http://", Duration::from_secs(10));
+    let metrics = metrics.trim_end_matches("/metrics").to_string();
+    let mut c = client(&addr, Some(TOKEN)).await;
+    let join = c
+        .join(magail_proto::v1::JoinRequest {
+            actor_name: "raw".into(),
+            capabilities: Some(magail_proto::v1::ActorCapabilities {
+                num_envs: 1,
+                obs_dim: magail_sim::N_FEATURES as u32,
+                action_dim: 3,
+                info_dim: magail_proto::INFO_DIM as u32,
+                ..Default::default()
+            }),
+            instance: 7,
+            rejoin_actor_id: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let s = wait_status(&mut c, Duration::from_secs(40), "version 1", |s| {
+        s.policy_version >= 1
+    })
+    .await;
+    let frames = join.rollout.as_ref().unwrap().episode_frames as usize;
+    let ep = episode(join.actor_id, 1, s.policy_version, frames);
+    let bytes = prost::Message::encode_to_vec(&ep);
+    // One gRPC message frame (flag, big-endian length, protobuf) on a raw HTTP/2 stream, of
+    // which only the header and half the protobuf are sent before the connection is dropped.
+    let tcp = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let (mut h2c, conn) = h2::client::handshake(tcp).await.unwrap();
+    let conn = tokio::spawn(conn);
+    let req = http::Request::builder()
+        .method("POST")
+        .uri(format!(
+            "http://{addr}/magail.v1.Learner/StreamTrajectories"
+        ))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .header("authorization", format!("Bearer {TOKEN}"))
+        .body(())
+        .unwrap();
+    let (_response, mut send) = h2c.send_request(req, false).unwrap();
+    let mut frame = vec![0u8];
+    frame.extend_from_slice(&(bytes.len() as u32).to_be_bytes());
+    frame.extend_from_slice(&bytes[..bytes.len() / 2]);
+    send.send_data(bytes::Bytes::from(frame), false).unwrap();
+    // The learner opens the stream and reads what there is.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while sample(&scrape(&metrics), "magail_trajectory_streams") < 1.0 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the raw stream never opened"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    // The connection goes away as with an actor killed mid-send: no END_STREAM, no reset,
+    // just the TCP close (awaited: the blocking waits below would keep this single-threaded
+    // runtime from dropping the socket). (A client that resets its own stream with CANCEL
+    // ends it like a normal close in tonic: the partial message is dropped just the same,
+    // but not counted as broken.)
+    drop((send, h2c));
+    conn.abort();
+    let _ = conn.await;
+    learner.wait_text("broke off", Duration::from_secs(10));
+    let m = scrape(&metrics);
+    assert_eq!(
+        sample(&m, "magail_trajectory_streams_broken_total"),
+        1.0,
+        "{m}"
+    );
+    assert_eq!(sample(&m, "magail_trajectories_accepted_total"), 0.0, "{m}");
+    let st = status(&mut c).await;
+    let counters = st.counters.unwrap();
+    assert_eq!(
+        (counters.accepted, counters.rejected, counters.stale),
+        (0, 0, 0),
+        "{counters:?}"
+    );
+    // The same episode sent whole is accepted: the cut-off one was dropped, not held back.
+    let acks = c
+        .stream_trajectories(tokio_stream::iter(vec![ep]))
+        .await
+        .unwrap()
+        .into_inner()
+        .collect_acks()
+        .await;
+    assert_eq!(acks.len(), 1);
+    assert!(acks[0].accepted, "{acks:?}");
+    let counters = status(&mut c).await.counters.unwrap();
+    assert_eq!(counters.accepted, 1, "{counters:?}");
+    drop(c);
+    learner.terminate();
+    let st = learner.wait_exit(Duration::from_secs(20));
+    assert!(st.success(), "learner:\n{}", learner.text());
+}

@@ -190,6 +190,10 @@ impl Learner for LearnerService {
                                     status.message()
                                 ),
                             }
+                            shared
+                                .counters
+                                .streams_broken
+                                .fetch_add(1, Ordering::Relaxed);
                             let _ = tx.send(Err(status)).await;
                             break;
                         }

@@ -130,6 +130,9 @@ pub(crate) struct Counters {
     pub frames_accepted: AtomicU64,
     pub snapshots_published: AtomicU64,
     pub snapshot_bytes_sent: AtomicU64,
+    /// Trajectory streams that broke off with an error (a message cut off mid-way among
+    /// them): whatever they were in the middle of sending was dropped, never held.
+    pub streams_broken: AtomicU64,
     pub by_reason: Mutex<BTreeMap<i32, u64>>,
 }
 
@@ -459,6 +462,11 @@ impl Shared {
             "magail_env_frames_accepted_total",
             "Environment frames in accepted episodes.",
             l(&c.frames_accepted),
+        )
+        .counter(
+            "magail_trajectory_streams_broken_total",
+            "Trajectory streams that broke off (reset, cut mid-message, over the size limit); a partial episode in them is dropped, never held.",
+            l(&c.streams_broken),
         );
         let g = lock(&self.gauges);
         let last = g.last.clone().unwrap_or_default();
