@@ -366,3 +366,234 @@ fn bench_load_acknowledges_every_episode_and_the_learner_stays_responsive() {
     assert!(r["health_max_ms"].as_f64().unwrap() < 1000.0, "{r}");
     assert!(r["peak_rss_mb"].as_f64().unwrap() > 0.0, "{r}");
 }
+
+/// Children of the launcher `parent` still alive (Linux: the `MAGAIL_LAUNCH_PARENT` that
+/// launch puts in its children's environment, read from /proc/PID/environ).
+fn children_of_launch(parent: u32) -> Vec<u32> {
+    let Ok(rd) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    let needle = format!("MAGAIL_LAUNCH_PARENT={parent}");
+    rd.filter_map(|e| e.ok())
+        .filter_map(|e| e.file_name().to_str().and_then(|n| n.parse::<u32>().ok()))
+        .filter(|pid| {
+            std::fs::read(format!("/proc/{pid}/environ"))
+                .is_ok_and(|env| env.split(|b| *b == 0).any(|kv| kv == needle.as_bytes()))
+        })
+        .collect()
+}
+
+#[test]
+fn a_launch_killed_with_sigkill_leaves_nothing_behind_and_launch_resume_finishes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    slow_config(dir.path());
+    let iterations = 10u64;
+    let it = iterations.to_string();
+    let launch = |name: &'static str, extra: &[&str]| {
+        let mut args = vec![
+            "launch",
+            "--preset",
+            "tiny",
+            "--config",
+            "slow.toml",
+            "--iterations",
+            &it,
+            "--actors",
+            "2",
+            "--run-dir",
+            "run",
+        ];
+        args.extend_from_slice(extra);
+        Proc::spawn(name, &args, dir.path(), None)
+    };
+    let mut first = launch("launch", &[]);
+    first.wait_text(
+        &format!("iteration 3/{iterations}"),
+        Duration::from_secs(60),
+    );
+    // SIGKILL: the launcher cannot stop its children; the kernel sends them SIGTERM (their
+    // parent-death signal), so the learner checkpoints and everyone exits.
+    let launcher = first.child.id();
+    assert_eq!(children_of_launch(launcher).len(), 3, "{}", first.text());
+    first.kill9();
+    let deadline = std::time::Instant::now() + Duration::from_secs(40);
+    loop {
+        let left = children_of_launch(launcher);
+        if left.is_empty() {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "processes {left:?} of the killed launch still run:\n{}",
+            first.text()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let run = dir.path().join("run");
+    let k = metrics_log(&run).len() as u64;
+    assert!(
+        (3..iterations).contains(&k),
+        "stopped after {k}:\n{}",
+        first.text()
+    );
+    assert!(!run.join("eval.json").exists());
+
+    let mut second = launch("launch-resumed", &["--resume"]);
+    let st = second.wait_exit(Duration::from_secs(90));
+    std::thread::sleep(Duration::from_millis(200)); // let the reader threads drain
+    let t = second.text();
+    assert!(st.success(), "{t}");
+    // The learner's SIGTERM checkpoint holds the last completed iteration: the resumed one
+    // continues right after it.
+    assert!(
+        t.contains(&format!("{k} iterations done, policy version {}", k + 1))
+            && t.contains("resuming from"),
+        "the learner did not resume from iteration {k}:\n{t}"
+    );
+    assert!(
+        !t.contains("BC epoch"),
+        "a resumed launch pretrains again:\n{t}"
+    );
+    // Fresh actors join the resumed learner, which sends its first version at once (at least
+    // one of them acts with it; the other may join just after the first update).
+    for name in ["[actor-1]", "[actor-2]"] {
+        assert!(
+            t.lines()
+                .any(|l| l.starts_with(name) && l.contains("joined the learner")),
+            "{name} never joined:\n{t}"
+        );
+    }
+    assert!(
+        t.contains(&format!("now acting with policy version {}", k + 1)),
+        "no actor acted with the resumed version {}:\n{t}",
+        k + 1
+    );
+    assert!(t.contains("launch: finished"), "{t}");
+    // One line per iteration, versions 1..=N without a gap or a repeat, each a full batch.
+    let log = metrics_log(&run);
+    assert_eq!(
+        log.iter().map(|(i, v, _)| (*i, *v)).collect::<Vec<_>>(),
+        (0..iterations).map(|i| (i, i + 1)).collect::<Vec<_>>()
+    );
+    assert!(log.iter().all(|(_, _, e)| *e == BATCH), "{log:?}");
+    assert!(run.join("eval.json").exists(), "{t}");
+}
+
+#[tokio::test(flavor = "current_thread")]
+async fn an_episode_cut_off_mid_message_is_dropped_and_never_accepted() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut learner = Proc::spawn(
+        "learner",
+        &[
+            "learner",
+            "--preset",
+            "tiny",
+            "--iterations",
+            "2",
+            "--run-dir",
+            "run",
+            "--listen",
+            "127.0.0.1:0",
+            "--metrics-addr",
+            "127.0.0.1:0",
+        ],
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = learner.wait_line("listening on ", Duration::from_secs(30));
+    let metrics = learner.wait_line("metrics on http://", Duration::from_secs(10));
+    let metrics = metrics.trim_end_matches("/metrics").to_string();
+    let mut c = client(&addr, Some(TOKEN)).await;
+    let join = c
+        .join(magail_proto::v1::JoinRequest {
+            actor_name: "raw".into(),
+            capabilities: Some(magail_proto::v1::ActorCapabilities {
+                num_envs: 1,
+                obs_dim: magail_sim::N_FEATURES as u32,
+                action_dim: 3,
+                info_dim: magail_proto::INFO_DIM as u32,
+                ..Default::default()
+            }),
+            instance: 7,
+            rejoin_actor_id: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let s = wait_status(&mut c, Duration::from_secs(40), "version 1", |s| {
+        s.policy_version >= 1
+    })
+    .await;
+    let frames = join.rollout.as_ref().unwrap().episode_frames as usize;
+    let ep = episode(join.actor_id, 1, s.policy_version, frames);
+    let bytes = prost::Message::encode_to_vec(&ep);
+    // One gRPC message frame (flag, big-endian length, protobuf) on a raw HTTP/2 stream, of
+    // which only the header and half the protobuf are sent before the connection is dropped.
+    let tcp = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let (mut h2c, conn) = h2::client::handshake(tcp).await.unwrap();
+    let conn = tokio::spawn(conn);
+    let req = http::Request::builder()
+        .method("POST")
+        .uri(format!(
+            "http://{addr}/magail.v1.Learner/StreamTrajectories"
+        ))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .header("authorization", format!("Bearer {TOKEN}"))
+        .body(())
+        .unwrap();
+    let (_response, mut send) = h2c.send_request(req, false).unwrap();
+    let mut frame = vec![0u8];
+    frame.extend_from_slice(&(bytes.len() as u32).to_be_bytes());
+    frame.extend_from_slice(&bytes[..bytes.len() / 2]);
+    send.send_data(bytes::Bytes::from(frame), false).unwrap();
+    // The learner opens the stream and reads what there is.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while sample(&scrape(&metrics), "magail_trajectory_streams") < 1.0 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the raw stream never opened"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    // The connection goes away as with an actor killed mid-send: no END_STREAM, no reset,
+    // just the TCP close (awaited: the blocking waits below would keep this single-threaded
+    // runtime from dropping the socket). (A client that resets its own stream with CANCEL
+    // ends it like a normal close in tonic: the partial message is dropped just the same,
+    // but not counted as broken.)
+    drop((send, h2c));
+    conn.abort();
+    let _ = conn.await;
+    learner.wait_text("broke off", Duration::from_secs(10));
+    let m = scrape(&metrics);
+    assert_eq!(
+        sample(&m, "magail_trajectory_streams_broken_total"),
+        1.0,
+        "{m}"
+    );
+    assert_eq!(sample(&m, "magail_trajectories_accepted_total"), 0.0, "{m}");
+    let st = status(&mut c).await;
+    let counters = st.counters.unwrap();
+    assert_eq!(
+        (counters.accepted, counters.rejected, counters.stale),
+        (0, 0, 0),
+        "{counters:?}"
+    );
+    // The same episode sent whole is accepted: the cut-off one was dropped, not held back.
+    let acks = c
+        .stream_trajectories(tokio_stream::iter(vec![ep]))
+        .await
+        .unwrap()
+        .into_inner()
+        .collect_acks()
+        .await;
+    assert_eq!(acks.len(), 1);
+    assert!(acks[0].accepted, "{acks:?}");
+    let counters = status(&mut c).await.counters.unwrap();
+    assert_eq!(counters.accepted, 1, "{counters:?}");
+    drop(c);
+    learner.terminate();
+    let st = learner.wait_exit(Duration::from_secs(20));
+    assert!(st.success(), "learner:\n{}", learner.text());
+}
