@@ -91,6 +91,27 @@ impl Default for RolloutOptions {
 }
 
 fn obs_width<T: Real>(agent: &Agent<'_, T>, env: &Env) -> Result<(usize, bool), RolloutError> {
+    if let Agent::Policy(p) = agent
+        && let Some(t) = p.trunk()
+    {
+        // The camera observation: the frozen trunk's output of the raster, then aux features.
+        let spec = &t.spec;
+        if spec.camera_len() != env.camera_len() {
+            return Err(RolloutError::ObsMismatch {
+                policy: spec.camera_len(),
+                sim: env.camera_len(),
+                what: "camera trunk input",
+            });
+        }
+        if p.config().obs_dim() != spec.out_dim() || spec.aux.iter().any(|&i| i >= N_FEATURES) {
+            return Err(RolloutError::ObsMismatch {
+                policy: p.config().obs_dim(),
+                sim: spec.out_dim(),
+                what: "camera trunk output",
+            });
+        }
+        return Ok((spec.out_dim(), false));
+    }
     match agent {
         Agent::Policy(p) => match p.config().obs {
             ObsSpec::Features { dim } if dim == N_FEATURES => Ok((dim, false)),
@@ -187,12 +208,53 @@ pub fn rollout<T: Real>(
         Vec::new()
     };
     let mut frame_obs = vec![0.0f32; dim];
+    let trunk = match agent {
+        Agent::Policy(p) => p.trunk(),
+        _ => None,
+    };
+    // Camera-trunk batches: raster and features of every lane, encoded together.
+    let (mut cam_batch, mut feat_batch) = match trunk {
+        Some(t) => (
+            DMatrix::<T>::zeros(t.spec.camera_len(), lanes),
+            DMatrix::<T>::zeros(N_FEATURES, lanes),
+        ),
+        None => (DMatrix::zeros(0, 0), DMatrix::zeros(0, 0)),
+    };
+    if trunk.is_some() {
+        camera_buf = vec![0.0f32; cam_batch.nrows()];
+    }
     loop {
         if slots.iter().all(|s| !s.active) {
             break;
         }
+        if let Some(t) = trunk {
+            for (b, slot) in slots.iter_mut().enumerate() {
+                if !slot.active {
+                    continue;
+                }
+                slot.env.render_camera(&mut camera_buf)?;
+                slot.env.features(&mut features);
+                for (d, v) in cam_batch.column_mut(b).iter_mut().zip(&camera_buf) {
+                    *d = T::c(*v as f64);
+                }
+                for (d, v) in feat_batch.column_mut(b).iter_mut().zip(&features) {
+                    *d = T::c(*v as f64);
+                }
+            }
+            let x = t.policy_input(&cam_batch, &feat_batch);
+            for (b, slot) in slots.iter_mut().enumerate() {
+                if !slot.active {
+                    continue;
+                }
+                for (i, v) in frame_obs.iter_mut().enumerate() {
+                    *v = x[(i, b)].f() as f32;
+                    obs[(i, b)] = T::c(*v as f64);
+                }
+                slot.traj.obs.extend_from_slice(&frame_obs);
+            }
+        }
         for (b, slot) in slots.iter_mut().enumerate() {
-            if !slot.active {
+            if !slot.active || trunk.is_some() {
                 continue;
             }
             if camera {

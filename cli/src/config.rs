@@ -27,6 +27,15 @@ pub fn load(preset: &str, file: Option<&Path>) -> Result<RunConfig> {
         .parse()
         .with_context(|| format!("{} is not valid TOML", path.display()))?;
     let mut merged = toml::Table::try_from(&base)?;
+    // A `[camera]` table switches to the camera observation; keys it leaves out take the
+    // preset's camera values.
+    if overrides.contains_key("camera") && !merged.contains_key("camera") {
+        let cam = magail_learner::config::CameraConfig::preset(preset);
+        merged.insert(
+            "camera".into(),
+            toml::Value::Table(toml::Table::try_from(&cam)?),
+        );
+    }
     merge(&mut merged, overrides);
     let cfg: RunConfig = toml::Value::Table(merged)
         .try_into()

@@ -2,7 +2,7 @@
 
 use anyhow::{Result, anyhow};
 use indicatif::{ProgressBar, ProgressStyle};
-use magail_learner::config::Algo;
+use magail_learner::config::{Algo, ObsChoice};
 use magail_learner::train::{Progress, TrainOptions, TrainSummary, train};
 use std::path::PathBuf;
 
@@ -41,6 +41,15 @@ pub struct TrainArgs {
     /// Continue from the newest valid checkpoint in the run directory (GAIL variants).
     #[arg(long)]
     pub resume: bool,
+    /// Observation of the neural methods: `features`, or `camera` (the camera raster through a
+    /// conv trunk pre-trained by BC and frozen, plus speed, damage and the last two actions).
+    /// Overrides the config file's `[camera]` table.
+    #[arg(long, value_parser = parse_obs)]
+    pub obs: Option<ObsChoice>,
+}
+
+fn parse_obs(s: &str) -> Result<ObsChoice, String> {
+    s.parse()
 }
 
 fn parse_algo(s: &str) -> Result<Algo, String> {
@@ -54,6 +63,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
     }
     if let Some(n) = args.iterations {
         cfg.gail.iterations = n;
+    }
+    if let Some(obs) = args.obs {
+        cfg = cfg.with_obs(obs, &args.preset);
     }
     let mut opts = TrainOptions {
         algo: args.algo,

@@ -1,7 +1,8 @@
 //! Training configuration: one struct for every algorithm, with named presets.
 
 use crate::trpo::TrpoConfig;
-use magail_model::config::{ModelConfig, PolicyKind};
+use magail_model::config::{ModelConfig, ObsSpec, PolicyKind};
+use magail_model::trunk::{AUX_FEATURES, TrunkSpec};
 use magail_sim::SimConfig;
 use serde::{Deserialize, Serialize};
 
@@ -168,6 +169,86 @@ impl Default for GailConfig {
     }
 }
 
+/// The `camera` observation (issue #10): the conv trunk over the camera raster, pre-trained by
+/// behavioural cloning on the demos and then frozen. Present in a config only for camera runs
+/// (`--obs camera`, or a `[camera]` table in the config file).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraConfig {
+    /// Output channels of each conv(k4, s2, p1) layer of the trunk.
+    pub conv: Vec<usize>,
+    /// Demo frames (evenly subsampled) the trunk is pre-trained on.
+    pub pretrain_frames: usize,
+    /// Passes over those frames.
+    pub pretrain_epochs: usize,
+    /// Frames per Adam step.
+    pub pretrain_batch: usize,
+    pub pretrain_lr: f64,
+    /// Hidden width of the action head used only while pre-training.
+    pub pretrain_hidden: usize,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig::preset("quick")
+    }
+}
+
+impl CameraConfig {
+    /// The camera settings of a preset (the `quick` ones for an unknown name).
+    pub fn preset(name: &str) -> CameraConfig {
+        match name {
+            "tiny" => CameraConfig {
+                conv: vec![4, 4, 4],
+                pretrain_frames: 96,
+                pretrain_epochs: 1,
+                pretrain_batch: 32,
+                pretrain_lr: 1e-3,
+                pretrain_hidden: 8,
+            },
+            "paper" => CameraConfig {
+                conv: vec![16, 32, 32],
+                pretrain_frames: 20_000,
+                pretrain_epochs: 4,
+                pretrain_batch: 64,
+                pretrain_lr: 1e-3,
+                pretrain_hidden: 128,
+            },
+            _ => CameraConfig {
+                conv: vec![8, 16, 16],
+                pretrain_frames: 4_000,
+                pretrain_epochs: 3,
+                pretrain_batch: 64,
+                pretrain_lr: 1e-3,
+                pretrain_hidden: 64,
+            },
+        }
+    }
+}
+
+/// Which observation the neural methods learn from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ObsChoice {
+    /// The 73-value features vector.
+    Features,
+    /// The camera raster through the frozen trunk, plus speed, damage and the last two actions.
+    Camera,
+}
+
+impl std::str::FromStr for ObsChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<ObsChoice, String> {
+        match s {
+            "features" => Ok(ObsChoice::Features),
+            "camera" => Ok(ObsChoice::Camera),
+            _ => Err(format!(
+                "unknown observation {s:?}; expected features or camera"
+            )),
+        }
+    }
+}
+
 /// Everything one training run is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -186,6 +267,10 @@ pub struct TrainConfig {
     /// Checkpoints kept on disk.
     pub keep_checkpoints: usize,
     pub seed: u64,
+    /// The camera observation's trunk settings; absent (and not serialised, so a features
+    /// run's config.json is unchanged) = the features observation.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraConfig>,
 }
 
 impl Default for TrainConfig {
@@ -209,6 +294,7 @@ impl TrainConfig {
             checkpoint_every: 5,
             keep_checkpoints: 3,
             seed: 0,
+            camera: None,
         }
     }
 
@@ -260,6 +346,28 @@ impl TrainConfig {
         Some(c)
     }
 
+    /// The observation this config trains on.
+    pub fn obs(&self) -> ObsChoice {
+        if self.camera.is_some() {
+            ObsChoice::Camera
+        } else {
+            ObsChoice::Features
+        }
+    }
+
+    /// Switches the observation; camera settings come from `preset` unless already set.
+    pub fn with_obs(mut self, obs: ObsChoice, preset: &str) -> TrainConfig {
+        match obs {
+            ObsChoice::Features => self.camera = None,
+            ObsChoice::Camera => {
+                if self.camera.is_none() {
+                    self.camera = Some(CameraConfig::preset(preset));
+                }
+            }
+        }
+        self
+    }
+
     /// Applies the algorithm's requirements and the ablation switches to the model config.
     pub fn for_algo(
         mut self,
@@ -284,6 +392,19 @@ impl TrainConfig {
         }
         self.model.use_local = !no_local;
         self.model.use_global = !no_global;
+        if let (Some(cam), Some(_)) = (&self.camera, algo.policy_kind()) {
+            let spec = TrunkSpec {
+                channels: 3,
+                height: self.sim.camera.height,
+                width: self.sim.camera.width,
+                conv: cam.conv.clone(),
+                aux: AUX_FEATURES.to_vec(),
+            };
+            self.model.obs = ObsSpec::Features {
+                dim: spec.out_dim(),
+            };
+            self.model.trunk = Some(spec);
+        }
         if self.model.kind == PolicyKind::Magail && self.model.use_local {
             // The local memory holds one slot per frame of the episode.
             self.model.local_slots = self.sim.episode_frames;
@@ -315,6 +436,13 @@ impl TrainConfig {
                 "bc.val_fraction must be within [0, 0.9) (got {})",
                 self.bc.val_fraction
             ));
+        }
+        if let Some(c) = &self.camera
+            && (c.pretrain_batch == 0 || c.pretrain_frames == 0 || !(c.pretrain_lr > 0.0))
+        {
+            return Err(
+                "camera.pretrain_batch, pretrain_frames and pretrain_lr must be positive".into(),
+            );
         }
         if self.demos_per_style == 0 {
             return Err("demos_per_style must be positive".into());

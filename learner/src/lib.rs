@@ -9,6 +9,7 @@
 
 pub mod bc;
 pub mod bench;
+pub mod camera;
 pub mod cg;
 pub mod checkpoint;
 pub mod config;

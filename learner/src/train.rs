@@ -18,6 +18,7 @@ use crate::eval::{
 };
 use crate::gail::{GailState, IterationStats, gail_iteration};
 use magail_actor::{Agent, RolloutError};
+use magail_model::ModuleExt;
 use magail_model::baselines::{EmConfig, MixtureRegression, StaticGaussian};
 use magail_model::nets::Policy;
 use magail_model::normalizer::Normalizer;
@@ -140,6 +141,8 @@ pub struct Setup {
     /// The experts scored against themselves (the "human" row).
     pub experts: EvalReport,
     pub started: std::time::Instant,
+    /// The pre-trained, frozen camera trunk (camera runs only).
+    pub trunk: Option<magail_model::trunk::Trunk<f64>>,
 }
 
 /// Resolves the config for the algorithm, prepares the run directory (config.json,
@@ -198,8 +201,28 @@ pub fn setup(
         }
         None => demos.save(&saved)?,
     }
-    let data = ExpertData::from_demos(&demos);
     let track = Arc::new(cfg.sim.build_track()?);
+    let (data, trunk) = match (&cfg.model.trunk, &cfg.camera) {
+        (Some(spec), Some(cam)) => {
+            progress(Progress::Stage("camera trunk pre-training"));
+            let (trunk, report) =
+                crate::camera::pretrain_trunk(cam, spec, &cfg.sim, &track, &demos, cfg.seed)?;
+            write_atomic(
+                &dir.join("trunk.json"),
+                &serde_json::to_vec_pretty(&report).unwrap_or_default(),
+            )?;
+            progress(Progress::Stage("caching the demo frames' trunk outputs"));
+            let data = crate::camera::cached_expert_data(&trunk, &cfg.sim, &track, &demos)?;
+            (data, Some(trunk))
+        }
+        (None, Some(_)) => {
+            return Err(TrainError::Config(format!(
+                "{} has no neural policy; it learns from the features observation only",
+                opts.algo.name()
+            )));
+        }
+        _ => (ExpertData::from_demos(&demos), None),
+    };
 
     progress(Progress::Stage("expert reference"));
     let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
@@ -213,6 +236,7 @@ pub fn setup(
         reference,
         experts,
         started,
+        trunk,
     })
 }
 
@@ -225,6 +249,9 @@ pub fn pretrain(
 ) -> Result<(Policy<f64>, BcReport), TrainError> {
     let (cfg, data) = (&setup.cfg, &setup.data);
     let mut policy = Policy::<f64>::new(&cfg.model);
+    if let Some(t) = &setup.trunk {
+        policy.set_trunk(t.clone());
+    }
     policy.set_normalizer(Normalizer::fit(&data.all_obs()));
     let mut rng = magail_model::Rng::new(cfg.seed ^ 0x61);
     let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut rng);
@@ -459,6 +486,18 @@ pub fn resume(
         );
         return Ok(None);
     };
+    // The trunk is re-trained deterministically by setup; the checkpoint's must be that one.
+    let same_trunk = match (state.policy.trunk(), &setup.trunk) {
+        (Some(a), Some(b)) => a.flat_params() == b.flat_params(),
+        (None, None) => true,
+        _ => false,
+    };
+    if !same_trunk {
+        return Err(TrainError::Checkpoint(format!(
+            "{} holds another camera trunk than this run pre-trains",
+            path.display()
+        )));
+    }
     tracing::info!(
         "resuming from {}: {} iterations done, policy version {}",
         path.display(),
@@ -622,6 +661,85 @@ mod tests {
             assert!(
                 resumed.bc.is_some(),
                 "the BC report is carried over from bc.json"
+            );
+        }
+    }
+
+    /// The camera observation: the trunk is pre-trained in setup, the demo frames are cached
+    /// as its outputs, GAIL iterations leave the trunk bit-identical while they move the
+    /// policy, and checkpoints and f32 actor snapshots carry it.
+    #[test]
+    fn camera_runs_keep_the_pretrained_trunk_frozen() {
+        let base = tempfile::tempdir().expect("tmp");
+        let cfg = TrainConfig::preset("tiny")
+            .expect("tiny")
+            .with_obs(crate::config::ObsChoice::Camera, "tiny");
+        let o = opts(Algo::MaGail, &base.path().join("ma"));
+        let s = setup(cfg.clone(), &o, &mut |_| {}).expect("setup");
+        let spec = s.cfg.model.trunk.clone().expect("trunk spec");
+        let trunk = s.trunk.clone().expect("pre-trained trunk");
+        assert_eq!(s.data.episodes[0].obs.nrows(), spec.out_dim());
+        assert!(o.run_dir.join("trunk.json").exists());
+        let fresh = magail_model::trunk::Trunk::<f64>::new(&spec, s.cfg.model.seed);
+        assert_ne!(
+            trunk.flat_params(),
+            fresh.flat_params(),
+            "pre-training moved it"
+        );
+        let (policy, _) = pretrain(&s, &o.run_dir, &mut |_| {}).expect("bc");
+        let before = policy.trunk().expect("policy trunk").flat_params();
+        assert_eq!(before, trunk.flat_params());
+        let theta0 = policy.flat_params();
+        let mut state = GailState::new(policy, &s.cfg);
+        for _ in 0..2 {
+            gail_iteration(&mut state, &s.data, &s.cfg, &s.track).expect("iteration");
+        }
+        let after = state.policy.trunk().expect("trunk").flat_params();
+        assert!(
+            before
+                .iter()
+                .zip(&after)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "the frozen trunk changed during GAIL"
+        );
+        assert_ne!(state.policy.flat_params(), theta0, "GAIL moved the policy");
+        let bytes = crate::checkpoint::encode(&state).expect("encode");
+        let back = crate::checkpoint::decode(&bytes, &s.cfg).expect("decode");
+        assert_eq!(back.policy.trunk().expect("trunk").flat_params(), after);
+        let actor: Policy<f32> = Snapshot::from_policy(&state.policy, 3)
+            .into_f32()
+            .to_bytes()
+            .and_then(|b| Snapshot::from_bytes(&b))
+            .and_then(|s| s.load_policy())
+            .expect("f32 snapshot");
+        assert_eq!(actor.trunk().expect("actor trunk").spec, spec);
+        // SG and MR have no policy to put a trunk in front of.
+        let e = setup(cfg, &opts(Algo::Sg, &base.path().join("sg")), &mut |_| {})
+            .expect_err("sg on camera");
+        assert!(e.to_string().contains("features"), "{e}");
+    }
+
+    #[test]
+    fn every_neural_method_trains_on_the_camera_observation() {
+        let base = tempfile::tempdir().expect("tmp");
+        let mut cases: Vec<TrainOptions> = [Algo::Bc, Algo::GailGru, Algo::InfoGail]
+            .iter()
+            .map(|&a| opts(a, &base.path().join(a.name())))
+            .collect();
+        let mut abl = opts(Algo::MaGail, &base.path().join("no-ra"));
+        abl.no_reward_aug = true;
+        cases.push(abl);
+        for o in &cases {
+            let cfg = TrainConfig::preset("tiny")
+                .expect("tiny")
+                .with_obs(crate::config::ObsChoice::Camera, "tiny");
+            let summary =
+                train(cfg, o, &mut |_| {}).unwrap_or_else(|e| panic!("{}: {e}", variant_name(o)));
+            assert_eq!(summary.eval.episodes, 3, "{}", summary.variant);
+            assert!(
+                summary.eval.kl.values().all(|v| v.is_finite() && *v >= 0.0),
+                "{}",
+                summary.variant
             );
         }
     }

@@ -99,6 +99,11 @@ pub struct ModelConfig {
     pub posterior_hidden: Vec<usize>,
     /// Seed for every initialisation.
     pub seed: u64,
+    /// The frozen camera trunk in front of the policy (the `camera` observation); `obs` is then
+    /// `Features { dim: trunk.out_dim() }`, the trunk output plus its auxiliary inputs. Absent
+    /// (and not serialised) for the features observation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trunk: Option<crate::trunk::TrunkSpec>,
 }
 
 impl ModelConfig {
@@ -126,6 +131,7 @@ impl ModelConfig {
             value_hidden: vec![16],
             posterior_hidden: vec![16],
             seed: 1,
+            trunk: None,
         }
     }
     /// Default run: l = 64, k_L = 500, k_G = 2 000.
@@ -212,6 +218,15 @@ impl ModelConfig {
         }
         if self.kind == PolicyKind::Gru {
             pos(self.gru_hidden, "gru_hidden")?;
+        }
+        if let Some(t) = &self.trunk {
+            t.validate()?;
+            if self.obs != (ObsSpec::Features { dim: t.out_dim() }) {
+                return Err(format!(
+                    "a camera trunk needs the features observation of its output width {}",
+                    t.out_dim()
+                ));
+            }
         }
         if let ObsSpec::Camera { height, width, .. } = self.obs
             && (height < 4 || width < 4)

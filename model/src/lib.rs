@@ -40,6 +40,7 @@ pub mod policy;
 pub mod real;
 pub mod rng;
 pub mod snapshot;
+pub mod trunk;
 
 pub use config::{ModelConfig, ObsSpec, PolicyKind};
 pub use nets::{Critic, Policy, Posterior, ValueNet};

@@ -12,6 +12,7 @@ use crate::params::{Module, Param, Tangents, visit_child, visit_child_mut};
 use crate::policy::{GaussianPolicy, SeqBatch, join_steps, split_steps};
 use crate::real::Real;
 use crate::rng::Rng;
+use crate::trunk::Trunk;
 use nalgebra::DMatrix;
 
 fn rows<T: Real>(m: &DMatrix<T>, r0: usize, n: usize) -> DMatrix<T> {
@@ -210,6 +211,8 @@ pub struct MagailPolicy<T: Real> {
     pub head: Mlp<T>,
     /// log σ (act_dim × 1), last in visit order.
     pub log_std: Param<T>,
+    /// Frozen camera trunk (the `camera` observation): not a trainable parameter, not visited.
+    pub trunk: Option<Box<Trunk<T>>>,
 }
 
 /// Forward cache of [`MagailPolicy`].
@@ -277,6 +280,10 @@ impl<T: Real> MagailPolicy<T> {
             fc,
             head,
             log_std,
+            trunk: cfg
+                .trunk
+                .as_ref()
+                .map(|t| Box::new(Trunk::new(t, cfg.seed))),
         }
     }
 
@@ -534,6 +541,8 @@ pub struct GruPolicy<T: Real> {
     pub head: Mlp<T>,
     /// log σ, last in visit order.
     pub log_std: Param<T>,
+    /// Frozen camera trunk (the `camera` observation): not a trainable parameter, not visited.
+    pub trunk: Option<Box<Trunk<T>>>,
 }
 
 /// Forward cache of [`GruPolicy`].
@@ -570,6 +579,10 @@ impl<T: Real> GruPolicy<T> {
             gru,
             head,
             log_std,
+            trunk: cfg
+                .trunk
+                .as_ref()
+                .map(|t| Box::new(Trunk::new(t, cfg.seed))),
         }
     }
 }
@@ -702,6 +715,8 @@ pub struct MlpPolicy<T: Real> {
     pub mean: Mlp<T>,
     /// log σ, last in visit order.
     pub log_std: Param<T>,
+    /// Frozen camera trunk (the `camera` observation): not a trainable parameter, not visited.
+    pub trunk: Option<Box<Trunk<T>>>,
 }
 
 impl<T: Real> MlpPolicy<T> {
@@ -727,6 +742,10 @@ impl<T: Real> MlpPolicy<T> {
             norm: Normalizer::identity(cfg.obs_dim()),
             mean,
             log_std,
+            trunk: cfg
+                .trunk
+                .as_ref()
+                .map(|t| Box::new(Trunk::new(t, cfg.seed))),
         }
     }
     fn input(&self, batch: &SeqBatch<T>) -> DMatrix<T> {
@@ -858,6 +877,25 @@ impl<T: Real> Policy<T> {
         match self {
             Policy::Magail(p) if p.global.is_some() => Some(&mut p.global_mem),
             _ => None,
+        }
+    }
+    /// The frozen camera trunk, if the config has one.
+    pub fn trunk(&self) -> Option<&Trunk<T>> {
+        match self {
+            Policy::Magail(p) => p.trunk.as_deref(),
+            Policy::Gru(p) => p.trunk.as_deref(),
+            Policy::Mlp(p) => p.trunk.as_deref(),
+        }
+    }
+    /// Replace the camera trunk (the pre-trained one); ignored when the config has none.
+    pub fn set_trunk(&mut self, t: Trunk<T>) {
+        let slot = match self {
+            Policy::Magail(p) => &mut p.trunk,
+            Policy::Gru(p) => &mut p.trunk,
+            Policy::Mlp(p) => &mut p.trunk,
+        };
+        if slot.is_some() {
+            *slot = Some(Box::new(t));
         }
     }
     /// Rebuild M^G from expert frames (no-op without a global memory).
@@ -1151,6 +1189,7 @@ mod tests {
             value_hidden: vec![5],
             posterior_hidden: vec![5],
             seed: 9,
+            trunk: None,
         }
     }
 

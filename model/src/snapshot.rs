@@ -239,6 +239,12 @@ impl Snapshot {
         if let Some(g) = policy.global_memory() {
             tensors.insert("global_memory".into(), Tensor::from_matrix(g));
         }
+        // The frozen camera trunk travels with the policy (actors and resume need it).
+        if let Some(t) = policy.trunk() {
+            t.visit(&mut |n, p| {
+                tensors.insert(format!("trunk.{n}"), Tensor::from_matrix(&p.value));
+            });
+        }
         Snapshot {
             kind: KIND_POLICY.into(),
             version,
@@ -678,6 +684,19 @@ impl Snapshot {
                 return Err(SnapshotError::UnexpectedTensor("global_memory".into()));
             }
             None => {}
+        }
+        match &self.config.trunk {
+            Some(spec) => {
+                // Bounded by validate() (at most 8 layers of ≤ 256 channels on ≤ 2^20 values).
+                let mut t = crate::trunk::Trunk::<T>::new(spec, self.config.seed);
+                self.load_module("trunk", &mut t)?;
+                p.set_trunk(t);
+            }
+            None => {
+                if let Some(name) = self.tensors.keys().find(|k| k.starts_with("trunk.")) {
+                    return Err(SnapshotError::UnexpectedTensor(name.clone()));
+                }
+            }
         }
         debug_assert_eq!(p.act_dim(), self.config.act_dim);
         Ok(p)

@@ -61,6 +61,10 @@ pub enum DemoError {
     },
     #[error(transparent)]
     Sim(#[from] SimError),
+    #[error(
+        "replaying demo seed {seed} diverges from the recording at frame {frame} (demos from another simulator build?)"
+    )]
+    Replay { seed: u64, frame: usize },
 }
 
 /// Metadata stored with the demos.
@@ -141,6 +145,46 @@ pub fn record_episode(
         ep.info.push(info);
     }
     Ok(ep)
+}
+
+/// Re-drives a recorded episode (the scripted expert is deterministic given its style and seed)
+/// and calls `each(frame, features, camera)` with the observations before every action. The
+/// camera of the demos is rendered this way instead of being stored (DESIGN/ARCHITECTURE:
+/// 3 072 values a frame would make the demo file ~40× larger): the replay is exact, and it is
+/// checked — every replayed features vector must equal the recorded one bit for bit, or
+/// [`DemoError::Replay`] names the first frame that differs (a demo file from another build).
+pub fn replay_with_camera(
+    cfg: &SimConfig,
+    track: &Arc<Track>,
+    ep: &Episode,
+    mut each: impl FnMut(usize, &[f32; N_FEATURES], &[f32]),
+) -> Result<(), DemoError> {
+    let mut env = Env::with_track(cfg.clone(), Arc::clone(track), ep.seed)?;
+    let mut expert = Expert::new(ep.style, &env, ep.seed);
+    let mut f = [0.0f32; N_FEATURES];
+    let mut cam = vec![0.0f32; env.camera_len()];
+    let n = ep.frames();
+    for t in 0..n {
+        if env.done() {
+            return Err(DemoError::Replay {
+                seed: ep.seed,
+                frame: t,
+            });
+        }
+        env.features(&mut f);
+        let recorded = ep.obs.get(t * N_FEATURES..(t + 1) * N_FEATURES);
+        if recorded.is_none_or(|r| r.iter().zip(&f).any(|(a, b)| a.to_bits() != b.to_bits())) {
+            return Err(DemoError::Replay {
+                seed: ep.seed,
+                frame: t,
+            });
+        }
+        env.render_camera(&mut cam)?;
+        each(t, &f, &cam);
+        let a: Action = expert.act(&env);
+        env.step(a)?;
+    }
+    Ok(())
 }
 
 /// Records `per_style` demos of each style in `styles`; `progress` is called after each one.
@@ -535,6 +579,34 @@ mod tests {
         );
         let back = DemoSet::from_bytes(&bytes, "mem").expect("parse");
         assert_eq!(back, set);
+    }
+
+    #[test]
+    fn replaying_a_demo_renders_the_camera_of_the_recorded_states() {
+        let set = small_set(4);
+        let cfg = &set.meta.sim;
+        let track = Arc::new(cfg.build_track().expect("track"));
+        let ep = &set.episodes[1];
+        let mut frames = 0;
+        // Independent check of the camera: the recording's own environment, stepped with the
+        // recorded expert and rendered at the same frames.
+        let mut env = Env::with_track(cfg.clone(), Arc::clone(&track), ep.seed).expect("env");
+        let mut expert = Expert::new(ep.style, &env, ep.seed);
+        let mut want = vec![0.0f32; env.camera_len()];
+        replay_with_camera(cfg, &track, ep, |t, f, cam| {
+            assert_eq!(&f[..], &ep.obs[t * N_FEATURES..(t + 1) * N_FEATURES]);
+            env.render_camera(&mut want).expect("render");
+            assert_eq!(cam, &want[..], "camera at frame {t}");
+            let a = expert.act(&env);
+            env.step(a).expect("step");
+            frames += 1;
+        })
+        .expect("replay");
+        assert_eq!(frames, ep.frames());
+        let mut tampered = ep.clone();
+        tampered.obs[5 * N_FEATURES + 21] += 1.0;
+        let e = replay_with_camera(cfg, &track, &tampered, |_, _, _| {}).expect_err("diverges");
+        assert!(matches!(e, DemoError::Replay { frame: 5, .. }), "{e}");
     }
 
     #[test]
