@@ -21,8 +21,8 @@ fn text(o: &Output) -> String {
     )
 }
 
-const TABLES: [(&str, usize); 3] = [("kl.csv", 6), ("emergent.csv", 7), ("ablation.csv", 4)];
-const FIGURES: [&str; 8] = [
+const TABLES: [(&str, usize); 3] = [("kl.csv", 9), ("emergent.csv", 10), ("ablation.csv", 8)];
+const FIGURES: [&str; 9] = [
     "hist-speed.png",
     "hist-accel.png",
     "hist-turn_rate.png",
@@ -31,14 +31,21 @@ const FIGURES: [&str; 8] = [
     "traces.png",
     "trajectory.png",
     "training.png",
+    "camera-strip.png",
 ];
-const VARIANTS: [&str; 9] = [
+const VARIANTS: [&str; 15] = [
     "sg",
     "mr",
     "gail-gru",
+    "bc-camera",
+    "info-gail-camera",
+    "ma-gail-camera",
     "bc",
     "info-gail",
     "ma-gail",
+    "ma-gail-no-local-camera",
+    "ma-gail-no-global-camera",
+    "ma-gail-no-ra-camera",
     "ma-gail-no-local",
     "ma-gail-no-global",
     "ma-gail-no-ra",
@@ -63,7 +70,7 @@ fn report(dir: &Path, out: &str) -> String {
 fn issue_6_tiny_report_writes_every_table_and_figure_with_finite_numbers() {
     let tmp = tempfile::tempdir().expect("tmp");
     let t = report(tmp.path(), "a");
-    assert!(t.contains("9 trained now, 0 reused"), "{t}");
+    assert!(t.contains("15 trained now, 0 reused"), "{t}");
     let out = tmp.path().join("a");
 
     for (file, rows) in TABLES {
@@ -84,7 +91,17 @@ fn issue_6_tiny_report_writes_every_table_and_figure_with_finite_numbers() {
         }
     }
     let kl = read(&out.join("kl.csv"));
-    for label in ["SG", "MR", "GAIL-GRU", "BC", "InfoGAIL", "MA-GAIL"] {
+    for label in [
+        "SG",
+        "MR",
+        "GAIL-GRU",
+        "BC",
+        "InfoGAIL",
+        "MA-GAIL",
+        "BC (features)",
+        "InfoGAIL (features)",
+        "MA-GAIL (features)",
+    ] {
         assert!(
             kl.contains(&format!("\n{label},")),
             "{label} missing:\n{kl}"
@@ -97,6 +114,8 @@ fn issue_6_tiny_report_writes_every_table_and_figure_with_finite_numbers() {
         "MA-GAIL / M^G",
         "MA-GAIL / RA",
         "MA-GAIL (full)",
+        "MA-GAIL / RA (features)",
+        "MA-GAIL (features, full)",
     ] {
         assert!(ablation.contains(label), "{label} missing:\n{ablation}");
     }
@@ -124,7 +143,12 @@ fn issue_6_tiny_report_writes_every_table_and_figure_with_finite_numbers() {
             assert!(out.join(v).join(f).is_file(), "{v}/{f} missing");
         }
     }
-    assert!(read(&out.join("timings.csv")).lines().count() == 10);
+    assert!(read(&out.join("timings.csv")).lines().count() == 16);
+    // The camera methods learnt from the camera, the others from the features.
+    for v in VARIANTS {
+        let cfg = read(&out.join(v).join("config.json"));
+        assert_eq!(cfg.contains("\"trunk\""), v.ends_with("-camera"), "{v}");
+    }
 }
 
 #[test]
@@ -134,17 +158,17 @@ fn issue_6_same_seed_gives_the_same_tables_and_a_rerun_reuses_trained_methods() 
     let first = tables(&tmp.path().join("a"));
     // A fresh directory: everything trained again, the same tables.
     let t = report(tmp.path(), "b");
-    assert!(t.contains("9 trained now"), "{t}");
+    assert!(t.contains("15 trained now"), "{t}");
     assert_eq!(tables(&tmp.path().join("b")), first);
     // The same directory again: nothing trained, the same tables.
     let t = report(tmp.path(), "a");
-    assert!(t.contains("0 trained now, 9 reused"), "{t}");
+    assert!(t.contains("0 trained now, 15 reused"), "{t}");
     assert_eq!(tables(&tmp.path().join("a")), first);
     // A method whose run directory is damaged is trained again, and only that one.
     let frames = tmp.path().join("a/ma-gail/eval-frames.csv");
     std::fs::write(&frames, "not,a,frames,file\n").expect("corrupt");
     let t = report(tmp.path(), "a");
-    assert!(t.contains("1 trained now, 8 reused"), "{t}");
+    assert!(t.contains("1 trained now, 14 reused"), "{t}");
     assert!(t.contains("eval-frames.csv"), "the reason is named: {t}");
     assert!(t.contains("resuming"), "{t}");
     assert_eq!(tables(&tmp.path().join("a")), first);
@@ -160,7 +184,7 @@ fn issue_6_same_seed_gives_the_same_tables_and_a_rerun_reuses_trained_methods() 
     assert!(ckpts.len() >= 2, "{ckpts:?}");
     std::fs::remove_file(ckpts.last().expect("newest")).expect("rm ckpt");
     let t = report(tmp.path(), "a");
-    assert!(t.contains("1 trained now, 8 reused"), "{t}");
+    assert!(t.contains("1 trained now, 14 reused"), "{t}");
     assert!(t.contains("resuming from"), "{t}");
     assert_eq!(tables(&tmp.path().join("a")), first);
     // Another seed is another experiment.
@@ -169,7 +193,7 @@ fn issue_6_same_seed_gives_the_same_tables_and_a_rerun_reuses_trained_methods() 
         tmp.path(),
     );
     assert!(o.status.success(), "{}", text(&o));
-    assert!(text(&o).contains("9 trained now"), "{}", text(&o));
+    assert!(text(&o).contains("15 trained now"), "{}", text(&o));
     assert_ne!(tables(&tmp.path().join("a")), first);
 }
 

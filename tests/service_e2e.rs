@@ -336,21 +336,36 @@ async fn learner_and_two_actors_train_refuse_bad_input_and_answer_every_rpc() {
 
 #[test]
 fn launch_tiny_with_two_actors_completes() {
+    let _ = launch_tiny(&[]);
+}
+
+/// The camera observation over the wire: actors encode the raster with the frozen trunk the
+/// snapshots carry, and the learner accepts their camera-trunk episodes.
+#[test]
+fn launch_tiny_camera_with_two_actors_completes() {
+    let (_dir, run) = launch_tiny(&["--obs", "camera"]);
+    let cfg = std::fs::read_to_string(run.join("config.json")).unwrap();
+    assert!(cfg.contains("\"trunk\""), "{cfg}");
+    assert!(run.join("trunk.json").exists());
+    let log = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert!(log.lines().count() >= 1, "{log}");
+}
+
+/// Runs `magail launch --preset tiny --actors 2` (plus `extra`) to completion; returns the
+/// temporary directory (removed on drop) and the run directory inside it.
+fn launch_tiny(extra: &[&str]) -> (tempfile::TempDir, std::path::PathBuf) {
     let dir = tempfile::tempdir().unwrap();
-    let mut p = Proc::spawn(
+    let mut args = vec![
         "launch",
-        &[
-            "launch",
-            "--preset",
-            "tiny",
-            "--actors",
-            "2",
-            "--run-dir",
-            "run",
-        ],
-        dir.path(),
-        None,
-    );
+        "--preset",
+        "tiny",
+        "--actors",
+        "2",
+        "--run-dir",
+        "run",
+    ];
+    args.extend(extra);
+    let mut p = Proc::spawn("launch", &args, dir.path(), None);
     let st = p.wait_exit(Duration::from_secs(50));
     std::thread::sleep(Duration::from_millis(200)); // let the reader threads drain
     let t = p.text();
@@ -369,4 +384,5 @@ fn launch_tiny_with_two_actors_completes() {
     }
     let ckpts = std::fs::read_dir(run.join("checkpoints")).unwrap().count();
     assert!(ckpts >= 1, "{ckpts} checkpoints");
+    (dir, run)
 }

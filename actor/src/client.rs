@@ -30,7 +30,8 @@ use magail_proto::auth::ClientAuth;
 use magail_proto::v1::learner_client::LearnerClient;
 use magail_proto::v1::{self, GoodbyeReason, snapshot_event};
 use magail_proto::{
-    ACTION_DIM, Ending, INFO_DIM, SnapshotAssembler, TrajectoryHeader, trajectory_message,
+    ACTION_DIM, Ending, INFO_DIM, OBS_CAMERA_TRUNK, OBS_FEATURES, SnapshotAssembler,
+    TrajectoryHeader, trajectory_message,
 };
 use magail_sim::{FrameInfo, N_FEATURES, SimConfig, Track};
 use prost::Message as _;
@@ -455,7 +456,7 @@ async fn session(
         obs_dim: N_FEATURES as u32,
         action_dim: ACTION_DIM as u32,
         info_dim: INFO_DIM as u32,
-        observation_kinds: vec!["features".into()],
+        observation_kinds: vec![OBS_FEATURES.into(), OBS_CAMERA_TRUNK.into()],
         max_episode_frames: 0,
         build: env!("CARGO_PKG_VERSION").into(),
         threads: 1,
@@ -498,17 +499,25 @@ fn shape_of(join: &v1::JoinResponse) -> Result<RunShape, SessionError> {
             spec.info_names
         )));
     }
-    if spec.obs_dim as usize != N_FEATURES || spec.action_dim as usize != ACTION_DIM {
+    let ro = join
+        .rollout
+        .as_ref()
+        .ok_or_else(|| bad("rollout spec is missing".into()))?;
+    // Camera-trunk runs: the width is the snapshot trunk's output (checked against the policy
+    // when it arrives, by the rollout); features runs must match the sim's vector.
+    let camera = ro.observation_kind == OBS_CAMERA_TRUNK;
+    let width_ok = if camera {
+        (1..=1 << 20).contains(&spec.obs_dim)
+    } else {
+        spec.obs_dim as usize == N_FEATURES
+    };
+    if !width_ok || spec.action_dim as usize != ACTION_DIM {
         return Err(bad(format!(
             "the run needs obs_dim {} / action_dim {}, this actor produces {N_FEATURES} / {ACTION_DIM}",
             spec.obs_dim, spec.action_dim
         )));
     }
-    let ro = join
-        .rollout
-        .as_ref()
-        .ok_or_else(|| bad("rollout spec is missing".into()))?;
-    if !ro.observation_kind.is_empty() && ro.observation_kind != "features" {
+    if !ro.observation_kind.is_empty() && ro.observation_kind != OBS_FEATURES && !camera {
         return Err(bad(format!(
             "observation kind {:?} is not supported by this actor",
             ro.observation_kind

@@ -476,6 +476,16 @@ fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Resu
     let mut features = [0.0f32; N_FEATURES];
     let mut camera = vec![0.0f32; env.camera_len()];
     let mut sink = 0.0f32;
+    // The camera observation as actors compute it: raster, then the quick preset's frozen
+    // trunk (f32, one frame at a time) over it plus the auxiliary features.
+    let trunk_spec = magail_model::trunk::TrunkSpec {
+        channels: 3,
+        height: cfg.camera.height,
+        width: cfg.camera.width,
+        conv: magail_learner::config::CameraConfig::preset("quick").conv,
+        aux: magail_model::trunk::AUX_FEATURES.to_vec(),
+    };
+    let trunk = magail_model::trunk::Trunk::<f32>::new(&trunk_spec, 1);
 
     let mut time = |mode: u8, env: &mut Env| -> Result<f64> {
         let mut elapsed = 0.0;
@@ -492,6 +502,11 @@ fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Resu
                         env.render_camera(&mut camera)?;
                         sink += camera[100];
                     }
+                    3 => {
+                        env.render_camera(&mut camera)?;
+                        env.features(&mut features);
+                        sink += trunk.policy_input_one(&camera, &features)[7];
+                    }
                     _ => {}
                 }
                 env.step(a)?;
@@ -504,6 +519,7 @@ fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Resu
     for (mode, name) in [
         (0u8, "features observation + step"),
         (1, "camera raster + step"),
+        (3, "camera raster + trunk encoding (quick, f32) + step"),
         (2, "step only (physics, traffic, events)"),
     ] {
         time(mode, &mut env)?; // warm-up

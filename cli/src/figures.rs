@@ -6,10 +6,11 @@ use anyhow::{Result, anyhow};
 use magail_learner::eval::EvalEpisode;
 use magail_sim::env::FRAME_DT;
 use magail_sim::metrics::{Histogram, Quantity, Series};
-use magail_sim::{Style, Track};
+use magail_sim::{Action, Env, SimConfig, Style, Track};
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use std::path::Path;
+use std::sync::Arc;
 use std::sync::OnceLock;
 
 const FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
@@ -29,9 +30,10 @@ fn register_font() -> Result<()> {
     }
 }
 
-/// A method's colour, fixed per method so every figure agrees.
+/// A method's colour, fixed per method so every figure agrees (a camera run shares its
+/// algorithm's colour; figures show one of the two).
 fn colour(variant: &str) -> RGBColor {
-    match variant {
+    match variant.strip_suffix("-camera").unwrap_or(variant) {
         "experts" => RGBColor(0, 0, 0),
         "ma-gail" => RGBColor(214, 39, 40),
         "gail-gru" => RGBColor(31, 119, 180),
@@ -50,7 +52,8 @@ pub fn draw_all(
     dir: &Path,
     results: &[MethodResult],
     experts: &[(Style, EvalEpisode)],
-    track: &Track,
+    sim: &SimConfig,
+    track: &Arc<Track>,
 ) -> Result<Vec<(String, String)>> {
     register_font()?;
     let mut figs = Vec::new();
@@ -59,10 +62,17 @@ pub fn draw_all(
         figs.push((file, caption));
         Ok(())
     };
+    // The paper's input for each contrasted method: the camera run when there is one.
+    let pick = |v: &str| {
+        results
+            .iter()
+            .find(|r| r.method.variant == format!("{v}-camera"))
+            .or_else(|| results.iter().find(|r| r.method.variant == v))
+    };
     // Histograms: the methods the paper contrasts, against the experts.
     let contrasted: Vec<&MethodResult> = ["bc", "gail-gru", "ma-gail"]
         .iter()
-        .filter_map(|v| results.iter().find(|r| r.method.variant == *v))
+        .filter_map(|v| pick(v))
         .collect();
     let expert_eps: Vec<&EvalEpisode> = experts.iter().map(|(_, e)| e).collect();
     for q in Quantity::ALL {
@@ -77,7 +87,7 @@ pub fn draw_all(
     // Action traces and trajectories on the first evaluation seed (like the paper's Figs 3-4).
     let traced: Vec<&MethodResult> = ["gail-gru", "ma-gail"]
         .iter()
-        .filter_map(|v| results.iter().find(|r| r.method.variant == *v))
+        .filter_map(|v| pick(v))
         .collect();
     let expert_first = experts
         .iter()
@@ -99,6 +109,32 @@ pub fn draw_all(
             format!(
                 "Top-down view of the same episode (seed {:#x}) on the track; whole track and zoomed; filled dots mark the start, rings collisions, crosses off-road frames",
                 expert.seed
+            ),
+            r,
+        )?;
+    }
+    // What a camera policy sees (like the paper's Fig. 5): frames along its first evaluation
+    // episode, re-rendered by replaying the actions it chose.
+    let seen = ["ma-gail-camera", "info-gail-camera", "bc-camera"]
+        .iter()
+        .find_map(|v| results.iter().find(|r| r.method.variant == *v));
+    if let Some(m) = seen
+        && let Some(ep) = m.episodes.first()
+    {
+        let r = camera_strip(
+            &dir.join("camera-strip.png"),
+            sim,
+            track,
+            ep,
+            m.method.label,
+        );
+        emit(
+            "camera-strip.png".into(),
+            format!(
+                "What {} sees: its camera input (road grey, markings white, cars red; 3 × {}×{} \
+                 raster, car at the marked pixel) at 8 moments of evaluation seed {:#x}, with \
+                 the steering and pedal (accel − brake) it chose there",
+                m.method.label, sim.camera.height, sim.camera.width, ep.seed
             ),
             r,
         )?;
@@ -217,6 +253,105 @@ fn histogram(
             .legend(swatch(c));
     }
     draw_legend(&mut chart, 14)?;
+    root.present()?;
+    Ok(())
+}
+
+/// Replays `ep` (its chosen actions from its seed; checked frame by frame against the recorded
+/// outcome) and draws the camera raster at 8 evenly spaced frames with the action chosen there.
+fn camera_strip(
+    path: &Path,
+    sim: &SimConfig,
+    track: &Arc<Track>,
+    ep: &EvalEpisode,
+    label: &str,
+) -> DrawResult<()> {
+    const SHOWN: usize = 8;
+    let n = ep.actions.len();
+    if n == 0 {
+        return Err("the episode has no frames".into());
+    }
+    let picks: Vec<usize> = (0..SHOWN).map(|k| k * (n - 1) / (SHOWN - 1)).collect();
+    let mut env = Env::with_track(sim.clone(), Arc::clone(track), ep.seed)?;
+    let mut cam = vec![0.0f32; env.camera_len()];
+    let mut frames: Vec<(usize, Vec<f32>)> = Vec::with_capacity(SHOWN);
+    for (t, a) in ep.actions.iter().enumerate() {
+        if picks.contains(&t) && !frames.iter().any(|f| f.0 == t) {
+            env.render_camera(&mut cam)?;
+            frames.push((t, cam.clone()));
+        }
+        let info = *env.step(Action::clamped(a)?)?;
+        if ep.info.get(t) != Some(&info) {
+            return Err(format!(
+                "replaying seed {:#x} diverges from the evaluation at frame {t}",
+                ep.seed
+            )
+            .into());
+        }
+    }
+    let (h, w) = (sim.camera.height, sim.camera.width);
+    let px = (128 / h.max(w)).max(1) as i32;
+    let (cell_w, cell_h) = (w as i32 * px + 16, h as i32 * px + 70);
+    let root = BitMapBackend::new(
+        path,
+        ((cell_w * SHOWN as i32 + 16) as u32, (cell_h + 40) as u32),
+    )
+    .into_drawing_area();
+    root.fill(&WHITE)?;
+    root.draw(&Text::new(
+        format!("{label}: camera input and chosen action"),
+        (12, 8),
+        (FONT, 18),
+    ))?;
+    let plane = h * w;
+    let car_row = h - sim.camera.rows_behind;
+    for (k, (t, c)) in frames.iter().enumerate() {
+        let (x0, y0) = (16 + k as i32 * cell_w, 36);
+        for row in 0..h {
+            for col in 0..w {
+                let i = row * w + col;
+                let colour = if c[2 * plane + i] > 0.5 {
+                    RGBColor(214, 39, 40)
+                } else if c[plane + i] > 0.5 {
+                    RGBColor(250, 250, 250)
+                } else if c[i] > 0.5 {
+                    RGBColor(105, 105, 105)
+                } else {
+                    RGBColor(70, 130, 60)
+                };
+                let (x, y) = (x0 + col as i32 * px, y0 + row as i32 * px);
+                root.draw(&Rectangle::new([(x, y), (x + px, y + px)], colour.filled()))?;
+            }
+        }
+        // The ego car's pixel.
+        let (ex, ey) = (
+            x0 + (w / 2) as i32 * px,
+            y0 + car_row.min(h - 1) as i32 * px,
+        );
+        root.draw(&Rectangle::new(
+            [(ex, ey), (ex + px, ey + px)],
+            RGBColor(255, 215, 0).filled(),
+        ))?;
+        let a = &ep.actions[*t];
+        let ty = y0 + h as i32 * px + 6;
+        for (j, line) in [
+            format!("t = {:.1} s", *t as f64 * FRAME_DT),
+            format!("steer {:+.2}", a[0].clamp(-1.0, 1.0)),
+            format!(
+                "pedal {:+.2}",
+                pedal(&[a[0], a[1].clamp(0.0, 1.0), a[2].clamp(0.0, 1.0)])
+            ),
+        ]
+        .iter()
+        .enumerate()
+        {
+            root.draw(&Text::new(
+                line.clone(),
+                (x0, ty + 18 * j as i32),
+                (FONT, 14),
+            ))?;
+        }
+    }
     root.present()?;
     Ok(())
 }

@@ -15,10 +15,10 @@
 
 use crate::figures;
 use anyhow::{Context, Result, anyhow};
-use magail_learner::config::{Algo, TrainConfig};
+use magail_learner::config::{Algo, ObsChoice, TrainConfig};
 use magail_learner::eval::{EvalEpisode, eval_seeds, read_frames_csv};
 use magail_learner::gail::IterationStats;
-use magail_learner::train::{TrainOptions, TrainSummary, train, variant_name};
+use magail_learner::train::{TrainOptions, TrainSummary, run_name, train};
 use magail_sim::Style;
 use magail_sim::demo::{DemoSet, generate, record_episode};
 use std::path::{Path, PathBuf};
@@ -39,8 +39,10 @@ pub struct ReportArgs {
     /// Base seed (demos, initialisation, rollouts, evaluation).
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Methods to include, comma-separated (default: all nine):
-    /// sg, mr, gail-gru, bc, info-gail, ma-gail, ma-gail-no-local, ma-gail-no-global, ma-gail-no-ra.
+    /// Methods to include, comma-separated (default: all fifteen). The paper's assignment of
+    /// inputs: sg, mr, gail-gru on features; bc-camera, info-gail-camera, ma-gail-camera and
+    /// ma-gail-no-{local,global,ra}-camera on the camera; and every neural method also on
+    /// features: bc, info-gail, ma-gail, ma-gail-no-local, ma-gail-no-global, ma-gail-no-ra.
     #[arg(long, value_delimiter = ',')]
     pub methods: Vec<String>,
 }
@@ -48,7 +50,7 @@ pub struct ReportArgs {
 /// One row of the comparison: an algorithm plus its ablation switches.
 #[derive(Debug)]
 pub struct Method {
-    /// The run directory's name (`variant_name` of the training options).
+    /// The run directory's name (`run_name` of the training options and config).
     pub variant: &'static str,
     /// The row label in the paper's tables.
     pub label: &'static str,
@@ -56,6 +58,8 @@ pub struct Method {
     pub no_reward_aug: bool,
     pub no_local_memory: bool,
     pub no_global_memory: bool,
+    /// Learns from the camera observation (the frozen conv trunk) instead of the features.
+    pub camera: bool,
 }
 
 impl Method {
@@ -67,7 +71,18 @@ impl Method {
             no_reward_aug: false,
             no_local_memory: false,
             no_global_memory: false,
+            camera: false,
         }
+    }
+
+    /// The method's training config: the report's, with its observation.
+    fn config(&self, cfg: &TrainConfig, preset: &str) -> TrainConfig {
+        let obs = if self.camera {
+            ObsChoice::Camera
+        } else {
+            ObsChoice::Features
+        };
+        cfg.clone().with_obs(obs, preset)
     }
 
     fn is_ablation(&self) -> bool {
@@ -87,25 +102,59 @@ impl Method {
     }
 }
 
-/// Every method, in the order of the paper's tables (ablations last, as in its Table 4).
-pub const METHODS: [Method; 9] = [
+/// Every method, in the order of the paper's tables (ablations last, as in its Table 4): first
+/// the paper's assignment of inputs (camera for BC, InfoGAIL and MA-GAIL; features for SG, MR
+/// and GAIL-GRU), then every camera method again on features, so the effect of the visual
+/// state shows row against row.
+pub const METHODS: [Method; 15] = [
     Method::new("sg", "SG", Algo::Sg),
     Method::new("mr", "MR", Algo::Mr),
     Method::new("gail-gru", "GAIL-GRU", Algo::GailGru),
-    Method::new("bc", "BC", Algo::Bc),
-    Method::new("info-gail", "InfoGAIL", Algo::InfoGail),
-    Method::new("ma-gail", "MA-GAIL", Algo::MaGail),
+    Method {
+        camera: true,
+        ..Method::new("bc-camera", "BC", Algo::Bc)
+    },
+    Method {
+        camera: true,
+        ..Method::new("info-gail-camera", "InfoGAIL", Algo::InfoGail)
+    },
+    Method {
+        camera: true,
+        ..Method::new("ma-gail-camera", "MA-GAIL", Algo::MaGail)
+    },
+    Method::new("bc", "BC (features)", Algo::Bc),
+    Method::new("info-gail", "InfoGAIL (features)", Algo::InfoGail),
+    Method::new("ma-gail", "MA-GAIL (features)", Algo::MaGail),
     Method {
         no_local_memory: true,
-        ..Method::new("ma-gail-no-local", "MA-GAIL / M^L", Algo::MaGail)
+        camera: true,
+        ..Method::new("ma-gail-no-local-camera", "MA-GAIL / M^L", Algo::MaGail)
     },
     Method {
         no_global_memory: true,
-        ..Method::new("ma-gail-no-global", "MA-GAIL / M^G", Algo::MaGail)
+        camera: true,
+        ..Method::new("ma-gail-no-global-camera", "MA-GAIL / M^G", Algo::MaGail)
     },
     Method {
         no_reward_aug: true,
-        ..Method::new("ma-gail-no-ra", "MA-GAIL / RA", Algo::MaGail)
+        camera: true,
+        ..Method::new("ma-gail-no-ra-camera", "MA-GAIL / RA", Algo::MaGail)
+    },
+    Method {
+        no_local_memory: true,
+        ..Method::new("ma-gail-no-local", "MA-GAIL / M^L (features)", Algo::MaGail)
+    },
+    Method {
+        no_global_memory: true,
+        ..Method::new(
+            "ma-gail-no-global",
+            "MA-GAIL / M^G (features)",
+            Algo::MaGail,
+        )
+    },
+    Method {
+        no_reward_aug: true,
+        ..Method::new("ma-gail-no-ra", "MA-GAIL / RA (features)", Algo::MaGail)
     },
 ];
 
@@ -170,7 +219,12 @@ pub fn run(args: ReportArgs) -> Result<()> {
             m.label,
             m.variant
         );
-        results.push(train_or_reuse(m, &cfg, &out, &demos)?);
+        results.push(train_or_reuse(
+            m,
+            &m.config(&cfg, &args.preset),
+            &out,
+            &demos,
+        )?);
     }
     let track = Arc::new(cfg.sim.build_track()?);
     let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
@@ -199,7 +253,13 @@ pub fn run(args: ReportArgs) -> Result<()> {
         write(&out.join(format!("{name}.csv")), &table.to_csv())?;
     }
     write(&out.join("timings.csv"), &timings_csv(&results))?;
-    let figs = figures::draw_all(&out.join("figures"), &results, &expert_episodes, &track)?;
+    let figs = figures::draw_all(
+        &out.join("figures"),
+        &results,
+        &expert_episodes,
+        &cfg.sim,
+        &track,
+    )?;
     let md = report_markdown(&args.preset, &commit, &cfg, &results, &tables, &figs, &out);
     write(&out.join("report.md"), &md)?;
     let trained = results.iter().filter(|r| !r.reused).count();
@@ -300,7 +360,7 @@ fn train_or_reuse(
 ) -> Result<MethodResult> {
     let dir = out.join(m.variant);
     let mut opts = m.options(dir.clone(), demos.to_path_buf());
-    debug_assert_eq!(variant_name(&opts), m.variant);
+    debug_assert_eq!(run_name(&opts, cfg), m.variant);
     let resolved = cfg.clone().for_algo(
         m.algo,
         m.no_reward_aug,
@@ -517,11 +577,22 @@ impl Tables {
             rows,
             reference_rows: usize::from(experts.is_some()),
         };
-        // Ablations first, the full model last, as in the paper.
-        let mut abl: Vec<&MethodResult> =
-            results.iter().filter(|r| r.method.is_ablation()).collect();
-        if !abl.is_empty() {
-            abl.extend(results.iter().filter(|r| r.method.variant == "ma-gail"));
+        // Ablations first, the full model last, as in the paper; camera, then features.
+        let mut abl: Vec<&MethodResult> = Vec::new();
+        for camera in [true, false] {
+            let start = abl.len();
+            abl.extend(
+                results
+                    .iter()
+                    .filter(|r| r.method.is_ablation() && r.method.camera == camera),
+            );
+            if abl.len() > start {
+                abl.extend(results.iter().filter(|r| {
+                    r.method.algo == Algo::MaGail
+                        && !r.method.is_ablation()
+                        && r.method.camera == camera
+                }));
+            }
         }
         let ablation = Table {
             title: "Ablations of MA-GAIL (emergent behaviour)".into(),
@@ -529,10 +600,10 @@ impl Tables {
             rows: abl
                 .iter()
                 .map(|r| {
-                    let label = if r.method.is_ablation() {
-                        r.method.label.to_string()
-                    } else {
-                        "MA-GAIL (full)".to_string()
+                    let label = match (r.method.is_ablation(), r.method.camera) {
+                        (true, _) => r.method.label.to_string(),
+                        (false, true) => "MA-GAIL (full)".to_string(),
+                        (false, false) => "MA-GAIL (features, full)".to_string(),
                     };
                     (label, emergent_row(&r.summary.eval.emergent))
                 })
@@ -676,14 +747,19 @@ mod tests {
         );
         let e = select(&["ma-gal".into()]).expect_err("unknown");
         assert!(e.to_string().contains("ma-gal") && e.to_string().contains("info-gail"));
-        assert_eq!(select(&[]).expect("all").len(), 9);
+        assert_eq!(select(&[]).expect("all").len(), 15);
     }
 
     #[test]
     fn every_method_variant_matches_its_training_run_name() {
         for m in &METHODS {
             let opts = m.options(PathBuf::new(), PathBuf::new());
-            assert_eq!(variant_name(&opts), m.variant);
+            let cfg = m.config(&TrainConfig::preset("tiny").expect("tiny"), "tiny");
+            assert_eq!(run_name(&opts, &cfg), m.variant);
+            // The paper's assignment: SG, MR and GAIL-GRU only ever on features.
+            if matches!(m.algo, Algo::Sg | Algo::Mr | Algo::GailGru) {
+                assert!(!m.camera, "{}", m.variant);
+            }
         }
     }
 }

@@ -10,7 +10,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use magail_actor::client::{self, ActorExit, ActorMetrics, ActorOptions};
 use magail_actor::metrics_http;
-use magail_learner::config::Algo;
+use magail_learner::config::{Algo, ObsChoice};
 use magail_learner::service::{self, ServiceOptions, ServiceOutcome};
 use magail_learner::train::TrainOptions;
 use std::net::SocketAddr;
@@ -89,6 +89,14 @@ pub struct LearnerArgs {
     /// Evaluations running at once; more are refused with RESOURCE_EXHAUSTED.
     #[arg(long, default_value_t = 1)]
     pub eval_concurrency: usize,
+    /// Observation: `features`, or `camera` (actors encode the raster with the frozen trunk
+    /// the snapshots carry).
+    #[arg(long, value_parser = parse_obs)]
+    pub obs: Option<ObsChoice>,
+}
+
+fn parse_obs(s: &str) -> Result<ObsChoice, String> {
+    s.parse()
 }
 
 #[derive(Debug, clap::Args)]
@@ -154,6 +162,9 @@ pub struct LaunchArgs {
     /// Where the learner serves `/metrics` (default: an ephemeral loopback port).
     #[arg(long, default_value = "127.0.0.1:0")]
     pub metrics_addr: SocketAddr,
+    /// Observation: `features` or `camera` (passed to the learner).
+    #[arg(long, value_parser = parse_obs)]
+    pub obs: Option<ObsChoice>,
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -205,6 +216,9 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
     let mut cfg = crate::config::load(&args.preset, args.config.as_deref())?;
     if let Some(seed) = args.seed {
         cfg.seed = seed;
+    }
+    if let Some(obs) = args.obs {
+        cfg = cfg.with_obs(obs, &args.preset);
     }
     if let Some(n) = args.iterations {
         cfg.gail.iterations = n;
@@ -546,6 +560,13 @@ async fn launch_async(
     }
     if let Some(n) = args.iterations {
         largs.extend(["--iterations".into(), n.to_string()]);
+    }
+    if let Some(o) = args.obs {
+        let name = match o {
+            ObsChoice::Features => "features",
+            ObsChoice::Camera => "camera",
+        };
+        largs.extend(["--obs".into(), name.into()]);
     }
     let (lines_tx, mut lines_rx) = tokio::sync::mpsc::unbounded_channel();
     let mut learner = spawn_child(&exe, &largs, "learner", &token, &bar, Some(lines_tx))?;

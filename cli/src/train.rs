@@ -76,7 +76,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
         no_global_memory: args.no_global_memory,
         resume: args.resume,
     };
-    let variant = magail_learner::train::variant_name(&opts);
+    let variant = magail_learner::train::run_name(&opts, &cfg);
     opts.run_dir = args
         .run_dir
         .unwrap_or_else(|| PathBuf::from("runs").join(&variant));

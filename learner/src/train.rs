@@ -126,6 +126,16 @@ pub fn variant_name(opts: &TrainOptions) -> String {
     s
 }
 
+/// The run's name: the variant, plus `-camera` for the camera observation (features runs keep
+/// the plain variant name).
+pub fn run_name(opts: &TrainOptions, cfg: &TrainConfig) -> String {
+    let mut s = variant_name(opts);
+    if cfg.camera.is_some() && opts.algo.policy_kind().is_some() {
+        s.push_str("-camera");
+    }
+    s
+}
+
 /// What every run needs before its algorithm starts: the resolved config, the expert data, the
 /// track, and the held-out evaluation seeds with the experts' own frames on them. Shared by
 /// [`train`] and the learner service, so both set a run up identically.
@@ -289,7 +299,7 @@ pub fn finish(
 ) -> Result<TrainSummary, TrainError> {
     let summary = TrainSummary {
         algo: opts.algo.name().to_string(),
-        variant: variant_name(opts),
+        variant: run_name(opts, &setup.cfg),
         bc,
         iterations,
         eval,

@@ -173,6 +173,13 @@ impl<T: Real> Trunk<T> {
         d
     }
 
+    /// The policy input of one frame from the simulator's f32 buffers (benchmarks, tools).
+    pub fn policy_input_one(&self, camera: &[f32], features: &[f32]) -> DMatrix<T> {
+        let cam = DMatrix::from_iterator(camera.len(), 1, camera.iter().map(|v| T::c(*v as f64)));
+        let f = DMatrix::from_iterator(features.len(), 1, features.iter().map(|v| T::c(*v as f64)));
+        self.policy_input(&cam, &f)
+    }
+
     /// The policy input of a batch: trunk output of `camera` (`camera_len × B`) stacked over
     /// the auxiliary rows picked from `features` (`73 × B`).
     pub fn policy_input(&self, camera: &DMatrix<T>, features: &DMatrix<T>) -> DMatrix<T> {

@@ -60,7 +60,8 @@ pub use snapshot::{
     SnapshotAssembler, SnapshotTooLarge, chunk_snapshot,
 };
 pub use trajectory::{
-    ACTION_DIM, ActorPredicate, BuildError, Ending, Expectations, INFO_DIM, KnownActors, Rejection,
-    TrajectoryBuilder, TrajectoryHeader, TrajectoryParts, ValidTrajectory, accepted_ack,
-    check_join, max_trajectory_message_bytes, status_code, trajectory_message, validate_trajectory,
+    ACTION_DIM, ActorPredicate, BuildError, Ending, Expectations, INFO_DIM, KnownActors,
+    OBS_CAMERA_TRUNK, OBS_FEATURES, Rejection, TrajectoryBuilder, TrajectoryHeader,
+    TrajectoryParts, ValidTrajectory, accepted_ack, check_join, max_trajectory_message_bytes,
+    status_code, trajectory_message, validate_trajectory,
 };

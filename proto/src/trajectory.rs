@@ -143,6 +143,12 @@ impl Expectations<'_> {
     }
 }
 
+/// Observation kind of the features runs (the sim's 73-value vector).
+pub const OBS_FEATURES: &str = "features";
+/// Observation kind of camera runs: the frozen trunk's output of the camera raster followed by
+/// its auxiliary features, computed by the actor with the trunk in the policy snapshot.
+pub const OBS_CAMERA_TRUNK: &str = "camera-trunk";
+
 /// Checks a `JoinRequest` against the run before an id is handed out: FAILED_PRECONDITION
 /// naming the field when the actor's simulator produces other widths or cannot run episodes
 /// of `episode_frames`, INVALID_ARGUMENT when it declares no environments or no capabilities.
@@ -150,6 +156,7 @@ pub fn check_join(
     req: &JoinRequest,
     spec: &TrajectorySpec,
     episode_frames: u32,
+    observation_kind: &str,
 ) -> Result<(), tonic::Status> {
     let Some(caps) = req.capabilities.as_ref() else {
         return Err(tonic::Status::invalid_argument("capabilities are missing"));
@@ -159,12 +166,21 @@ pub fn check_join(
             "capabilities.num_envs is 0",
         ));
     }
+    // A camera-trunk run's observation width comes from the trunk the snapshots carry, so the
+    // actor must declare the kind rather than the width.
+    let features = observation_kind == OBS_FEATURES;
+    if !features && !caps.observation_kinds.iter().any(|k| k == observation_kind) {
+        return Err(tonic::Status::failed_precondition(format!(
+            "this run needs observation kind {observation_kind:?}; the actor offers {:?}",
+            caps.observation_kinds
+        )));
+    }
     for (field, got, want) in [
         ("obs_dim", caps.obs_dim, spec.obs_dim),
         ("action_dim", caps.action_dim, spec.action_dim),
         ("info_dim", caps.info_dim, spec.info_dim),
     ] {
-        if got != want {
+        if got != want && (features || field != "obs_dim") {
             return Err(tonic::Status::failed_precondition(format!(
                 "capabilities.{field} is {got}, this run needs {want}"
             )));
@@ -1141,8 +1157,8 @@ mod tests {
             capabilities: Some(caps.clone()),
             ..Default::default()
         };
-        assert!(check_join(&req, &spec, 500).is_ok());
-        let s = check_join(&req, &spec, 501).unwrap_err();
+        assert!(check_join(&req, &spec, 500, OBS_FEATURES).is_ok());
+        let s = check_join(&req, &spec, 501, OBS_FEATURES).unwrap_err();
         assert_eq!(s.code(), tonic::Code::FailedPrecondition);
         assert!(
             s.message().contains("max_episode_frames"),
@@ -1153,20 +1169,36 @@ mod tests {
             obs_dim: 73,
             ..caps.clone()
         });
-        let s = check_join(&req, &spec, 500).unwrap_err();
+        let s = check_join(&req, &spec, 500, OBS_FEATURES).unwrap_err();
         assert_eq!(s.code(), tonic::Code::FailedPrecondition);
         assert_eq!(s.message(), "capabilities.obs_dim is 73, this run needs 7");
+        // A camera-trunk run takes its width from the snapshot's trunk: the actor must offer
+        // the kind, and its features width does not matter.
+        let s = check_join(&req, &spec, 500, OBS_CAMERA_TRUNK).unwrap_err();
+        assert_eq!(s.code(), tonic::Code::FailedPrecondition);
+        assert!(s.message().contains("camera-trunk"), "{}", s.message());
+        req.capabilities = Some(crate::v1::ActorCapabilities {
+            obs_dim: 73,
+            observation_kinds: vec![OBS_FEATURES.into(), OBS_CAMERA_TRUNK.into()],
+            ..caps.clone()
+        });
+        assert!(check_join(&req, &spec, 500, OBS_CAMERA_TRUNK).is_ok());
+        assert!(check_join(&req, &spec, 500, OBS_FEATURES).is_err());
         req.capabilities = Some(crate::v1::ActorCapabilities {
             num_envs: 0,
             ..caps
         });
         assert_eq!(
-            check_join(&req, &spec, 500).unwrap_err().code(),
+            check_join(&req, &spec, 500, OBS_FEATURES)
+                .unwrap_err()
+                .code(),
             tonic::Code::InvalidArgument
         );
         req.capabilities = None;
         assert_eq!(
-            check_join(&req, &spec, 500).unwrap_err().code(),
+            check_join(&req, &spec, 500, OBS_FEATURES)
+                .unwrap_err()
+                .code(),
             tonic::Code::InvalidArgument
         );
     }

@@ -150,7 +150,7 @@ pub fn record_episode(
 /// Re-drives a recorded episode (the scripted expert is deterministic given its style and seed)
 /// and calls `each(frame, features, camera)` with the observations before every action. The
 /// camera of the demos is rendered this way instead of being stored (DESIGN/ARCHITECTURE:
-/// 3 072 values a frame would make the demo file ~40× larger): the replay is exact, and it is
+/// 3 072 values a frame would make the demo file ~33× larger): the replay is exact, and it is
 /// checked — every replayed features vector must equal the recorded one bit for bit, or
 /// [`DemoError::Replay`] names the first frame that differs (a demo file from another build).
 pub fn replay_with_camera(

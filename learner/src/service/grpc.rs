@@ -63,7 +63,7 @@ impl Learner for LearnerService {
             info_names: FrameInfo::NAMES.iter().map(|n| (*n).to_owned()).collect(),
         };
         let frames = s.cfg.sim.episode_frames as u32;
-        check_join(&req, &spec, frames).inspect_err(|e| {
+        check_join(&req, &spec, frames, s.observation_kind).inspect_err(|e| {
             tracing::warn!(name = %req.actor_name, "refused an actor at join: {}", e.message());
         })?;
         let id = {
@@ -117,7 +117,7 @@ impl Learner for LearnerService {
             trajectory_spec: Some(spec),
             rollout: Some(v1::RolloutSpec {
                 episode_frames: frames,
-                observation_kind: "features".into(),
+                observation_kind: s.observation_kind.into(),
                 seed_base: seed_base(s.cfg.seed, id),
                 sim_config_json: serde_json::to_string(&s.cfg.sim).unwrap_or_default(),
             }),

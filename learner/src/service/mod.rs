@@ -214,9 +214,11 @@ pub fn check(cfg: &TrainConfig, opts: &ServiceOptions) -> Result<CheckedOptions,
         t.no_global_memory,
     );
     resolved.validate().map_err(ServiceError::Options)?;
+    // The camera observation travels as the frozen trunk's output ("camera-trunk"), which
+    // is a features-shaped vector; a raw in-policy conv encoder is not served to actors.
     if !matches!(resolved.model.obs, magail_model::ObsSpec::Features { .. }) {
         return Err(ServiceError::Options(
-            "remote actors support the features observation only".into(),
+            "remote actors support the features and camera-trunk observations only".into(),
         ));
     }
     let auth = ServerAuth::new(opts.auth_token.as_deref())
@@ -283,6 +285,10 @@ pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner
         instance,
         started: Instant::now(),
         obs_dim,
+        observation_kind: match resolved.model.trunk {
+            Some(_) => magail_proto::OBS_CAMERA_TRUNK,
+            None => magail_proto::OBS_FEATURES,
+        },
         max_frames,
         latent_codes: resolved.model.code_dim as u32,
         max_actors: opts.max_actors.max(1),

@@ -104,6 +104,8 @@ pub(crate) struct Shared {
     pub instance: String,
     pub started: Instant,
     pub obs_dim: usize,
+    /// `features`, or `camera-trunk` (actors encode the camera with the snapshot's trunk).
+    pub observation_kind: &'static str,
     pub max_frames: usize,
     pub latent_codes: u32,
     pub max_actors: usize,
