@@ -115,7 +115,7 @@ fn issue_6_tiny_report_writes_every_table_and_figure_with_finite_numbers() {
         "MA-GAIL / RA",
         "MA-GAIL (full)",
         "MA-GAIL / RA (features)",
-        "MA-GAIL (features, full)",
+        "MA-GAIL full (features)",
     ] {
         assert!(ablation.contains(label), "{label} missing:\n{ablation}");
     }

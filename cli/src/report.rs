@@ -603,7 +603,7 @@ impl Tables {
                     let label = match (r.method.is_ablation(), r.method.camera) {
                         (true, _) => r.method.label.to_string(),
                         (false, true) => "MA-GAIL (full)".to_string(),
-                        (false, false) => "MA-GAIL (features, full)".to_string(),
+                        (false, false) => "MA-GAIL full (features)".to_string(),
                     };
                     (label, emergent_row(&r.summary.eval.emergent))
                 })
