@@ -85,4 +85,25 @@ mod tests {
         assert!(e.contains("lanes"), "{e}");
         assert!(load("huge", None).is_err());
     }
+
+    #[test]
+    fn a_camera_table_switches_to_the_camera_with_the_presets_values() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let p = dir.path().join("c.toml");
+        std::fs::write(&p, "[camera]\npretrain_epochs = 2\n").expect("write");
+        let cfg = load("tiny", Some(&p)).expect("load");
+        let cam = cfg.camera.expect("camera on");
+        let tiny = magail_learner::config::CameraConfig::preset("tiny");
+        assert_eq!(cam.pretrain_epochs, 2);
+        assert_eq!(
+            (cam.conv, cam.pretrain_frames),
+            (tiny.conv, tiny.pretrain_frames)
+        );
+        assert!(load("tiny", None).expect("plain").camera.is_none());
+        std::fs::write(&p, "[camera]\nfilters = 3\n").expect("write");
+        assert!(
+            load("tiny", Some(&p)).is_err(),
+            "unknown camera keys are errors"
+        );
+    }
 }

@@ -438,7 +438,10 @@ impl TrainConfig {
             ));
         }
         if let Some(c) = &self.camera
-            && (c.pretrain_batch == 0 || c.pretrain_frames == 0 || c.pretrain_lr.is_nan() || c.pretrain_lr <= 0.0)
+            && (c.pretrain_batch == 0
+                || c.pretrain_frames == 0
+                || c.pretrain_lr.is_nan()
+                || c.pretrain_lr <= 0.0)
         {
             return Err(
                 "camera.pretrain_batch, pretrain_frames and pretrain_lr must be positive".into(),
