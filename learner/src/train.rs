@@ -630,9 +630,16 @@ mod tests {
     /// RNG, version), identical per-iteration figures and identical evaluation.
     #[test]
     fn resume_after_a_crash_continues_exactly() {
-        for algo in [Algo::MaGail, Algo::InfoGail] {
+        // The camera case also checks that a resumed run re-creates the same frozen trunk.
+        for (algo, obs) in [
+            (Algo::MaGail, crate::config::ObsChoice::Features),
+            (Algo::InfoGail, crate::config::ObsChoice::Features),
+            (Algo::MaGail, crate::config::ObsChoice::Camera),
+        ] {
             let base = tempfile::tempdir().expect("tmp");
-            let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+            let mut cfg = TrainConfig::preset("tiny")
+                .expect("tiny")
+                .with_obs(obs, "tiny");
             cfg.gail.iterations = 3;
             cfg.checkpoint_every = 1;
             cfg.keep_checkpoints = 3;
