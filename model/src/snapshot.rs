@@ -833,6 +833,40 @@ mod tests {
         );
         let err = snap.load_policy::<f64>().expect_err("unexpected");
         assert_eq!(err, SnapshotError::UnexpectedTensor("policy.bogus".into()));
+        // The camera trunk: carried bit-exactly, required when the config has one, refused
+        // when it does not.
+        let spec = crate::trunk::TrunkSpec {
+            channels: 3,
+            height: 8,
+            width: 8,
+            conv: vec![2, 2],
+            aux: vec![0, 1],
+        };
+        let mut cfg = ModelConfig::tiny();
+        cfg.obs = crate::config::ObsSpec::Features {
+            dim: spec.out_dim(),
+        };
+        cfg.trunk = Some(spec.clone());
+        let mut cam = Policy::<f64>::new(&cfg);
+        let mut t = crate::trunk::Trunk::<f64>::new(&spec, 99);
+        t.visit_mut(&mut |_, p| p.value.iter_mut().for_each(|v| *v += 0.25));
+        cam.set_trunk(t.clone());
+        let bytes = Snapshot::from_policy(&cam, 2).to_bytes().expect("encode");
+        let back = Snapshot::from_bytes(&bytes)
+            .and_then(|s| s.load_policy::<f64>())
+            .expect("camera snapshot");
+        assert_eq!(back.trunk().expect("trunk").flat_params(), t.flat_params());
+        let mut snap = Snapshot::from_policy(&cam, 2);
+        snap.tensors.remove("trunk.c1.b");
+        let err = snap.load_policy::<f64>().expect_err("missing trunk");
+        assert_eq!(err, SnapshotError::MissingTensor("trunk.c1.b".into()));
+        let mut snap = Snapshot::from_policy(&p, 1);
+        snap.tensors.insert(
+            "trunk.c0.w".into(),
+            Tensor::from_matrix(&DMatrix::<f64>::zeros(1, 1)),
+        );
+        let err = snap.load_policy::<f64>().expect_err("stray trunk");
+        assert_eq!(err, SnapshotError::UnexpectedTensor("trunk.c0.w".into()));
         // same element count, transposed shape
         let mut snap = Snapshot::from_policy(&p, 1);
         let t = snap.tensors.get_mut("policy.head.l0.w").expect("w");
