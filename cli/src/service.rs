@@ -299,10 +299,14 @@ fn check_learner(
         None => "no metrics endpoint".to_string(),
     };
     say(&format!(
-        "check: learner OK: {} on preset {}{config}, {} GAIL iterations of {} episodes, \
-         layout {}, gRPC on {}, {metrics}, auth token {}, run directory {}",
+        "check: learner OK: {} on preset {}{config}, {} observation, {} GAIL iterations of {} \
+         episodes, layout {}, gRPC on {}, {metrics}, auth token {}, run directory {}",
         opts.train.algo.name(),
         preset,
+        match c.model.trunk {
+            Some(_) => "camera (frozen trunk)",
+            None => "features",
+        },
         c.gail.iterations,
         c.gail.batch_episodes,
         c.sim.layout,
