@@ -27,6 +27,15 @@ pub fn load(preset: &str, file: Option<&Path>) -> Result<RunConfig> {
         .parse()
         .with_context(|| format!("{} is not valid TOML", path.display()))?;
     let mut merged = toml::Table::try_from(&base)?;
+    // A `[camera]` table switches to the camera observation; keys it leaves out take the
+    // preset's camera values.
+    if overrides.contains_key("camera") && !merged.contains_key("camera") {
+        let cam = magail_learner::config::CameraConfig::preset(preset);
+        merged.insert(
+            "camera".into(),
+            toml::Value::Table(toml::Table::try_from(&cam)?),
+        );
+    }
     merge(&mut merged, overrides);
     let cfg: RunConfig = toml::Value::Table(merged)
         .try_into()
@@ -75,5 +84,26 @@ mod tests {
         let e = format!("{:#}", load("quick", Some(&p)).expect_err("zero lanes"));
         assert!(e.contains("lanes"), "{e}");
         assert!(load("huge", None).is_err());
+    }
+
+    #[test]
+    fn a_camera_table_switches_to_the_camera_with_the_presets_values() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let p = dir.path().join("c.toml");
+        std::fs::write(&p, "[camera]\npretrain_epochs = 2\n").expect("write");
+        let cfg = load("tiny", Some(&p)).expect("load");
+        let cam = cfg.camera.expect("camera on");
+        let tiny = magail_learner::config::CameraConfig::preset("tiny");
+        assert_eq!(cam.pretrain_epochs, 2);
+        assert_eq!(
+            (cam.conv, cam.pretrain_frames),
+            (tiny.conv, tiny.pretrain_frames)
+        );
+        assert!(load("tiny", None).expect("plain").camera.is_none());
+        std::fs::write(&p, "[camera]\nfilters = 3\n").expect("write");
+        assert!(
+            load("tiny", Some(&p)).is_err(),
+            "unknown camera keys are errors"
+        );
     }
 }
