@@ -65,6 +65,9 @@ pub enum BenchCommand {
         /// Threads of the learner's rayon pool.
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// `[learner] precision` of the MLP-only work: f64, f32 or both (MA-GAIL is f64 only).
+        #[arg(long, default_value = "both")]
+        precision: String,
         /// Also write the results as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -211,6 +214,8 @@ struct LearnerReport {
 #[derive(Debug, Serialize)]
 struct LearnerWorkReport {
     work: String,
+    /// `[learner] precision` of the iteration (and of its forward+backward unit).
+    precision: String,
     policy_params: usize,
     samples: usize,
     cg_iters: usize,
@@ -232,19 +237,30 @@ fn bench_learner(
     samples: usize,
     repeats: usize,
     threads: usize,
+    precision: &str,
 ) -> Result<LearnerReport> {
     use magail_learner::bench::{LearnerBench, LearnerWork, with_threads};
+    use magail_learner::config::Precision;
     if samples == 0 || repeats == 0 || threads == 0 {
         anyhow::bail!("--samples, --repeats and --threads must be positive");
     }
-    let works: &[LearnerWork] = if mlp_only {
-        &[LearnerWork::MlpOnly]
-    } else {
-        &[LearnerWork::MlpOnly, LearnerWork::MagailQuick]
+    // The MLP-only work at both precisions (f32 is the `[learner] precision = "f32"` path);
+    // MA-GAIL has an f64 path only.
+    let mut works = match precision {
+        "both" => vec![
+            (LearnerWork::MlpOnly, Precision::F64),
+            (LearnerWork::MlpOnly, Precision::F32),
+        ],
+        "f64" => vec![(LearnerWork::MlpOnly, Precision::F64)],
+        "f32" => vec![(LearnerWork::MlpOnly, Precision::F32)],
+        other => anyhow::bail!("--precision must be f64, f32 or both (got {other:?})"),
     };
+    if !mlp_only {
+        works.push((LearnerWork::MagailQuick, Precision::F64));
+    }
     let mut out = Vec::new();
-    for &work in works {
-        let bench = LearnerBench::new(work, samples);
+    for (work, precision) in works {
+        let bench = LearnerBench::new(work, samples).with_precision(precision);
         let runs = with_threads(threads, || {
             bench.time_once(); // warm-up: page in, size the allocator's pools
             (0..repeats).map(|_| bench.time_once()).collect::<Vec<_>>()
@@ -256,6 +272,7 @@ fn bench_learner(
         let n = bench.samples() as f64;
         out.push(LearnerWorkReport {
             work: work.name().into(),
+            precision: precision.name().into(),
             policy_params: bench.policy_params(),
             samples: bench.samples(),
             cg_iters: bench.cfg.trpo.cg_iters,
@@ -291,13 +308,14 @@ fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Result<()> {
 
 fn print_learner(report: &LearnerReport) {
     println!(
-        "machine: {} cores, {}\nlearner (f64), {} thread(s), one iteration on a fixed synthetic batch:",
+        "machine: {} cores, {}\nlearner, {} thread(s), one iteration on a fixed synthetic batch:",
         report.machine.cores, report.machine.cpu, report.threads
     );
     for w in &report.works {
         println!(
-            "  {} ({} policy parameters, {} samples, {} critic steps, {} value steps, {} CG iterations; TRPO step accepted in {}/{} repeats, KL {:.4}, {} backtracks):",
+            "  {} [{}] ({} policy parameters, {} samples, {} critic steps, {} value steps, {} CG iterations; TRPO step accepted in {}/{} repeats, KL {:.4}, {} backtracks):",
             w.work,
+            w.precision,
             w.policy_params,
             w.samples,
             w.critic_steps,
@@ -319,6 +337,16 @@ fn print_learner(report: &LearnerReport) {
                 f.name, f.median, f.unit, f.min, f.max, f.repeats
             );
         }
+    }
+    let rate = |p: &str| {
+        report
+            .works
+            .iter()
+            .find(|w| w.work == "mlp-only" && w.precision == p)
+            .map(|w| w.samples_per_sec.median)
+    };
+    if let (Some(a), Some(b)) = (rate("f32"), rate("f64")) {
+        println!("  mlp-only samples/s f32 / f64 (same run): {:.2}", a / b);
     }
 }
 
@@ -387,7 +415,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             print_sim(&sim);
             let model = bench_model(&["quick".into(), "paper".into()], 16, 200, 3)?;
             print_model(&model);
-            let learner = bench_learner(false, 8_000, 3, 1)?;
+            let learner = bench_learner(false, 8_000, 3, 1, "both")?;
             print_learner(&learner);
             write_json(
                 json,
@@ -403,9 +431,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             samples,
             repeats,
             threads,
+            precision,
             json,
         } => {
-            let report = bench_learner(mlp_only, samples, repeats, threads)?;
+            let report = bench_learner(mlp_only, samples, repeats, threads, &precision)?;
             print_learner(&report);
             write_json(json, &report)
         }
@@ -576,10 +605,12 @@ mod tests {
                 samples,
                 repeats,
                 threads,
+                precision,
                 json,
             } => {
                 assert!(!mlp_only);
                 assert_eq!((samples, repeats, threads), (8_000, 3, 1));
+                assert_eq!(precision, "both");
                 assert_eq!(json, None);
             }
             other => panic!("parsed as {other:?}"),
@@ -593,6 +624,8 @@ mod tests {
             "2",
             "--threads",
             "2",
+            "--precision",
+            "f32",
             "--json",
             "l.json",
         ])
@@ -603,10 +636,12 @@ mod tests {
                 samples,
                 repeats,
                 threads,
+                precision,
                 json,
             } => {
                 assert!(mlp_only);
                 assert_eq!((samples, repeats, threads), (600, 2, 2));
+                assert_eq!(precision, "f32");
                 assert_eq!(json, Some(PathBuf::from("l.json")));
             }
             other => panic!("parsed as {other:?}"),
@@ -625,15 +660,22 @@ mod tests {
 
     #[test]
     fn learner_bench_reports_the_mlp_only_work_and_rejects_zero_sizes() {
-        let r = bench_learner(true, 600, 1, 1).unwrap();
-        assert_eq!(r.works.len(), 1);
-        let w = &r.works[0];
-        assert_eq!((w.work.as_str(), w.samples), ("mlp-only", 600));
-        assert_eq!((w.cg_iters, w.value_steps, w.critic_steps), (10, 10, 0));
-        assert!(w.samples_per_sec.median > 0.0 && w.ratio.median.is_finite());
+        let r = bench_learner(true, 600, 1, 1, "both").unwrap();
+        assert_eq!(r.works.len(), 2);
+        for (w, p) in r.works.iter().zip(["f64", "f32"]) {
+            assert_eq!((w.work.as_str(), w.samples), ("mlp-only", 600));
+            assert_eq!(w.precision, p);
+            assert_eq!((w.cg_iters, w.value_steps, w.critic_steps), (10, 10, 0));
+            assert!(w.samples_per_sec.median > 0.0 && w.ratio.median.is_finite());
+            assert_eq!(w.accepted, 1);
+        }
         let json: serde_json::Value = serde_json::to_value(&r).unwrap();
-        assert!(json["works"][0]["samples_per_sec"]["median"].is_number());
-        assert!(bench_learner(true, 0, 1, 1).is_err());
-        assert!(bench_learner(true, 10, 0, 1).is_err());
+        assert!(json["works"][1]["samples_per_sec"]["median"].is_number());
+        assert_eq!(json["works"][1]["precision"], "f32");
+        let r = bench_learner(true, 600, 1, 1, "f32").unwrap();
+        assert_eq!(r.works.len(), 1);
+        assert!(bench_learner(true, 600, 1, 1, "f16").is_err());
+        assert!(bench_learner(true, 0, 1, 1, "both").is_err());
+        assert!(bench_learner(true, 10, 0, 1, "both").is_err());
     }
 }

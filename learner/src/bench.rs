@@ -3,7 +3,7 @@
 //! same batch. The iteration runs the training code itself ([`gail_update`], or
 //! [`PolicyBatch::new`] + [`policy_update`] for the MLP-only work); only the data is made up.
 
-use crate::config::{Algo, TrainConfig};
+use crate::config::{Algo, Precision, TrainConfig};
 use crate::data::{ExpertData, ExpertEpisode};
 use crate::gail::{GailState, PolicyBatch, gail_update, policy_update};
 use crate::trpo::TrpoStats;
@@ -166,6 +166,13 @@ impl LearnerBench {
         }
     }
 
+    /// The same work at another `[learner] precision` (f32 runs the MLP-only work through
+    /// [`crate::mlp32`]; MA-GAIL has no f32 path).
+    pub fn with_precision(mut self, precision: Precision) -> LearnerBench {
+        self.cfg.learner.precision = precision;
+        self
+    }
+
     /// Frames in the batch.
     pub fn samples(&self) -> usize {
         self.rewards.len()
@@ -181,15 +188,19 @@ impl LearnerBench {
     pub fn time_once(&self) -> LearnerTiming {
         let mut state = self.state.clone();
         let batch = PolicyBatch::new(&state.policy, &self.trajs, self.cfg.gail.shard_episodes);
+        // The unit of the ratio, in the precision of the iteration.
         let t = Instant::now();
-        let loglik = batch.forward_backward(&state.policy);
+        let loglik = match self.cfg.learner.precision {
+            Precision::F32 => crate::mlp32::forward_backward(&state.policy, &batch)
+                .unwrap_or_else(|| batch.forward_backward(&state.policy)),
+            Precision::F64 => batch.forward_backward(&state.policy),
+        };
         let forward_backward_seconds = t.elapsed().as_secs_f64();
         drop(batch);
         let t = Instant::now();
         let trpo = match self.work {
             LearnerWork::MlpOnly => {
-                let batch =
-                    PolicyBatch::new(&state.policy, &self.trajs, self.cfg.gail.shard_episodes);
+                let batch = PolicyBatch::for_update(&state.policy, &self.trajs, &self.cfg);
                 policy_update(&mut state, &self.cfg, &batch, &self.rewards).trpo
             }
             LearnerWork::MagailQuick => {

@@ -168,6 +168,34 @@ impl Default for GailConfig {
     }
 }
 
+/// Floating-point precision of the learner's policy update.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// Everything in f64 (the default; the reference numerics).
+    #[default]
+    F64,
+    /// The value fit and the policy's TRPO passes in f32 (MLP policies only; CG, Adam and
+    /// reductions stay f64): see `mlp32`.
+    F32,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F64 => "f64",
+            Precision::F32 => "f32",
+        }
+    }
+}
+
+/// The learner's numerics.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    pub precision: Precision,
+}
+
 /// Everything one training run is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -179,6 +207,8 @@ pub struct TrainConfig {
     pub bc: BcConfig,
     pub gail: GailConfig,
     pub trpo: TrpoConfig,
+    /// `[learner] precision = "f64" | "f32"`.
+    pub learner: LearnerConfig,
     /// Held-out evaluation episodes at the end of training.
     pub eval_episodes: usize,
     /// Write a checkpoint every this many GAIL iterations (and at the end).
@@ -205,6 +235,7 @@ impl TrainConfig {
             bc: BcConfig::default(),
             gail: GailConfig::default(),
             trpo: TrpoConfig::default(),
+            learner: LearnerConfig::default(),
             eval_episodes: 20,
             checkpoint_every: 5,
             keep_checkpoints: 3,
@@ -291,6 +322,19 @@ impl TrainConfig {
         self
     }
 
+    /// Checks what only the resolved config (after [`TrainConfig::for_algo`]) can tell.
+    pub fn validate_resolved(&self) -> Result<(), String> {
+        self.validate()?;
+        if self.learner.precision == Precision::F32 && self.model.kind != PolicyKind::Mlp {
+            return Err(format!(
+                "learner.precision = \"f32\" is implemented for MLP policies only (info-gail); \
+                 this run's policy is {:?}",
+                self.model.kind
+            ));
+        }
+        Ok(())
+    }
+
     /// Checks the combination of values, naming the first bad one.
     pub fn validate(&self) -> Result<(), String> {
         self.sim.validate().map_err(|e| e.to_string())?;
@@ -320,5 +364,39 @@ impl TrainConfig {
             return Err("demos_per_style must be positive".into());
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn precision_defaults_to_f64_and_f32_needs_an_mlp_policy() {
+        let cfg = TrainConfig::preset("tiny").expect("preset");
+        assert_eq!(cfg.learner.precision, Precision::F64);
+        // A config written before the key existed still reads, as f64.
+        let mut old = serde_json::to_value(&cfg).expect("json");
+        old.as_object_mut().expect("object").remove("learner");
+        let back: TrainConfig = serde_json::from_value(old).expect("config without [learner]");
+        assert_eq!(back, cfg);
+        let f32_cfg: TrainConfig = serde_json::from_value(serde_json::json!({
+            "learner": { "precision": "f32" }
+        }))
+        .expect("precision f32");
+        assert_eq!(f32_cfg.learner.precision, Precision::F32);
+        assert!(
+            serde_json::from_value::<LearnerConfig>(serde_json::json!({ "precision": "f16" }))
+                .is_err()
+        );
+        let mlp = f32_cfg
+            .clone()
+            .for_algo(Algo::InfoGail, false, false, false);
+        assert_eq!(mlp.validate_resolved(), Ok(()));
+        let e = f32_cfg
+            .for_algo(Algo::MaGail, false, false, false)
+            .validate_resolved()
+            .expect_err("MA-GAIL has no f32 path");
+        assert!(e.contains("learner.precision"), "{e}");
     }
 }

@@ -3,7 +3,7 @@
 //! value net, and a TRPO step (DESIGN.md §5).
 
 use crate::bc::select_columns;
-use crate::config::TrainConfig;
+use crate::config::{Precision, TrainConfig};
 use crate::data::{ExpertData, shuffle};
 use crate::gae::{gae, standardise};
 use crate::trpo::{TrpoStats, trpo_step};
@@ -11,6 +11,7 @@ use magail_actor::{Agent, RolloutError, RolloutOptions, Trajectory, rollout_para
 use magail_model::Rng;
 use magail_model::config::PolicyKind;
 use magail_model::gaussian;
+use magail_model::layers::MlpCache;
 use magail_model::nets::{Critic, Policy, PolicyCache, Posterior, ValueNet};
 use magail_model::optim::{Adam, RmsProp, clip_weights};
 use magail_model::params::ModuleExt;
@@ -155,6 +156,7 @@ fn build_group(
     trajs: &[Trajectory],
     members: Vec<usize>,
     steps: usize,
+    inputs_only: bool,
 ) -> Group {
     let batch = members.len();
     let dim = trajs[members[0]].obs_dim;
@@ -187,8 +189,21 @@ fn build_group(
             if codes[b] == k { 1.0 } else { 0.0 }
         }));
     }
-    let (old_means, cache) = policy.forward(&sb);
-    let old_logp = gaussian::log_prob(&old_means, policy.log_std(), &actions);
+    let (old_means, old_logp, cache) = match (inputs_only, policy) {
+        // The f32 path runs its own forward at θ_old: keep the network input only.
+        (true, Policy::Mlp(p)) => (
+            DMatrix::zeros(p.cfg.act_dim, 0),
+            Vec::new(),
+            PolicyCache::Mlp(Box::new(MlpCache {
+                xs: vec![p.input(&sb)],
+            })),
+        ),
+        _ => {
+            let (old_means, cache) = policy.forward(&sb);
+            let old_logp = gaussian::log_prob(&old_means, policy.log_std(), &actions);
+            (old_means, old_logp, cache)
+        }
+    };
     let critic_states = critic_states(policy, &sb, &cache);
     let local_reads = cache.local_reads();
     Group {
@@ -270,12 +285,36 @@ pub struct PolicyBatch {
     pub states: DMatrix<f64>,
     /// Actions as executed (clamped into range), batch order.
     pub executed: DMatrix<f64>,
+    /// Built by [`PolicyBatch::for_update`] for the f32 path: no f64 forward at θ_old.
+    inputs_only: bool,
 }
 
 impl PolicyBatch {
     /// Groups `trajs` by length into shards of at most `shard_episodes` episodes and runs the
     /// policy forward on every shard (in parallel). Empty trajectories are skipped.
     pub fn new(policy: &Policy<f64>, trajs: &[Trajectory], shard_episodes: usize) -> PolicyBatch {
+        PolicyBatch::build(policy, trajs, shard_episodes, false)
+    }
+
+    /// The batch [`policy_update`] needs under `cfg`: [`PolicyBatch::new`], except that on the
+    /// f32 path (`[learner] precision = "f32"`, MLP policy) the f64 forward at θ_old is
+    /// skipped — that path runs its own — and each shard keeps only the network input.
+    pub fn for_update(
+        policy: &Policy<f64>,
+        trajs: &[Trajectory],
+        cfg: &TrainConfig,
+    ) -> PolicyBatch {
+        let inputs_only =
+            cfg.learner.precision == Precision::F32 && matches!(policy, Policy::Mlp(_));
+        PolicyBatch::build(policy, trajs, cfg.gail.shard_episodes, inputs_only)
+    }
+
+    fn build(
+        policy: &Policy<f64>,
+        trajs: &[Trajectory],
+        shard_episodes: usize,
+        inputs_only: bool,
+    ) -> PolicyBatch {
         let shards: Vec<(Vec<usize>, usize)> = group_trajectories(trajs)
             .into_iter()
             .flat_map(|(members, steps)| {
@@ -287,7 +326,7 @@ impl PolicyBatch {
             .collect();
         let groups: Vec<Group> = shards
             .into_par_iter()
-            .map(|(members, steps)| build_group(policy, trajs, members, steps))
+            .map(|(members, steps)| build_group(policy, trajs, members, steps, inputs_only))
             .collect();
         let states = crate::data::hcat(groups.iter().map(|gr| &gr.critic_states));
         let executed = crate::data::hcat(groups.iter().map(|gr| &gr.executed));
@@ -295,6 +334,7 @@ impl PolicyBatch {
             groups,
             states,
             executed,
+            inputs_only,
         }
     }
 
@@ -306,6 +346,12 @@ impl PolicyBatch {
     /// Shards (lockstep groups of equal-length episodes).
     pub fn shards(&self) -> usize {
         self.groups.len()
+    }
+
+    /// Per shard, in batch order: the forward cache at the old θ and the sampled actions
+    /// (what the f32 path of [`policy_update`] starts from).
+    pub(crate) fn mlp_inputs(&self) -> impl Iterator<Item = (&PolicyCache<f64>, &DMatrix<f64>)> {
+        self.groups.iter().map(|gr| (&gr.cache, &gr.actions))
     }
 
     /// One forward and one backward pass of the policy's log-likelihood over every shard (in
@@ -323,6 +369,40 @@ impl PolicyBatch {
             })
             .sum()
     }
+}
+
+/// GAE with the value net's predictions `values_all` (episodes cut at the configured
+/// episode length are bootstrapped), advantages standardised; returns (advantages, returns),
+/// both in batch order.
+pub(crate) fn advantages_and_returns(
+    batch: &PolicyBatch,
+    rewards: &[f64],
+    values_all: &[f64],
+    cfg: &TrainConfig,
+) -> (Vec<f64>, Vec<f64>) {
+    let g = &cfg.gail;
+    let mut advantages = vec![0.0; rewards.len()];
+    let mut returns = vec![0.0; rewards.len()];
+    let mut offset = 0;
+    for gr in &batch.groups {
+        let (steps, nb) = (gr.batch.steps, gr.batch.batch);
+        for b in 0..nb {
+            let r: Vec<f64> = (0..steps).map(|t| rewards[offset + t * nb + b]).collect();
+            let v: Vec<f64> = (0..steps)
+                .map(|t| values_all[offset + t * nb + b])
+                .collect();
+            let truncated = steps >= cfg.sim.episode_frames;
+            let bootstrap = if truncated { v[steps - 1] } else { 0.0 };
+            let (a, ret) = gae(&r, &v, bootstrap, g.gamma, g.gae_lambda);
+            for t in 0..steps {
+                advantages[offset + t * nb + b] = a[t];
+                returns[offset + t * nb + b] = ret[t];
+            }
+        }
+        offset += steps * nb;
+    }
+    standardise(&mut advantages);
+    (advantages, returns)
 }
 
 /// What the policy half of an iteration did.
@@ -351,31 +431,20 @@ pub fn policy_update(
         batch.frames(),
         "policy_update: one reward per frame of the batch"
     );
+    if cfg.learner.precision == Precision::F32
+        && let Some(out) = crate::mlp32::policy_update_f32(state, cfg, batch, rewards)
+    {
+        return out;
+    }
+    assert!(
+        !batch.inputs_only,
+        "policy_update: the f64 path needs a batch with the forward at θ_old (PolicyBatch::new)"
+    );
     let g = &cfg.gail;
     let groups = &batch.groups;
     let policy_states = &batch.states;
     let values_all = state.value.predict(policy_states);
-    let mut advantages = vec![0.0; rewards.len()];
-    let mut returns = vec![0.0; rewards.len()];
-    let mut offset = 0;
-    for gr in groups {
-        let (steps, nb) = (gr.batch.steps, gr.batch.batch);
-        for b in 0..nb {
-            let r: Vec<f64> = (0..steps).map(|t| rewards[offset + t * nb + b]).collect();
-            let v: Vec<f64> = (0..steps)
-                .map(|t| values_all[offset + t * nb + b])
-                .collect();
-            let truncated = steps >= cfg.sim.episode_frames;
-            let bootstrap = if truncated { v[steps - 1] } else { 0.0 };
-            let (a, ret) = gae(&r, &v, bootstrap, g.gamma, g.gae_lambda);
-            for t in 0..steps {
-                advantages[offset + t * nb + b] = a[t];
-                returns[offset + t * nb + b] = ret[t];
-            }
-        }
-        offset += steps * nb;
-    }
-    standardise(&mut advantages);
+    let (advantages, returns) = advantages_and_returns(batch, rewards, &values_all, cfg);
     let mut out = PolicyUpdate::default();
     for _ in 0..g.value_epochs {
         out.value_loss = state.value.mse_grad(policy_states, &returns);
@@ -515,7 +584,7 @@ pub fn gail_update(
     // 2. Forward passes at the old θ.
     let t1 = Instant::now();
     let code_dim = state.policy.config().code_dim;
-    let batch = PolicyBatch::new(&state.policy, trajs, g.shard_episodes);
+    let batch = PolicyBatch::for_update(&state.policy, trajs, cfg);
     let mut expert_idx: Vec<usize> = (0..data.episodes.len()).collect();
     shuffle(&mut expert_idx, &mut state.rng);
     expert_idx.truncate(g.expert_episodes.max(1));
@@ -641,7 +710,179 @@ pub fn gail_update(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Precision;
+    use crate::mlp32::{PolicyEngine, ValueEngine};
     use magail_model::layers::Act;
+    use magail_model::policy::surrogate_and_kl;
+
+    fn rel(a: &[f64], b: &[f64]) -> f64 {
+        let d: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
+        let n: f64 = b.iter().map(|y| y * y).sum();
+        (d / n.max(1e-300)).sqrt()
+    }
+
+    /// The MLP-only work on a small batch: 250-frame episodes, so shards of 2 episodes.
+    fn mlp_case(samples: usize) -> (TrainConfig, GailState, Vec<Trajectory>) {
+        let cfg = crate::bench::mlp_only_config();
+        let trajs = crate::bench::synthetic_trajectories(cfg.model.obs_dim(), samples, 250, 11);
+        let state = GailState::new(Policy::new(&cfg.model), &cfg);
+        (cfg, state, trajs)
+    }
+
+    /// Every f32 pass against the f64 code on the same shards: surrogate and its gradient,
+    /// Fisher-vector products on a subset of the shards, the line search's surrogate and KL,
+    /// the value net's predictions, loss and gradient.
+    #[test]
+    fn f32_passes_match_the_f64_passes() {
+        let (_, state, trajs) = mlp_case(1_250);
+        let batch = PolicyBatch::new(&state.policy, &trajs, 2);
+        assert_eq!(batch.shards(), 3);
+        let mut rng = Rng::new(8);
+        let adv: Vec<f64> = (0..batch.frames()).map(|_| rng.normal()).collect();
+        let fvp_shards = [true, false, true];
+        let mut eng =
+            PolicyEngine::new(&state.policy, &batch, &adv, &fvp_shards).expect("an MLP policy");
+        let nf = batch.frames() as f64;
+        let (mut s64, mut g64) = (0.0, vec![0.0; state.policy.num_params()]);
+        let mut off = 0;
+        for gr in &batch.groups {
+            let n = gr.batch.len();
+            let mut p = state.policy.clone();
+            let adv_g = &adv[off..off + n];
+            let (s, g) = surrogate(&mut p, &gr.batch, &gr.actions, adv_g, &gr.old_logp);
+            s64 += s * n as f64 / nf;
+            g64.iter_mut()
+                .zip(g)
+                .for_each(|(a, b)| *a += b * n as f64 / nf);
+            off += n;
+        }
+        let (s32, g32) = eng.surrogate_grad();
+        assert!(
+            (s32 - s64).abs() < 1e-6 * (1.0 + s64.abs()),
+            "{s32} vs {s64}"
+        );
+        assert!(
+            rel(&g32, &g64) < 1e-4,
+            "gradient rel. error {}",
+            rel(&g32, &g64)
+        );
+
+        let v: Vec<f64> = (0..g64.len()).map(|_| rng.normal()).collect();
+        let fvp_frames = (batch.groups[0].batch.len() + batch.groups[2].batch.len()) as f64;
+        let mut f64v = vec![0.0; v.len()];
+        for gr in [&batch.groups[0], &batch.groups[2]] {
+            let mut p = state.policy.clone();
+            let w = gr.batch.len() as f64 / fvp_frames;
+            let fv = fisher_vector_product(&mut p, &gr.batch, &gr.cache, &v, 0.0);
+            f64v.iter_mut().zip(fv).for_each(|(a, b)| *a += w * b);
+        }
+        let f32v = eng.fvp(&v);
+        assert!(
+            rel(&f32v, &f64v) < 1e-4,
+            "FVP rel. error {}",
+            rel(&f32v, &f64v)
+        );
+
+        let theta: Vec<f64> = state
+            .policy
+            .flat_params()
+            .iter()
+            .zip(&v)
+            .map(|(t, d)| t + 0.01 * d)
+            .collect();
+        let mut cand = state.policy.clone();
+        cand.set_flat_params(&theta).expect("θ length");
+        let (mut sr, mut kr, mut off) = (0.0, 0.0, 0);
+        for gr in &batch.groups {
+            let n = gr.batch.len();
+            let (a, b) = surrogate_and_kl(
+                &cand,
+                &gr.batch,
+                &gr.actions,
+                &adv[off..off + n],
+                &gr.old_logp,
+                &gr.old_means,
+                state.policy.log_std(),
+            );
+            sr += a * n as f64 / nf;
+            kr += b * n as f64 / nf;
+            off += n;
+        }
+        let (s, k) = eng.eval(&theta);
+        assert!(
+            (s - sr).abs() < 1e-5 * (1.0 + sr.abs()),
+            "surrogate {s} vs {sr}"
+        );
+        assert!(kr > 0.0 && (k - kr).abs() < 1e-4 * kr, "KL {k} vs {kr}");
+        let (s0, k0) = eng.eval(&state.policy.flat_params());
+        assert!(
+            (s0 - s32).abs() < 1e-12 && k0.abs() < 1e-9,
+            "at θ_old: {s0}, KL {k0}"
+        );
+        assert!(
+            eng.eval(&theta[1..]).0.is_nan(),
+            "a θ of the wrong length is rejected"
+        );
+
+        let targets: Vec<f64> = (0..batch.frames()).map(|_| rng.normal()).collect();
+        let mut ve = ValueEngine::new(&state.value.net, &batch.states);
+        let p64 = state.value.predict(&batch.states);
+        assert!(rel(&ve.predict(), &p64) < 1e-5);
+        let (l32, vg32) = ve.mse_grad(&targets);
+        let mut value = state.value.clone();
+        let l64 = value.mse_grad(&batch.states, &targets);
+        assert!((l32 - l64).abs() < 1e-5 * l64, "value loss {l32} vs {l64}");
+        assert!(rel(&vg32, &value.flat_grad()) < 1e-4);
+    }
+
+    /// `[learner] precision = "f32"` gives the same update as the f64 path within f32
+    /// tolerance, and the same result twice at a given thread count.
+    #[test]
+    fn the_f32_update_matches_the_f64_update() {
+        let (mut cfg, start, trajs) = mlp_case(1_500);
+        cfg.gail.fvp_fraction = 0.5;
+        let mut rng = Rng::new(21);
+        let rewards: Vec<f64> = (0..1_500).map(|_| rng.normal()).collect();
+        let run = |cfg: &TrainConfig| {
+            let mut s = start.clone();
+            let batch = PolicyBatch::for_update(&s.policy, &trajs, cfg);
+            let u = policy_update(&mut s, cfg, &batch, &rewards);
+            (s, u, batch.inputs_only)
+        };
+        let (s64, u64, io64) = run(&cfg);
+        cfg.learner.precision = Precision::F32;
+        let (s32, u32, io32) = run(&cfg);
+        assert!(!io64 && io32, "only the f32 path skips the f64 forward");
+        assert!(u64.trpo.accepted && u32.trpo.accepted);
+        assert_eq!(u32.trpo.cg_iterations, u64.trpo.cg_iterations);
+        assert_eq!(u32.trpo.backtracks, u64.trpo.backtracks);
+        assert!((u32.trpo.kl - u64.trpo.kl).abs() < 1e-3 * u64.trpo.kl);
+        assert!((u32.value_loss - u64.value_loss).abs() < 1e-4 * u64.value_loss);
+        let delta = |s: &GailState, f: &dyn Fn(&GailState) -> Vec<f64>| {
+            f(s).iter()
+                .zip(f(&start))
+                .map(|(a, b)| a - b)
+                .collect::<Vec<_>>()
+        };
+        let policy = |s: &GailState| s.policy.flat_params();
+        let value = |s: &GailState| s.value.flat_params();
+        let (d32, d64) = (delta(&s32, &policy), delta(&s64, &policy));
+        assert!(
+            rel(&d32, &d64) < 1e-3,
+            "policy step rel. error {}",
+            rel(&d32, &d64)
+        );
+        let (v32, v64) = (delta(&s32, &value), delta(&s64, &value));
+        assert!(
+            rel(&v32, &v64) < 1e-3,
+            "value step rel. error {}",
+            rel(&v32, &v64)
+        );
+        let (again, _, _) = run(&cfg);
+        assert_eq!(again.policy.flat_params(), s32.policy.flat_params());
+        let (two, _, _) = crate::bench::with_threads(2, || run(&cfg)).expect("pool");
+        assert!(rel(&delta(&two, &policy), &d32) < 1e-4);
+    }
 
     /// The WGAN critic, trained with RMSprop and weight clipping, scores samples of the
     /// "expert" distribution above those of a shifted "policy" distribution.

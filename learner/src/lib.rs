@@ -16,6 +16,7 @@ pub mod data;
 pub mod eval;
 pub mod gae;
 pub mod gail;
+pub mod mlp32;
 pub mod service;
 pub mod train;
 pub mod trpo;

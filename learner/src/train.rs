@@ -156,7 +156,7 @@ pub fn setup(
         opts.no_local_memory,
         opts.no_global_memory,
     );
-    cfg.validate().map_err(TrainError::Config)?;
+    cfg.validate_resolved().map_err(TrainError::Config)?;
     let dir = &opts.run_dir;
     std::fs::create_dir_all(dir.join("checkpoints")).map_err(io_err(dir))?;
     write_atomic(

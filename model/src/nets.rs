@@ -729,7 +729,8 @@ impl<T: Real> MlpPolicy<T> {
             log_std,
         }
     }
-    fn input(&self, batch: &SeqBatch<T>) -> DMatrix<T> {
+    /// The network input: the normalised observation, with the code rows appended.
+    pub fn input(&self, batch: &SeqBatch<T>) -> DMatrix<T> {
         with_code(normalised(&self.norm, &batch.obs), batch, self.cfg.code_dim)
     }
 }

@@ -213,7 +213,9 @@ pub fn check(cfg: &TrainConfig, opts: &ServiceOptions) -> Result<CheckedOptions,
         t.no_local_memory,
         t.no_global_memory,
     );
-    resolved.validate().map_err(ServiceError::Options)?;
+    resolved
+        .validate_resolved()
+        .map_err(ServiceError::Options)?;
     if !matches!(resolved.model.obs, magail_model::ObsSpec::Features { .. }) {
         return Err(ServiceError::Options(
             "remote actors support the features observation only".into(),
