@@ -20,9 +20,11 @@ figure also includes the forward pass at the old parameters, which `train()` doe
 
 magail side: `magail bench learner --mlp-only --json FILE` with the same sample count,
 repeats and thread count (default one thread on both sides: `torch.set_num_threads`, and
-magail's rayon pool).
+magail's rayon pool). It measures the update at both `[learner] precision` settings (f64, the
+training default, and f32, the MLP fast path).
 
-Prints both samples/s (medians) and the ratio magail / sb3 (issue target: >= 3).
+Prints the samples/s (medians) of each, each ratio magail / sb3, and the ratio of the faster
+precision, labelled (issue target: >= 3).
 
 Usage: python3 bench/torch_trpo_compare.py [--magail target/release/magail] [--repeats 5]
        [--samples 8000] [--threads 1] [--venv bench/.venv] [--json out.json]
@@ -190,9 +192,13 @@ def main():
     sb3 = time_sb3(args.samples, args.repeats, args.threads)
     ours = run_magail(args.magail, args.samples, args.repeats, args.threads)
     load_after = os.getloadavg()
-    work = ours["works"][0]
-    ours_sps = work["samples_per_sec"]["median"]
-    ratio = ours_sps / sb3["samples_per_sec_median"]
+    # `magail bench learner --mlp-only` measures both `[learner] precision` settings; the
+    # comparison names each and takes the faster one as magail's figure, labelled.
+    works = {w["precision"]: w for w in ours["works"] if w["work"] == "mlp-only"}
+    sb3_sps = sb3["samples_per_sec_median"]
+    ratios = {p: w["samples_per_sec"]["median"] / sb3_sps for p, w in works.items()}
+    best = max(ratios, key=ratios.get)
+    ratio = ratios[best]
 
     print()
     print(f"machine: {ours['machine']['cores']} cores, {ours['machine']['cpu']}")
@@ -202,22 +208,26 @@ def main():
     print(
         f"work: one TRPO update, {args.samples} samples, 64x64 tanh policy + value net, "
         f"73-dim obs, 3-dim actions, CG 10, damping 0.1, max KL 0.01, 10 value steps, "
-        f"{args.threads} thread(s)"
+        f"{args.threads} thread(s) on both sides"
     )
     t = sb3["train_seconds"]
     print(
         f"  sb3-contrib TRPO.train() (torch {sb3['torch']}, f32): "
         f"{sb3['train_seconds_median']:.4f} s (min {min(t):.4f}, max {max(t):.4f}), "
-        f"{sb3['samples_per_sec_median']:.0f} samples/s"
+        f"{sb3_sps:.0f} samples/s"
     )
-    it = work["iteration_seconds"]
+    for p, work in works.items():
+        it = work["iteration_seconds"]
+        print(
+            f"  magail bench learner --mlp-only ({p}):       "
+            f"{it['median']:.4f} s (min {it['min']:.4f}, max {it['max']:.4f}), "
+            f"{work['samples_per_sec']['median']:.0f} samples/s; iteration / "
+            f"forward+backward = {work['ratio']['median']:.1f}; ratio to sb3 {ratios[p]:.2f}"
+        )
     print(
-        f"  magail bench learner --mlp-only (f64):       "
-        f"{it['median']:.4f} s (min {it['min']:.4f}, max {it['max']:.4f}), "
-        f"{ours_sps:.0f} samples/s; iteration / forward+backward = "
-        f"{work['ratio']['median']:.1f}"
+        f"  ratio magail ({best}, the faster precision) / sb3-contrib samples/s: "
+        f"{ratio:.2f} (target >= 3)"
     )
-    print(f"  ratio magail / sb3-contrib samples/s: {ratio:.2f} (target >= 3)")
     if args.json:
         Path(args.json).write_text(
             json.dumps(
@@ -225,6 +235,8 @@ def main():
                     "sb3_contrib": sb3,
                     "magail": ours,
                     "ratio": ratio,
+                    "ratio_precision": best,
+                    "ratios": ratios,
                     "loadavg_before": load_before,
                     "loadavg_after": load_after,
                 },

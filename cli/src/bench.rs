@@ -72,12 +72,54 @@ pub enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
-    /// `sim`, `model` and `learner` with their default settings, one after the other.
+    /// Learner-ingested frames/s with real actor processes on loopback (`magail launch`)
+    /// against the in-process rollout rate of `magail train`, same config, same run; beyond
+    /// the actor processes, the load generator stands in for more actors.
+    Pipeline(PipelineArgs),
+    /// `sim`, `model`, `learner` and `pipeline` with their default settings, one after the
+    /// other.
     All {
         /// Also write all results as one JSON object (`sim`, `model`, `learner`).
         #[arg(long)]
         json: Option<PathBuf>,
     },
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct PipelineArgs {
+    /// Configuration preset of every setup.
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    /// GAIL iterations per setup; the first is a warm-up, each later one gives one
+    /// collection time.
+    #[arg(long, default_value_t = 5)]
+    pub iterations: usize,
+    /// Actor process counts to launch (one `magail launch` each).
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    pub actors: Vec<usize>,
+    /// Load-generator client counts standing in for more actors (`magail bench load`, valid
+    /// episodes only); none by default.
+    #[arg(long, value_delimiter = ',')]
+    pub load_clients: Vec<usize>,
+    /// Seconds each load-generator run streams.
+    #[arg(long, default_value_t = 20)]
+    pub load_seconds: u64,
+    /// Also write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+impl Default for PipelineArgs {
+    fn default() -> Self {
+        PipelineArgs {
+            preset: "quick".into(),
+            iterations: 5,
+            actors: vec![1, 2],
+            load_clients: Vec::new(),
+            load_seconds: 20,
+            json: None,
+        }
+    }
 }
 
 /// One measured figure.
@@ -92,7 +134,7 @@ pub struct Figure {
 }
 
 impl Figure {
-    fn from_samples(name: &str, unit: &str, mut samples: Vec<f64>) -> Figure {
+    pub(crate) fn from_samples(name: &str, unit: &str, mut samples: Vec<f64>) -> Figure {
         samples.sort_by(f64::total_cmp);
         let n = samples.len();
         let median = if n % 2 == 1 {
@@ -298,7 +340,7 @@ fn bench_learner(
     })
 }
 
-fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Result<()> {
+pub(crate) fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Result<()> {
     if let Some(path) = path {
         std::fs::write(&path, serde_json::to_string_pretty(report)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
@@ -405,11 +447,17 @@ struct AllReport {
     sim: SimReport,
     model: ModelReport,
     learner: LearnerReport,
+    pipeline: crate::pipeline::PipelineReport,
 }
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Load(args) => crate::load::run(args),
+        BenchCommand::Pipeline(args) => {
+            let report = crate::pipeline::bench(&args)?;
+            crate::pipeline::print(&report);
+            write_json(args.json.clone(), &report)
+        }
         BenchCommand::All { json } => {
             let sim = bench_sim(20, 5, 40, "circuit")?;
             print_sim(&sim);
@@ -417,12 +465,15 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             print_model(&model);
             let learner = bench_learner(false, 8_000, 3, 1, "both")?;
             print_learner(&learner);
+            let pipeline = crate::pipeline::bench(&PipelineArgs::default())?;
+            crate::pipeline::print(&pipeline);
             write_json(
                 json,
                 &AllReport {
                     sim,
                     model,
                     learner,
+                    pipeline,
                 },
             )
         }

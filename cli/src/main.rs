@@ -6,6 +6,7 @@ mod demos;
 mod eval;
 mod figures;
 mod load;
+mod pipeline;
 mod report;
 mod service;
 mod train;

@@ -28,7 +28,7 @@ use magail_model::layers::{Act, Mlp};
 use magail_model::linalg::{Tr, gemm_slices};
 use magail_model::nets::{Policy, PolicyCache};
 use magail_model::params::{Module, ModuleExt};
-use magail_model::real::{fast_expf, sigmoid};
+use magail_model::real::sigmoid;
 use nalgebra::DMatrix;
 use rayon::prelude::*;
 use std::cell::RefCell;
@@ -40,17 +40,24 @@ pub const THIN: usize = 5;
 
 const LN_2PI: f64 = 1.837_877_066_409_345_5;
 
-/// tanh in f32 without a libm call (so the loop vectorises): an odd Taylor polynomial below
-/// |x| = 1/16 (relative error < 1e-12 there), 1 − 2 / (e^{2|x|} + 1) with [`fast_expf`] above
-/// (absolute error ≈ 1e-7), saturating at |x| = 10; NaN stays NaN.
+/// tanh in f32 without a libm call (so the loop vectorises): the [13/6] rational minimax
+/// approximation Eigen uses for float tanh, on x clamped to ±7.905 (where it reaches 1 in
+/// f32); absolute error < 5e-7, a few f32 ulp (tested); NaN stays NaN.
 #[inline(always)]
 pub fn tanh32(x: f32) -> f32 {
-    let a = x.abs();
-    let big = 1.0 - 2.0 / (fast_expf(2.0 * a.min(10.0)) + 1.0);
-    let x2 = a * a;
-    let small = a * (1.0 + x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0))));
-    let y = if a < 0.0625 { small } else { big };
-    if x.is_nan() { x } else { y.copysign(x) }
+    let c = x.clamp(-7.905_311, 7.905_311);
+    let x2 = c * c;
+    let p = x2 * -2.760_768_5e-16 + 2.000_188e-13;
+    let p = x2 * p - 8.604_672e-11;
+    let p = x2 * p + 5.122_297e-8;
+    let p = x2 * p + 1.485_722_4e-5;
+    let p = x2 * p + 6.372_619_3e-4;
+    let p = x2 * p + 4.893_524_6e-3;
+    let q = x2 * 1.198_258_4e-6 + 1.185_347e-4;
+    let q = x2 * q + 2.268_434_6e-3;
+    let q = x2 * q + 4.893_525e-3;
+    let y = c * p / q;
+    if x.is_nan() { x } else { y }
 }
 
 fn act_forward(act: Act, y: &mut [f32]) {
@@ -501,6 +508,11 @@ pub struct ValueEngine {
     blocks: Vec<(usize, usize)>,
     all: Vec<usize>,
     work: Vec<Work>,
+    /// Every layer's output per block from [`ValueEngine::predict`]; the first
+    /// [`ValueEngine::mse_grad`] at the same parameters backpropagates through these instead
+    /// of repeating the forward pass.
+    cache: Vec<Vec<Vec<f32>>>,
+    cache_valid: bool,
 }
 
 impl ValueEngine {
@@ -515,6 +527,8 @@ impl ValueEngine {
             .collect();
         ValueEngine {
             all: (0..blocks.len()).collect(),
+            cache: blocks.iter().map(|&(_, n)| net.buffers(n)).collect(),
+            cache_valid: false,
             net,
             x: xs,
             blocks,
@@ -525,41 +539,22 @@ impl ValueEngine {
     /// Reloads the parameters (after an optimiser step).
     pub fn load(&mut self, m: &Mlp<f64>) {
         self.net.load_flat(&m.flat_params());
+        self.cache_valid = false;
     }
 
     /// Predictions for every column.
     pub fn predict(&mut self) -> Vec<f64> {
-        let n_all: usize = self.blocks.iter().map(|b| b.1).sum();
-        let mut out = vec![0.0; n_all];
         let (net, x, blocks) = (&self.net, &self.x, &self.blocks);
         let inp = net.inp();
-        let per = self.all.len().div_ceil(self.work.len().max(1)).max(1);
-        // Each worker fills its own contiguous range of columns.
-        let mut ranges: Vec<&mut [f64]> = Vec::new();
-        let mut rest = out.as_mut_slice();
-        for chunk in self.all.chunks(per) {
-            let cols: usize = chunk.iter().map(|&b| blocks[b].1).sum();
-            let (head, tail) = rest.split_at_mut(cols);
-            ranges.push(head);
-            rest = tail;
-        }
-        self.all
-            .par_chunks(per)
-            .zip(self.work.par_iter_mut())
-            .zip(ranges.into_par_iter())
-            .for_each(|((chunk, w), dst)| {
-                let mut off = 0;
-                for &b in chunk {
-                    let (c0, n) = blocks[b];
-                    net.forward(&x[c0 * inp..(c0 + n) * inp], n, &mut w.h);
-                    let y = &w.h[w.h.len() - 1];
-                    for (o, v) in dst[off..off + n].iter_mut().zip(y) {
-                        *o = *v as f64;
-                    }
-                    off += n;
-                }
-            });
-        out
+        self.cache
+            .par_iter_mut()
+            .zip(blocks.par_iter())
+            .for_each(|(h, &(c0, n))| net.forward(&x[c0 * inp..(c0 + n) * inp], n, h));
+        self.cache_valid = true;
+        self.cache
+            .iter()
+            .flat_map(|h| h[h.len() - 1].iter().map(|v| *v as f64))
+            .collect()
     }
 
     /// Mean squared error to `targets` and its gradient (flat, visit order of the value
@@ -567,20 +562,27 @@ impl ValueEngine {
     pub fn mse_grad(&mut self, targets: &[f64]) -> (f64, Vec<f64>) {
         let nf = targets.len().max(1) as f64;
         let (net, x, blocks) = (&self.net, &self.x, &self.blocks);
+        let cached = self.cache_valid.then_some(&self.cache);
         let inp = net.inp();
         self.work.iter_mut().for_each(Work::reset);
         par_blocks(&self.all, &mut self.work, |w, b| {
             let (c0, n) = blocks[b];
             let xb = &x[c0 * inp..(c0 + n) * inp];
-            net.forward(xb, n, &mut w.h);
-            let last = w.h.len() - 1;
-            let (y, d) = (&w.h[last], &mut w.d[last]);
+            let h = match cached {
+                Some(c) => &c[b],
+                None => {
+                    net.forward(xb, n, &mut w.h);
+                    &w.h
+                }
+            };
+            let last = h.len() - 1;
+            let (y, d) = (&h[last], &mut w.d[last]);
             for j in 0..n {
                 let e = y[j] as f64 - targets[c0 + j];
                 w.s[0] += e * e;
                 d[j] = (2.0 * e / nf) as f32;
             }
-            net.backward(xb, &w.h, n, &mut w.d, &mut w.g);
+            net.backward(xb, h, n, &mut w.d, &mut w.g);
         });
         let mut grad = vec![0.0; net.num_params()];
         let mut loss = 0.0;
@@ -929,11 +931,13 @@ mod tests {
         while x < 12.0 {
             for v in [x, x * 1e-2, x * 1e-6] {
                 let e = v.tanh();
-                worst = worst.max((tanh32(v as f32) as f64 - e).abs());
+                let y = tanh32(v as f32);
+                assert!(y.abs() <= 1.0, "tanh32({v}) = {y}");
+                worst = worst.max((y as f64 - e).abs());
             }
             x += 0.000_37;
         }
-        assert!(worst < 3e-7, "tanh32 max abs error {worst:e}");
+        assert!(worst < 5e-7, "tanh32 max abs error {worst:e}");
         assert_eq!(tanh32(0.0), 0.0);
         assert_eq!(tanh32(f32::INFINITY), 1.0);
         assert_eq!(tanh32(f32::NEG_INFINITY), -1.0);
