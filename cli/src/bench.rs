@@ -42,6 +42,9 @@ pub enum BenchCommand {
         /// Lockstep steps per repeat.
         #[arg(long, default_value_t = 200)]
         iters: usize,
+        /// Global-memory slots k_G (default: the preset's), for the scaling curve.
+        #[arg(long)]
+        global_slots: Option<usize>,
         /// Timed repeats per figure (the median is reported).
         #[arg(long, default_value_t = 3)]
         repeats: usize,
@@ -210,12 +213,19 @@ fn bench_model(
     batch: usize,
     iters: usize,
     repeats: usize,
+    global_slots: Option<usize>,
 ) -> Result<ModelReport> {
     let mut out = Vec::new();
     for name in presets {
-        let cfg = magail_model::config::ModelConfig::preset(name).ok_or_else(|| {
+        let mut cfg = magail_model::config::ModelConfig::preset(name).ok_or_else(|| {
             anyhow::anyhow!("unknown model preset {name:?}; expected tiny, quick or paper")
         })?;
+        if let Some(k) = global_slots {
+            if k == 0 {
+                anyhow::bail!("--global-slots must be positive");
+            }
+            cfg.global_slots = k;
+        }
         let runs: Vec<_> = (0..repeats.max(1))
             .map(|_| magail_model::bench::bench_policy_step(&cfg, batch.max(1), iters.max(1)))
             .collect();
@@ -461,7 +471,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         BenchCommand::All { json } => {
             let sim = bench_sim(20, 5, 40, "circuit")?;
             print_sim(&sim);
-            let model = bench_model(&["quick".into(), "paper".into()], 16, 200, 3)?;
+            let model = bench_model(&["quick".into(), "paper".into()], 16, 200, 3, None)?;
             print_model(&model);
             let learner = bench_learner(false, 8_000, 3, 1, "both")?;
             print_learner(&learner);
@@ -494,9 +504,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             batch,
             iters,
             repeats,
+            global_slots,
             json,
         } => {
-            let report = bench_model(&presets, batch, iters, repeats)?;
+            let report = bench_model(&presets, batch, iters, repeats, global_slots)?;
             print_model(&report);
             write_json(json, &report)
         }

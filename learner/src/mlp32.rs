@@ -33,8 +33,9 @@ use nalgebra::DMatrix;
 use rayon::prelude::*;
 use std::cell::RefCell;
 
-/// Columns per block: one layer's block (64 × 1024 f32 = 256 KB) stays in L2.
-pub const BLOCK: usize = 1024;
+/// Columns per block: a layer's block (64 × 512 f32 = 128 KB) stays in L2 (256, 512, 1024 and
+/// 2048 measured: 256–512 fastest, by ≈ 5 %).
+pub const BLOCK: usize = 512;
 /// Layers with at most this many outputs use the loops below instead of matrixmultiply.
 pub const THIN: usize = 5;
 
