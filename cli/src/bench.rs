@@ -79,6 +79,25 @@ pub enum BenchCommand {
     /// against the in-process rollout rate of `magail train`, same config, same run; beyond
     /// the actor processes, the load generator stands in for more actors.
     Pipeline(PipelineArgs),
+    /// PNG scaling curves (median, min–max bars) from saved `--json` reports of the sweeps.
+    Plot {
+        /// Output directory of the PNGs.
+        #[arg(long)]
+        out: PathBuf,
+        /// `bench sim --json` reports at different `--cars` (frames/s vs traffic cars).
+        #[arg(long, value_delimiter = ',')]
+        sim: Vec<PathBuf>,
+        /// `bench model --json` reports at different `--batch` (policy steps/s vs lockstep batch).
+        #[arg(long, value_delimiter = ',')]
+        batch: Vec<PathBuf>,
+        /// `bench model --json` reports at different `--global-slots`.
+        #[arg(long, value_delimiter = ',')]
+        slots: Vec<PathBuf>,
+        /// `bench learner --json` reports at different `--samples` (iteration time vs batch
+        /// episodes of 500 frames).
+        #[arg(long, value_delimiter = ',')]
+        learner: Vec<PathBuf>,
+    },
     /// `sim`, `model`, `learner` and `pipeline` with their default settings, one after the
     /// other.
     All {
@@ -350,6 +369,133 @@ fn bench_learner(
     })
 }
 
+fn read_reports(files: &[PathBuf]) -> Result<Vec<serde_json::Value>> {
+    files
+        .iter()
+        .map(|f| {
+            let text = std::fs::read_to_string(f)
+                .with_context(|| format!("cannot read {}", f.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("{} is not JSON", f.display()))
+        })
+        .collect()
+}
+
+/// (x, median, min, max) of a `Figure` in JSON.
+fn point(x: f64, fig: &serde_json::Value) -> Result<(f64, f64, f64, f64)> {
+    let g = |k: &str| {
+        fig[k]
+            .as_f64()
+            .ok_or_else(|| anyhow::anyhow!("a figure lacks {k:?}"))
+    };
+    Ok((x, g("median")?, g("min")?, g("max")?))
+}
+
+/// Draws the scaling curves the given report sets make; returns the files written.
+fn plot_reports(
+    out: &std::path::Path,
+    sim: &[PathBuf],
+    batch: &[PathBuf],
+    slots: &[PathBuf],
+    learner: &[PathBuf],
+) -> Result<Vec<PathBuf>> {
+    use crate::figures::{ScalingSeries, scaling_plot};
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut written = Vec::new();
+    // One series per figure name (or work label), points sorted by x.
+    let add = |series: &mut Vec<ScalingSeries>, name: String, p: (f64, f64, f64, f64)| match series
+        .iter_mut()
+        .find(|(n, _)| *n == name)
+    {
+        Some((_, v)) => v.push(p),
+        None => series.push((name, vec![p])),
+    };
+    let mut plot = |file: &str, title: &str, x: &str, y: &str, mut series: Vec<ScalingSeries>| {
+        for (_, v) in &mut series {
+            v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        }
+        let path = out.join(file);
+        scaling_plot(&path, title, x, y, &series)?;
+        written.push(path);
+        anyhow::Ok(())
+    };
+    if !sim.is_empty() {
+        let mut series = Vec::new();
+        for r in read_reports(sim)? {
+            let cars = r["traffic_cars"].as_f64().unwrap_or(f64::NAN);
+            for f in r["figures"].as_array().into_iter().flatten() {
+                let name = f["name"].as_str().unwrap_or("?").to_string();
+                add(&mut series, name, point(cars, f)?);
+            }
+        }
+        plot(
+            "sim_vs_traffic_cars.png",
+            "Simulator frames/s vs traffic cars (one core)",
+            "traffic cars",
+            "frames/s",
+            series,
+        )?;
+    }
+    for (files, key, file, title, x) in [
+        (
+            batch,
+            "batch",
+            "policy_steps_vs_lockstep_batch.png",
+            "Policy steps/s vs lockstep batch (f32, one core)",
+            "lockstep batch",
+        ),
+        (
+            slots,
+            "global_slots",
+            "policy_steps_vs_global_slots.png",
+            "Policy steps/s vs global memory slots (f32, one core)",
+            "global memory slots k_G",
+        ),
+    ] {
+        if files.is_empty() {
+            continue;
+        }
+        let mut series = Vec::new();
+        for r in read_reports(files)? {
+            for p in r["presets"].as_array().into_iter().flatten() {
+                let xv = if key == "batch" {
+                    r["batch"].as_f64()
+                } else {
+                    p["global_slots"].as_f64()
+                };
+                let name = format!("preset {}", p["preset"].as_str().unwrap_or("?"));
+                add(
+                    &mut series,
+                    name,
+                    point(xv.unwrap_or(f64::NAN), &p["policy_steps_per_sec"])?,
+                );
+            }
+        }
+        plot(file, title, x, "policy steps/s", series)?;
+    }
+    if !learner.is_empty() {
+        let mut series = Vec::new();
+        for r in read_reports(learner)? {
+            for w in r["works"].as_array().into_iter().flatten() {
+                let episodes = w["samples"].as_f64().unwrap_or(f64::NAN) / 500.0;
+                let name = format!(
+                    "{} [{}]",
+                    w["work"].as_str().unwrap_or("?"),
+                    w["precision"].as_str().unwrap_or("?")
+                );
+                add(&mut series, name, point(episodes, &w["iteration_seconds"])?);
+            }
+        }
+        plot(
+            "learner_iteration_vs_batch_episodes.png",
+            "Learner iteration time vs batch episodes (one thread)",
+            "batch episodes (500 frames each)",
+            "iteration seconds",
+            series,
+        )?;
+    }
+    Ok(written)
+}
+
 pub(crate) fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Result<()> {
     if let Some(path) = path {
         std::fs::write(&path, serde_json::to_string_pretty(report)?)
@@ -463,6 +609,18 @@ struct AllReport {
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Load(args) => crate::load::run(args),
+        BenchCommand::Plot {
+            out,
+            sim,
+            batch,
+            slots,
+            learner,
+        } => {
+            for f in plot_reports(&out, &sim, &batch, &slots, &learner)? {
+                println!("wrote {}", f.display());
+            }
+            Ok(())
+        }
         BenchCommand::Pipeline(args) => {
             let report = crate::pipeline::bench(&args)?;
             crate::pipeline::print(&report);
@@ -718,6 +876,34 @@ mod tests {
             BenchCommand::All { json: None }
         ));
         assert!(parse(&["learner", "--bogus"]).is_err());
+    }
+
+    #[test]
+    fn plots_are_drawn_from_saved_reports() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let fig = |m: f64| serde_json::json!({"name": "x", "unit": "u", "median": m, "min": m * 0.9, "max": m * 1.1, "repeats": 3});
+        let mut learner = Vec::new();
+        for (k, s) in [2_000.0, 4_000.0, 8_000.0].into_iter().enumerate() {
+            let path = dir.path().join(format!("l{k}.json"));
+            let r = serde_json::json!({"works": [
+                {"work": "mlp-only", "precision": "f64", "samples": s, "iteration_seconds": fig(s / 1e4)},
+                {"work": "mlp-only", "precision": "f32", "samples": s, "iteration_seconds": fig(s / 4e4)}
+            ]});
+            std::fs::write(&path, r.to_string()).expect("write");
+            learner.push(path);
+        }
+        let out = dir.path().join("png");
+        let files = plot_reports(&out, &[], &[], &[], &learner).expect("plot");
+        assert_eq!(files.len(), 1);
+        let bytes = std::fs::read(&files[0]).expect("png");
+        assert!(bytes.len() > 1_000 && bytes.starts_with(b"\x89PNG"));
+        let bad = dir.path().join("bad.json");
+        std::fs::write(
+            &bad,
+            "{\"works\": [{\"samples\": 1, \"iteration_seconds\": {}}]}",
+        )
+        .expect("write");
+        assert!(plot_reports(&out, &[], &[], &[], &[bad]).is_err());
     }
 
     #[test]

@@ -463,3 +463,89 @@ fn training_curves(path: &Path, methods: &[&MethodResult]) -> DrawResult<()> {
     root.present()?;
     Ok(())
 }
+
+/// One curve of a scaling plot: (x, median, min, max) per point.
+pub type ScalingSeries = (String, Vec<(f64, f64, f64, f64)>);
+
+/// A benchmark scaling curve as a PNG: medians joined by lines, min–max as error bars, both
+/// axes logarithmic (the sweeps double their x).
+pub fn scaling_plot(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    series: &[ScalingSeries],
+) -> Result<()> {
+    register_font()?;
+    draw_scaling(path, title, x_desc, y_desc, series).map_err(|e| anyhow!("{e}"))
+}
+
+fn draw_scaling(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    series: &[ScalingSeries],
+) -> DrawResult<()> {
+    let pts = || series.iter().flat_map(|(_, p)| p.iter());
+    let positive = |v: &f64| v.is_finite() && *v > 0.0;
+    let (x0, x1) = pts()
+        .map(|p| p.0)
+        .filter(positive)
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
+    let (y0, y1) = pts()
+        .flat_map(|p| [p.2, p.3])
+        .filter(positive)
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
+    if x0 > x1 || y0 > y1 {
+        return Err("no positive data to plot".into());
+    }
+    let root = BitMapBackend::new(path, (900, 600)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, (FONT, 22))
+        .margin(15)
+        .x_label_area_size(45)
+        .y_label_area_size(80)
+        .build_cartesian_2d(
+            ((x0 / 1.2)..(x1 * 1.2)).log_scale(),
+            ((y0 / 1.3)..(y1 * 1.3)).log_scale(),
+        )?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 14))
+        .draw()?;
+    let palette = [
+        RGBColor(214, 39, 40),
+        RGBColor(31, 119, 180),
+        RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
+        RGBColor(255, 127, 14),
+    ];
+    for (k, (name, p)) in series.iter().enumerate() {
+        let c = palette[k % palette.len()];
+        chart
+            .draw_series(LineSeries::new(
+                p.iter().map(|q| (q.0, q.1)),
+                c.stroke_width(2),
+            ))?
+            .label(name.as_str())
+            .legend(swatch(c));
+        // min–max of the repeats as a vertical bar at each point
+        chart.draw_series(
+            p.iter()
+                .map(|q| PathElement::new(vec![(q.0, q.2), (q.0, q.3)], c.stroke_width(3))),
+        )?;
+        chart.draw_series(p.iter().map(|q| Circle::new((q.0, q.1), 4, c.filled())))?;
+    }
+    chart
+        .configure_series_labels()
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
