@@ -196,6 +196,12 @@ pub struct LearnerConfig {
     pub precision: Precision,
 }
 
+impl LearnerConfig {
+    pub fn is_default(&self) -> bool {
+        *self == LearnerConfig::default()
+    }
+}
+
 /// Everything one training run is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -207,7 +213,10 @@ pub struct TrainConfig {
     pub bc: BcConfig,
     pub gail: GailConfig,
     pub trpo: TrpoConfig,
-    /// `[learner] precision = "f64" | "f32"`.
+    /// `[learner] precision = "f64" | "f32"`. Not written when default, so the `config.json`
+    /// of an f64 run is byte-identical to one written before the key existed (`magail report`
+    /// reuses a method's run only on a byte-equal config).
+    #[serde(skip_serializing_if = "LearnerConfig::is_default")]
     pub learner: LearnerConfig,
     /// Held-out evaluation episodes at the end of training.
     pub eval_episodes: usize,
@@ -380,11 +389,22 @@ mod tests {
         old.as_object_mut().expect("object").remove("learner");
         let back: TrainConfig = serde_json::from_value(old).expect("config without [learner]");
         assert_eq!(back, cfg);
+        // ... and an f64 config writes no [learner] table; an f32 one does.
+        assert!(
+            serde_json::to_value(&cfg)
+                .expect("json")
+                .get("learner")
+                .is_none()
+        );
         let f32_cfg: TrainConfig = serde_json::from_value(serde_json::json!({
             "learner": { "precision": "f32" }
         }))
         .expect("precision f32");
         assert_eq!(f32_cfg.learner.precision, Precision::F32);
+        assert_eq!(
+            serde_json::to_value(&f32_cfg).expect("json")["learner"]["precision"],
+            "f32"
+        );
         assert!(
             serde_json::from_value::<LearnerConfig>(serde_json::json!({ "precision": "f16" }))
                 .is_err()
