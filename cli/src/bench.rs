@@ -42,6 +42,9 @@ pub enum BenchCommand {
         /// Lockstep steps per repeat.
         #[arg(long, default_value_t = 200)]
         iters: usize,
+        /// Global-memory slots k_G (default: the preset's), for the scaling curve.
+        #[arg(long)]
+        global_slots: Option<usize>,
         /// Timed repeats per figure (the median is reported).
         #[arg(long, default_value_t = 3)]
         repeats: usize,
@@ -65,16 +68,80 @@ pub enum BenchCommand {
         /// Threads of the learner's rayon pool.
         #[arg(long, default_value_t = 1)]
         threads: usize,
+        /// `[learner] precision` of the MLP-only work: f64, f32 or both (MA-GAIL is f64 only).
+        #[arg(long, default_value = "both")]
+        precision: String,
         /// Also write the results as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
     },
-    /// `sim`, `model` and `learner` with their default settings, one after the other.
+    /// Learner-ingested frames/s with real actor processes on loopback (`magail launch`)
+    /// against the in-process rollout rate of `magail train`, same config, same run; beyond
+    /// the actor processes, the load generator stands in for more actors.
+    Pipeline(PipelineArgs),
+    /// PNG scaling curves (median, min–max bars) from saved `--json` reports of the sweeps.
+    Plot {
+        /// Output directory of the PNGs.
+        #[arg(long)]
+        out: PathBuf,
+        /// `bench sim --json` reports at different `--cars` (frames/s vs traffic cars).
+        #[arg(long, value_delimiter = ',')]
+        sim: Vec<PathBuf>,
+        /// `bench model --json` reports at different `--batch` (policy steps/s vs lockstep batch).
+        #[arg(long, value_delimiter = ',')]
+        batch: Vec<PathBuf>,
+        /// `bench model --json` reports at different `--global-slots`.
+        #[arg(long, value_delimiter = ',')]
+        slots: Vec<PathBuf>,
+        /// `bench learner --json` reports at different `--samples` (iteration time vs batch
+        /// episodes of 500 frames).
+        #[arg(long, value_delimiter = ',')]
+        learner: Vec<PathBuf>,
+    },
+    /// `sim`, `model`, `learner` and `pipeline` with their default settings, one after the
+    /// other.
     All {
         /// Also write all results as one JSON object (`sim`, `model`, `learner`).
         #[arg(long)]
         json: Option<PathBuf>,
     },
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct PipelineArgs {
+    /// Configuration preset of every setup.
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    /// GAIL iterations per setup; the first is a warm-up, each later one gives one
+    /// collection time.
+    #[arg(long, default_value_t = 5)]
+    pub iterations: usize,
+    /// Actor process counts to launch (one `magail launch` each).
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    pub actors: Vec<usize>,
+    /// Load-generator client counts standing in for more actors (`magail bench load`, valid
+    /// episodes only); none by default.
+    #[arg(long, value_delimiter = ',')]
+    pub load_clients: Vec<usize>,
+    /// Seconds each load-generator run streams.
+    #[arg(long, default_value_t = 20)]
+    pub load_seconds: u64,
+    /// Also write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+impl Default for PipelineArgs {
+    fn default() -> Self {
+        PipelineArgs {
+            preset: "quick".into(),
+            iterations: 5,
+            actors: vec![1, 2],
+            load_clients: Vec::new(),
+            load_seconds: 20,
+            json: None,
+        }
+    }
 }
 
 /// One measured figure.
@@ -89,7 +156,7 @@ pub struct Figure {
 }
 
 impl Figure {
-    fn from_samples(name: &str, unit: &str, mut samples: Vec<f64>) -> Figure {
+    pub(crate) fn from_samples(name: &str, unit: &str, mut samples: Vec<f64>) -> Figure {
         samples.sort_by(f64::total_cmp);
         let n = samples.len();
         let median = if n % 2 == 1 {
@@ -165,12 +232,19 @@ fn bench_model(
     batch: usize,
     iters: usize,
     repeats: usize,
+    global_slots: Option<usize>,
 ) -> Result<ModelReport> {
     let mut out = Vec::new();
     for name in presets {
-        let cfg = magail_model::config::ModelConfig::preset(name).ok_or_else(|| {
+        let mut cfg = magail_model::config::ModelConfig::preset(name).ok_or_else(|| {
             anyhow::anyhow!("unknown model preset {name:?}; expected tiny, quick or paper")
         })?;
+        if let Some(k) = global_slots {
+            if k == 0 {
+                anyhow::bail!("--global-slots must be positive");
+            }
+            cfg.global_slots = k;
+        }
         let runs: Vec<_> = (0..repeats.max(1))
             .map(|_| magail_model::bench::bench_policy_step(&cfg, batch.max(1), iters.max(1)))
             .collect();
@@ -211,6 +285,8 @@ struct LearnerReport {
 #[derive(Debug, Serialize)]
 struct LearnerWorkReport {
     work: String,
+    /// `[learner] precision` of the iteration (and of its forward+backward unit).
+    precision: String,
     policy_params: usize,
     samples: usize,
     cg_iters: usize,
@@ -232,19 +308,30 @@ fn bench_learner(
     samples: usize,
     repeats: usize,
     threads: usize,
+    precision: &str,
 ) -> Result<LearnerReport> {
     use magail_learner::bench::{LearnerBench, LearnerWork, with_threads};
+    use magail_learner::config::Precision;
     if samples == 0 || repeats == 0 || threads == 0 {
         anyhow::bail!("--samples, --repeats and --threads must be positive");
     }
-    let works: &[LearnerWork] = if mlp_only {
-        &[LearnerWork::MlpOnly]
-    } else {
-        &[LearnerWork::MlpOnly, LearnerWork::MagailQuick]
+    // The MLP-only work at both precisions (f32 is the `[learner] precision = "f32"` path);
+    // MA-GAIL has an f64 path only.
+    let mut works = match precision {
+        "both" => vec![
+            (LearnerWork::MlpOnly, Precision::F64),
+            (LearnerWork::MlpOnly, Precision::F32),
+        ],
+        "f64" => vec![(LearnerWork::MlpOnly, Precision::F64)],
+        "f32" => vec![(LearnerWork::MlpOnly, Precision::F32)],
+        other => anyhow::bail!("--precision must be f64, f32 or both (got {other:?})"),
     };
+    if !mlp_only {
+        works.push((LearnerWork::MagailQuick, Precision::F64));
+    }
     let mut out = Vec::new();
-    for &work in works {
-        let bench = LearnerBench::new(work, samples);
+    for (work, precision) in works {
+        let bench = LearnerBench::new(work, samples).with_precision(precision);
         let runs = with_threads(threads, || {
             bench.time_once(); // warm-up: page in, size the allocator's pools
             (0..repeats).map(|_| bench.time_once()).collect::<Vec<_>>()
@@ -256,6 +343,7 @@ fn bench_learner(
         let n = bench.samples() as f64;
         out.push(LearnerWorkReport {
             work: work.name().into(),
+            precision: precision.name().into(),
             policy_params: bench.policy_params(),
             samples: bench.samples(),
             cg_iters: bench.cfg.trpo.cg_iters,
@@ -281,7 +369,134 @@ fn bench_learner(
     })
 }
 
-fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Result<()> {
+fn read_reports(files: &[PathBuf]) -> Result<Vec<serde_json::Value>> {
+    files
+        .iter()
+        .map(|f| {
+            let text = std::fs::read_to_string(f)
+                .with_context(|| format!("cannot read {}", f.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("{} is not JSON", f.display()))
+        })
+        .collect()
+}
+
+/// (x, median, min, max) of a `Figure` in JSON.
+fn point(x: f64, fig: &serde_json::Value) -> Result<(f64, f64, f64, f64)> {
+    let g = |k: &str| {
+        fig[k]
+            .as_f64()
+            .ok_or_else(|| anyhow::anyhow!("a figure lacks {k:?}"))
+    };
+    Ok((x, g("median")?, g("min")?, g("max")?))
+}
+
+/// Draws the scaling curves the given report sets make; returns the files written.
+fn plot_reports(
+    out: &std::path::Path,
+    sim: &[PathBuf],
+    batch: &[PathBuf],
+    slots: &[PathBuf],
+    learner: &[PathBuf],
+) -> Result<Vec<PathBuf>> {
+    use crate::figures::{ScalingSeries, scaling_plot};
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut written = Vec::new();
+    // One series per figure name (or work label), points sorted by x.
+    let add = |series: &mut Vec<ScalingSeries>, name: String, p: (f64, f64, f64, f64)| match series
+        .iter_mut()
+        .find(|(n, _)| *n == name)
+    {
+        Some((_, v)) => v.push(p),
+        None => series.push((name, vec![p])),
+    };
+    let mut plot = |file: &str, title: &str, x: &str, y: &str, mut series: Vec<ScalingSeries>| {
+        for (_, v) in &mut series {
+            v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        }
+        let path = out.join(file);
+        scaling_plot(&path, title, x, y, &series)?;
+        written.push(path);
+        anyhow::Ok(())
+    };
+    if !sim.is_empty() {
+        let mut series = Vec::new();
+        for r in read_reports(sim)? {
+            let cars = r["traffic_cars"].as_f64().unwrap_or(f64::NAN);
+            for f in r["figures"].as_array().into_iter().flatten() {
+                let name = f["name"].as_str().unwrap_or("?").to_string();
+                add(&mut series, name, point(cars, f)?);
+            }
+        }
+        plot(
+            "sim_vs_traffic_cars.png",
+            "Simulator frames/s vs traffic cars (one core)",
+            "traffic cars",
+            "frames/s",
+            series,
+        )?;
+    }
+    for (files, key, file, title, x) in [
+        (
+            batch,
+            "batch",
+            "policy_steps_vs_lockstep_batch.png",
+            "Policy steps/s vs lockstep batch (f32, one core)",
+            "lockstep batch",
+        ),
+        (
+            slots,
+            "global_slots",
+            "policy_steps_vs_global_slots.png",
+            "Policy steps/s vs global memory slots (f32, one core)",
+            "global memory slots k_G",
+        ),
+    ] {
+        if files.is_empty() {
+            continue;
+        }
+        let mut series = Vec::new();
+        for r in read_reports(files)? {
+            for p in r["presets"].as_array().into_iter().flatten() {
+                let xv = if key == "batch" {
+                    r["batch"].as_f64()
+                } else {
+                    p["global_slots"].as_f64()
+                };
+                let name = format!("preset {}", p["preset"].as_str().unwrap_or("?"));
+                add(
+                    &mut series,
+                    name,
+                    point(xv.unwrap_or(f64::NAN), &p["policy_steps_per_sec"])?,
+                );
+            }
+        }
+        plot(file, title, x, "policy steps/s", series)?;
+    }
+    if !learner.is_empty() {
+        let mut series = Vec::new();
+        for r in read_reports(learner)? {
+            for w in r["works"].as_array().into_iter().flatten() {
+                let episodes = w["samples"].as_f64().unwrap_or(f64::NAN) / 500.0;
+                let name = format!(
+                    "{} [{}]",
+                    w["work"].as_str().unwrap_or("?"),
+                    w["precision"].as_str().unwrap_or("?")
+                );
+                add(&mut series, name, point(episodes, &w["iteration_seconds"])?);
+            }
+        }
+        plot(
+            "learner_iteration_vs_batch_episodes.png",
+            "Learner iteration time vs batch episodes (one thread)",
+            "batch episodes (500 frames each)",
+            "iteration seconds",
+            series,
+        )?;
+    }
+    Ok(written)
+}
+
+pub(crate) fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Result<()> {
     if let Some(path) = path {
         std::fs::write(&path, serde_json::to_string_pretty(report)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
@@ -291,13 +506,14 @@ fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Result<()> {
 
 fn print_learner(report: &LearnerReport) {
     println!(
-        "machine: {} cores, {}\nlearner (f64), {} thread(s), one iteration on a fixed synthetic batch:",
+        "machine: {} cores, {}\nlearner, {} thread(s), one iteration on a fixed synthetic batch:",
         report.machine.cores, report.machine.cpu, report.threads
     );
     for w in &report.works {
         println!(
-            "  {} ({} policy parameters, {} samples, {} critic steps, {} value steps, {} CG iterations; TRPO step accepted in {}/{} repeats, KL {:.4}, {} backtracks):",
+            "  {} [{}] ({} policy parameters, {} samples, {} critic steps, {} value steps, {} CG iterations; TRPO step accepted in {}/{} repeats, KL {:.4}, {} backtracks):",
             w.work,
+            w.precision,
             w.policy_params,
             w.samples,
             w.critic_steps,
@@ -319,6 +535,16 @@ fn print_learner(report: &LearnerReport) {
                 f.name, f.median, f.unit, f.min, f.max, f.repeats
             );
         }
+    }
+    let rate = |p: &str| {
+        report
+            .works
+            .iter()
+            .find(|w| w.work == "mlp-only" && w.precision == p)
+            .map(|w| w.samples_per_sec.median)
+    };
+    if let (Some(a), Some(b)) = (rate("f32"), rate("f64")) {
+        println!("  mlp-only samples/s f32 / f64 (same run): {:.2}", a / b);
     }
 }
 
@@ -377,24 +603,45 @@ struct AllReport {
     sim: SimReport,
     model: ModelReport,
     learner: LearnerReport,
+    pipeline: crate::pipeline::PipelineReport,
 }
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
     match cmd {
         BenchCommand::Load(args) => crate::load::run(args),
+        BenchCommand::Plot {
+            out,
+            sim,
+            batch,
+            slots,
+            learner,
+        } => {
+            for f in plot_reports(&out, &sim, &batch, &slots, &learner)? {
+                println!("wrote {}", f.display());
+            }
+            Ok(())
+        }
+        BenchCommand::Pipeline(args) => {
+            let report = crate::pipeline::bench(&args)?;
+            crate::pipeline::print(&report);
+            write_json(args.json.clone(), &report)
+        }
         BenchCommand::All { json } => {
             let sim = bench_sim(20, 5, 40, "circuit")?;
             print_sim(&sim);
-            let model = bench_model(&["quick".into(), "paper".into()], 16, 200, 3)?;
+            let model = bench_model(&["quick".into(), "paper".into()], 16, 200, 3, None)?;
             print_model(&model);
-            let learner = bench_learner(false, 8_000, 3, 1)?;
+            let learner = bench_learner(false, 8_000, 3, 1, "both")?;
             print_learner(&learner);
+            let pipeline = crate::pipeline::bench(&PipelineArgs::default())?;
+            crate::pipeline::print(&pipeline);
             write_json(
                 json,
                 &AllReport {
                     sim,
                     model,
                     learner,
+                    pipeline,
                 },
             )
         }
@@ -403,9 +650,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             samples,
             repeats,
             threads,
+            precision,
             json,
         } => {
-            let report = bench_learner(mlp_only, samples, repeats, threads)?;
+            let report = bench_learner(mlp_only, samples, repeats, threads, &precision)?;
             print_learner(&report);
             write_json(json, &report)
         }
@@ -414,9 +662,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             batch,
             iters,
             repeats,
+            global_slots,
             json,
         } => {
-            let report = bench_model(&presets, batch, iters, repeats)?;
+            let report = bench_model(&presets, batch, iters, repeats, global_slots)?;
             print_model(&report);
             write_json(json, &report)
         }
@@ -592,10 +841,12 @@ mod tests {
                 samples,
                 repeats,
                 threads,
+                precision,
                 json,
             } => {
                 assert!(!mlp_only);
                 assert_eq!((samples, repeats, threads), (8_000, 3, 1));
+                assert_eq!(precision, "both");
                 assert_eq!(json, None);
             }
             other => panic!("parsed as {other:?}"),
@@ -609,6 +860,8 @@ mod tests {
             "2",
             "--threads",
             "2",
+            "--precision",
+            "f32",
             "--json",
             "l.json",
         ])
@@ -619,10 +872,12 @@ mod tests {
                 samples,
                 repeats,
                 threads,
+                precision,
                 json,
             } => {
                 assert!(mlp_only);
                 assert_eq!((samples, repeats, threads), (600, 2, 2));
+                assert_eq!(precision, "f32");
                 assert_eq!(json, Some(PathBuf::from("l.json")));
             }
             other => panic!("parsed as {other:?}"),
@@ -640,16 +895,51 @@ mod tests {
     }
 
     #[test]
+    fn plots_are_drawn_from_saved_reports() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let fig = |m: f64| serde_json::json!({"name": "x", "unit": "u", "median": m, "min": m * 0.9, "max": m * 1.1, "repeats": 3});
+        let mut learner = Vec::new();
+        for (k, s) in [2_000.0, 4_000.0, 8_000.0].into_iter().enumerate() {
+            let path = dir.path().join(format!("l{k}.json"));
+            let r = serde_json::json!({"works": [
+                {"work": "mlp-only", "precision": "f64", "samples": s, "iteration_seconds": fig(s / 1e4)},
+                {"work": "mlp-only", "precision": "f32", "samples": s, "iteration_seconds": fig(s / 4e4)}
+            ]});
+            std::fs::write(&path, r.to_string()).expect("write");
+            learner.push(path);
+        }
+        let out = dir.path().join("png");
+        let files = plot_reports(&out, &[], &[], &[], &learner).expect("plot");
+        assert_eq!(files.len(), 1);
+        let bytes = std::fs::read(&files[0]).expect("png");
+        assert!(bytes.len() > 1_000 && bytes.starts_with(b"\x89PNG"));
+        let bad = dir.path().join("bad.json");
+        std::fs::write(
+            &bad,
+            "{\"works\": [{\"samples\": 1, \"iteration_seconds\": {}}]}",
+        )
+        .expect("write");
+        assert!(plot_reports(&out, &[], &[], &[], &[bad]).is_err());
+    }
+
+    #[test]
     fn learner_bench_reports_the_mlp_only_work_and_rejects_zero_sizes() {
-        let r = bench_learner(true, 600, 1, 1).unwrap();
-        assert_eq!(r.works.len(), 1);
-        let w = &r.works[0];
-        assert_eq!((w.work.as_str(), w.samples), ("mlp-only", 600));
-        assert_eq!((w.cg_iters, w.value_steps, w.critic_steps), (10, 10, 0));
-        assert!(w.samples_per_sec.median > 0.0 && w.ratio.median.is_finite());
+        let r = bench_learner(true, 600, 1, 1, "both").unwrap();
+        assert_eq!(r.works.len(), 2);
+        for (w, p) in r.works.iter().zip(["f64", "f32"]) {
+            assert_eq!((w.work.as_str(), w.samples), ("mlp-only", 600));
+            assert_eq!(w.precision, p);
+            assert_eq!((w.cg_iters, w.value_steps, w.critic_steps), (10, 10, 0));
+            assert!(w.samples_per_sec.median > 0.0 && w.ratio.median.is_finite());
+            assert_eq!(w.accepted, 1);
+        }
         let json: serde_json::Value = serde_json::to_value(&r).unwrap();
-        assert!(json["works"][0]["samples_per_sec"]["median"].is_number());
-        assert!(bench_learner(true, 0, 1, 1).is_err());
-        assert!(bench_learner(true, 10, 0, 1).is_err());
+        assert!(json["works"][1]["samples_per_sec"]["median"].is_number());
+        assert_eq!(json["works"][1]["precision"], "f32");
+        let r = bench_learner(true, 600, 1, 1, "f32").unwrap();
+        assert_eq!(r.works.len(), 1);
+        assert!(bench_learner(true, 600, 1, 1, "f16").is_err());
+        assert!(bench_learner(true, 0, 1, 1, "both").is_err());
+        assert!(bench_learner(true, 10, 0, 1, "both").is_err());
     }
 }

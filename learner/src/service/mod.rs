@@ -235,7 +235,9 @@ pub fn check(cfg: &TrainConfig, opts: &ServiceOptions) -> Result<CheckedOptions,
         t.no_local_memory,
         t.no_global_memory,
     );
-    resolved.validate().map_err(ServiceError::Options)?;
+    resolved
+        .validate_resolved()
+        .map_err(ServiceError::Options)?;
     // The camera observation travels as the frozen trunk's output ("camera-trunk"), which
     // is a features-shaped vector; a raw in-policy conv encoder is not served to actors.
     if !matches!(resolved.model.obs, magail_model::ObsSpec::Features { .. }) {
