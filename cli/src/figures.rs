@@ -675,12 +675,88 @@ fn draw_scaling(
         )?;
         chart.draw_series(p.iter().map(|q| Circle::new((q.0, q.1), 4, c.filled())))?;
     }
+    let corner = emptiest_corner(series, (x0 / 1.2, x1 * 1.2), (y0 / 1.3, y1 * 1.3));
     chart
         .configure_series_labels()
+        .position(corner)
         .label_font((FONT, 14))
         .background_style(WHITE.mix(0.9))
         .border_style(BLACK)
         .draw()?;
     root.present()?;
     Ok(())
+}
+
+/// The corner of a log–log scaling plot that the curves cross least, so the legend hides no
+/// data: each segment is sampled in log space and the samples falling in a corner box (the
+/// legend's size, 45 % × 35 % of the plot) are counted.
+fn emptiest_corner(
+    series: &[ScalingSeries],
+    (x0, x1): (f64, f64),
+    (y0, y1): (f64, f64),
+) -> SeriesLabelPosition {
+    let unit = |v: f64, lo: f64, hi: f64| (v.ln() - lo.ln()) / (hi.ln() - lo.ln());
+    let mut counts = [0usize; 4]; // upper left, upper right, lower left, lower right
+    for (_, p) in series {
+        let pts: Vec<(f64, f64)> = p
+            .iter()
+            .filter(|q| q.0 > 0.0 && q.1 > 0.0 && q.0.is_finite() && q.1.is_finite())
+            .map(|q| (unit(q.0, x0, x1), unit(q.1, y0, y1)))
+            .collect();
+        let segments = pts.windows(2).map(|w| (w[0], w[1]));
+        let lone = pts.first().filter(|_| pts.len() == 1).map(|&a| (a, a));
+        for (a, b) in segments.chain(lone) {
+            for k in 0..=20 {
+                let t = k as f64 / 20.0;
+                let (u, v) = (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1));
+                let left = u < 0.45;
+                let right = u > 0.55;
+                let upper = v > 0.65;
+                let lower = v < 0.35;
+                for (i, hit) in [upper && left, upper && right, lower && left, lower && right]
+                    .into_iter()
+                    .enumerate()
+                {
+                    counts[i] += hit as usize;
+                }
+            }
+        }
+    }
+    let corners = [
+        SeriesLabelPosition::UpperLeft,
+        SeriesLabelPosition::UpperRight,
+        SeriesLabelPosition::LowerLeft,
+        SeriesLabelPosition::LowerRight,
+    ];
+    let best = (0..4).min_by_key(|&i| counts[i]).unwrap_or(1);
+    corners[best].clone()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn line(points: &[(f64, f64)]) -> ScalingSeries {
+        (
+            "s".into(),
+            points.iter().map(|&(x, y)| (x, y, y, y)).collect(),
+        )
+    }
+
+    #[test]
+    fn scaling_legend_goes_where_no_curve_runs() {
+        // Falling from upper left to lower right, hugging the top edge first: the lower left
+        // corner is the only empty one.
+        let falling = [line(&[(1.0, 1000.0), (10.0, 900.0), (100.0, 1.0)])];
+        let c = emptiest_corner(&falling, (1.0, 100.0), (1.0, 1000.0));
+        assert!(matches!(c, SeriesLabelPosition::LowerLeft), "{c:?}");
+        // Rising along the bottom, then up the right edge: upper left is free.
+        let rising = [line(&[(1.0, 1.0), (90.0, 2.0), (100.0, 1000.0)])];
+        let c = emptiest_corner(&rising, (1.0, 100.0), (1.0, 1000.0));
+        assert!(matches!(c, SeriesLabelPosition::UpperLeft), "{c:?}");
+        // A flat line across the top leaves both lower corners; the first of them wins.
+        let flat = [line(&[(1.0, 900.0), (100.0, 900.0)])];
+        let c = emptiest_corner(&flat, (1.0, 100.0), (1.0, 1000.0));
+        assert!(matches!(c, SeriesLabelPosition::LowerLeft), "{c:?}");
+    }
 }
