@@ -76,6 +76,14 @@ pub fn frame_batch(
     (sb, act)
 }
 
+/// One latent code per sequence for InfoGAIL policies (all zero when the policy takes none;
+/// then no random number is drawn).
+fn random_codes(n: usize, code_dim: usize, rng: &mut Rng) -> Vec<usize> {
+    (0..n)
+        .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
+        .collect()
+}
+
 fn mean_nll(
     policy: &mut Policy<f64>,
     data: &ExpertData,
@@ -90,10 +98,7 @@ fn mean_nll(
     let mut total = 0.0;
     let mut frames = 0.0;
     for chunk in idx.chunks(batch.max(1)) {
-        let codes: Vec<usize> = chunk
-            .iter()
-            .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
-            .collect();
+        let codes = random_codes(chunk.len(), code_dim, rng);
         let (sb, act) = episode_batch(data, chunk, code_dim, &codes);
         let (nll, _) = bc_nll(policy, &sb, &act);
         total += nll * sb.len() as f64;
@@ -124,10 +129,7 @@ pub fn refit_log_std(
     let mut sq = vec![0.0; act_dim];
     let mut n = 0.0;
     for chunk in idx.chunks(batch.max(1)) {
-        let codes: Vec<usize> = chunk
-            .iter()
-            .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
-            .collect();
+        let codes = random_codes(chunk.len(), code_dim, rng);
         let (sb, act) = episode_batch(data, chunk, code_dim, &codes);
         let (means, _) = policy.forward(&sb);
         for (col_m, col_a) in means.column_iter().zip(act.column_iter()) {
@@ -188,10 +190,7 @@ pub fn behavioural_cloning(
             pairs
                 .chunks(cfg.frame_batch.max(1))
                 .map(|c| {
-                    let codes: Vec<usize> = c
-                        .iter()
-                        .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
-                        .collect();
+                    let codes = random_codes(c.len(), code_dim, &mut rng);
                     frame_batch(data, c, code_dim, &codes)
                 })
                 .collect()
@@ -199,10 +198,7 @@ pub fn behavioural_cloning(
             order
                 .chunks(cfg.batch_episodes.max(1))
                 .map(|chunk| {
-                    let codes: Vec<usize> = chunk
-                        .iter()
-                        .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
-                        .collect();
+                    let codes = random_codes(chunk.len(), code_dim, &mut rng);
                     episode_batch(data, chunk, code_dim, &codes)
                 })
                 .collect()
