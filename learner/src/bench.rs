@@ -57,6 +57,8 @@ pub fn mlp_only_config() -> TrainConfig {
         ..ModelConfig::quick()
     };
     cfg.gail.value_epochs = 10;
+    // sb3's batch_size = n_steps: each of the 10 value updates is one full-batch step.
+    cfg.gail.value_batch = 0;
     cfg.gail.fvp_fraction = 1.0;
     cfg.gail.n_critic = 0;
     cfg.trpo.cg_iters = 10;
@@ -277,6 +279,10 @@ mod tests {
         assert_eq!(cfg.model.value_hidden, [64, 64]);
         assert_eq!(cfg.model.act, Act::Tanh);
         assert_eq!((cfg.trpo.cg_iters, cfg.gail.value_epochs), (10, 10));
+        assert_eq!(
+            cfg.gail.value_batch, 0,
+            "full-batch value steps, as sb3 with batch_size = n_steps"
+        );
         assert_eq!((cfg.trpo.damping, cfg.trpo.max_kl), (0.1, 0.01));
         assert_eq!(cfg.gail.fvp_fraction, 1.0);
     }

@@ -7,6 +7,9 @@ pub struct CgSolution {
     pub iterations: usize,
     /// ‖b − A x‖² at exit (as tracked by the recursion).
     pub residual_sq: f64,
+    /// xᵀ A x from the recursion: x = Σ αᵢ pᵢ over A-conjugate directions, so
+    /// xᵀ A x = Σ αᵢ² pᵢᵀ A pᵢ = Σ αᵢ ‖rᵢ‖², with no product by A beyond those CG made.
+    pub x_a_x: f64,
 }
 
 /// Solves `A x = b` with at most `iters` iterations, stopping early when ‖r‖² < `residual_tol`.
@@ -22,6 +25,7 @@ pub fn conjugate_gradient(
     let mut r = b.to_vec();
     let mut p = b.to_vec();
     let mut rr = dot(&r, &r);
+    let mut x_a_x = 0.0;
     let mut done = 0;
     for _ in 0..iters {
         if rr < residual_tol {
@@ -34,6 +38,7 @@ pub fn conjugate_gradient(
             break;
         }
         let alpha = rr / pap;
+        x_a_x += alpha * rr;
         for i in 0..n {
             x[i] += alpha * p[i];
             r[i] -= alpha * ap[i];
@@ -50,6 +55,7 @@ pub fn conjugate_gradient(
         x,
         iterations: done,
         residual_sq: rr,
+        x_a_x,
     }
 }
 
@@ -106,6 +112,13 @@ mod tests {
         let mul = |v: &[f64]| a.iter().map(|row| dot(row, v)).collect::<Vec<_>>();
         let sol = conjugate_gradient(mul, &b, 10, 1e-10);
         assert_eq!(sol.iterations, 10);
+        // Truncated after 10 of 60 iterations, the recursion's xᵀAx still equals the product.
+        let explicit = dot(&sol.x, &mul(&sol.x));
+        assert!(
+            (sol.x_a_x - explicit).abs() < 1e-10 * explicit,
+            "recursion {} vs explicit {explicit}",
+            sol.x_a_x
+        );
         assert!(
             sol.residual_sq < 1e-3 * dot(&b, &b),
             "residual {}",

@@ -118,6 +118,12 @@ pub struct GailConfig {
     pub batch_episodes: usize,
     /// RMSprop steps of the critic per iteration.
     pub n_critic: usize,
+    /// Extra critic steps in the first iteration only, before its first reward: the critic
+    /// then starts from a fit of BC's rollouts against the experts instead of from noise,
+    /// and the first TRPO steps follow a signal rather than the critic's initialisation.
+    pub critic_warmup: usize,
+    /// Which policy actions the critic compares with the experts' recorded commands.
+    pub critic_actions: CriticActions,
     pub critic_lr: f64,
     /// Frames per side in each critic minibatch.
     pub critic_batch: usize,
@@ -131,7 +137,12 @@ pub struct GailConfig {
     pub lambda_info: f64,
     pub gamma: f64,
     pub gae_lambda: f64,
+    /// Passes of the value fit over the batch per iteration.
     pub value_epochs: usize,
+    /// Frames per value-fit Adam step (shuffled each epoch); 0 = one full-batch step per
+    /// epoch. Minibatches give the value net many more steps for the same passes, so it
+    /// tracks the returns instead of lagging far behind them.
+    pub value_batch: usize,
     pub value_lr: f64,
     /// Rebuild the global memory every this many iterations.
     pub global_refresh: usize,
@@ -153,6 +164,8 @@ impl Default for GailConfig {
             iterations: 20,
             batch_episodes: 8,
             n_critic: 20,
+            critic_warmup: 0,
+            critic_actions: CriticActions::Executed,
             critic_lr: 5e-5,
             critic_batch: 512,
             weight_clip: 0.01,
@@ -162,6 +175,7 @@ impl Default for GailConfig {
             gamma: 0.99,
             gae_lambda: 0.97,
             value_epochs: 20,
+            value_batch: 256,
             value_lr: 1e-3,
             global_refresh: 5,
             expert_episodes: 8,
@@ -171,6 +185,20 @@ impl Default for GailConfig {
             fvp_fraction: 0.5,
         }
     }
+}
+
+/// The policy actions the WGAN critic sees.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CriticActions {
+    /// Clamped into the simulator's ranges, as the car executed them.
+    #[default]
+    Executed,
+    /// As sampled from the Gaussian policy, before the clamp. The experts' side is their clean
+    /// recorded command, so clamping the policy's exploration noise on pedals that rest at 0
+    /// would shift the policy side's mean pedal by σ/√(2π) — a difference the critic can score
+    /// that no change of the policy's mean removes.
+    Sampled,
 }
 
 /// The `camera` observation (issue #10): the conv trunk over the camera raster, pre-trained by

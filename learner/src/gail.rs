@@ -3,7 +3,7 @@
 //! value net, and a TRPO step (DESIGN.md §5).
 
 use crate::bc::select_columns;
-use crate::config::{Precision, TrainConfig};
+use crate::config::{CriticActions, Precision, TrainConfig};
 use crate::data::{ExpertData, shuffle};
 use crate::gae::{gae, standardise};
 use crate::trpo::{TrpoStats, trpo_step};
@@ -285,6 +285,8 @@ pub struct PolicyBatch {
     pub states: DMatrix<f64>,
     /// Actions as executed (clamped into range), batch order.
     pub executed: DMatrix<f64>,
+    /// Actions as sampled from the policy (before the simulator's clamp), batch order.
+    pub sampled: DMatrix<f64>,
     /// Built by [`PolicyBatch::for_update`] for the f32 path: no f64 forward at θ_old.
     inputs_only: bool,
 }
@@ -330,10 +332,12 @@ impl PolicyBatch {
             .collect();
         let states = crate::data::hcat(groups.iter().map(|gr| &gr.critic_states));
         let executed = crate::data::hcat(groups.iter().map(|gr| &gr.executed));
+        let sampled = crate::data::hcat(groups.iter().map(|gr| &gr.actions));
         PolicyBatch {
             groups,
             states,
             executed,
+            sampled,
             inputs_only,
         }
     }
@@ -405,6 +409,26 @@ pub(crate) fn advantages_and_returns(
     (advantages, returns)
 }
 
+/// The Adam steps of one value fit over `frames` frames: `value_epochs` passes, each either
+/// one full-batch step (`None`; `value_batch` = 0 or ≥ `frames`) or the frames shuffled and
+/// cut into minibatches of `value_batch` columns (a short last one is kept).
+pub(crate) fn value_minibatches(
+    frames: usize,
+    g: &crate::config::GailConfig,
+    rng: &mut Rng,
+) -> Vec<Option<Vec<usize>>> {
+    if g.value_batch == 0 || g.value_batch >= frames {
+        return vec![None; g.value_epochs];
+    }
+    let mut steps = Vec::new();
+    let mut order: Vec<usize> = (0..frames).collect();
+    for _ in 0..g.value_epochs {
+        shuffle(&mut order, rng);
+        steps.extend(order.chunks(g.value_batch).map(|c| Some(c.to_vec())));
+    }
+    steps
+}
+
 /// What the policy half of an iteration did.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct PolicyUpdate {
@@ -415,7 +439,7 @@ pub struct PolicyUpdate {
 
 /// The policy half of an iteration, the same for every GAIL variant: GAE with the value net's
 /// predictions (episodes cut at the configured episode length are bootstrapped), standardised
-/// advantages, `value_epochs` full-batch Adam steps of the value net on the returns, and the
+/// advantages, the value fit on the returns ([`value_minibatches`]), and the
 /// TRPO step (surrogate gradient, CG on Fisher-vector products of every k-th shard, KL line
 /// search) on the rayon pool. `rewards` holds one reward per frame in batch order.
 ///
@@ -446,8 +470,16 @@ pub fn policy_update(
     let values_all = state.value.predict(policy_states);
     let (advantages, returns) = advantages_and_returns(batch, rewards, &values_all, cfg);
     let mut out = PolicyUpdate::default();
-    for _ in 0..g.value_epochs {
-        out.value_loss = state.value.mse_grad(policy_states, &returns);
+    for step in value_minibatches(returns.len(), g, &mut state.rng) {
+        out.value_loss = match step {
+            None => state.value.mse_grad(policy_states, &returns),
+            Some(idx) => {
+                let targets: Vec<f64> = idx.iter().map(|&j| returns[j]).collect();
+                state
+                    .value
+                    .mse_grad(&select_columns(policy_states, &idx), &targets)
+            }
+        };
         state.value_opt.step_module(&mut state.value);
     }
 
@@ -593,11 +625,19 @@ pub fn gail_update(
     let (_, ecache) = state.policy.forward(&esb);
     let expert_states = critic_states(&state.policy, &esb, &ecache);
     let policy_states = &batch.states;
-    let policy_actions = &batch.executed;
+    let policy_actions = match g.critic_actions {
+        CriticActions::Executed => &batch.executed,
+        CriticActions::Sampled => &batch.sampled,
+    };
 
     // 3. WGAN critic.
     let mut last_loss = 0.0;
-    for _ in 0..g.n_critic {
+    let warmup = if state.iteration == 0 {
+        g.critic_warmup
+    } else {
+        0
+    };
+    for _ in 0..g.n_critic + warmup {
         let pi: Vec<usize> = (0..g.critic_batch)
             .map(|_| state.rng.below(policy_states.ncols()))
             .collect();
@@ -715,6 +755,33 @@ mod tests {
     use magail_model::layers::Act;
     use magail_model::policy::surrogate_and_kl;
 
+    #[test]
+    fn value_minibatches_cover_every_frame_once_per_epoch() {
+        let mut g = crate::config::GailConfig {
+            value_epochs: 3,
+            value_batch: 4,
+            ..Default::default()
+        };
+        let mut rng = Rng::new(5);
+        let steps = value_minibatches(10, &g, &mut rng);
+        // 10 frames in minibatches of 4: 4 + 4 + 2 per epoch.
+        assert_eq!(steps.len(), 9);
+        for epoch in steps.chunks(3) {
+            let mut seen: Vec<usize> = epoch.iter().flat_map(|s| s.clone().expect("mb")).collect();
+            assert_eq!(epoch[0].as_ref().map(Vec::len), Some(4));
+            seen.sort_unstable();
+            assert_eq!(seen, (0..10).collect::<Vec<_>>());
+        }
+        assert_ne!(steps[0], steps[3], "reshuffled every epoch");
+        // Same seed, same minibatches.
+        assert_eq!(steps, value_minibatches(10, &g, &mut Rng::new(5)));
+        // Full batch: one step per epoch, no minibatch bigger than the batch.
+        for b in [0, 10, 64] {
+            g.value_batch = b;
+            assert_eq!(value_minibatches(10, &g, &mut rng), vec![None; 3]);
+        }
+    }
+
     fn rel(a: &[f64], b: &[f64]) -> f64 {
         let d: f64 = a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum();
         let n: f64 = b.iter().map(|y| y * y).sum();
@@ -727,6 +794,28 @@ mod tests {
         let trajs = crate::bench::synthetic_trajectories(cfg.model.obs_dim(), samples, 250, 11);
         let state = GailState::new(Policy::new(&cfg.model), &cfg);
         (cfg, state, trajs)
+    }
+
+    /// The critic's policy side: executed actions are the sampled ones clamped into the
+    /// simulator's ranges; `critic_actions = "sampled"` hands the critic the raw samples.
+    #[test]
+    fn the_critic_sees_executed_or_sampled_actions() {
+        let (_, state, trajs) = mlp_case(600);
+        let batch = PolicyBatch::new(&state.policy, &trajs, 2);
+        let (ex, sa) = (&batch.executed, &batch.sampled);
+        assert_eq!(ex.shape(), sa.shape());
+        let ranges = [(-1.0, 1.0), (0.0, 1.0), (0.0, 1.0)];
+        let mut clamped = 0;
+        for (e, s) in ex.column_iter().zip(sa.column_iter()) {
+            for k in 0..3 {
+                assert_eq!(e[k], s[k].clamp(ranges[k].0, ranges[k].1));
+                clamped += usize::from(e[k] != s[k]);
+            }
+        }
+        assert!(
+            clamped > 100,
+            "the synthetic pedals leave their range: {clamped}"
+        );
     }
 
     /// Every f32 pass against the f64 code on the same shards: surrogate and its gradient,

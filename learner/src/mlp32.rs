@@ -2,7 +2,7 @@
 //! "f32"`; the default stays f64).
 //!
 //! Same maths as the f64 path of [`crate::gail::policy_update`]: GAE on the value net's
-//! predictions, `value_epochs` full-batch Adam steps of the value net, the surrogate gradient,
+//! predictions, the value fit (`value_epochs` passes, full-batch or minibatch), the surrogate gradient,
 //! CG on Fisher-vector products of every k-th shard and the KL line search. What differs is
 //! how the network passes run:
 //! - in f32 (matrixmultiply's f32 kernels do twice the f64 rate and move half the bytes);
@@ -22,7 +22,9 @@
 //! always gives the same result.
 
 use crate::config::TrainConfig;
-use crate::gail::{GailState, PolicyBatch, PolicyUpdate, advantages_and_returns};
+use crate::gail::{
+    GailState, PolicyBatch, PolicyUpdate, advantages_and_returns, value_minibatches,
+};
 use crate::trpo::trpo_step;
 use magail_model::layers::{Act, Mlp};
 use magail_model::linalg::{Tr, gemm_slices};
@@ -887,8 +889,16 @@ pub fn policy_update_f32(
     let values_all = value.predict();
     let (advantages, returns) = advantages_and_returns(batch, rewards, &values_all, cfg);
     let mut out = PolicyUpdate::default();
-    for _ in 0..g.value_epochs {
-        let (loss, grad) = value.mse_grad(&returns);
+    for step in value_minibatches(returns.len(), g, &mut state.rng) {
+        let (loss, grad) = match step {
+            None => value.mse_grad(&returns),
+            Some(idx) => {
+                // A minibatch is small: its own engine costs less than one full-batch pass.
+                let states = crate::bc::select_columns(&batch.states, &idx);
+                let targets: Vec<f64> = idx.iter().map(|&j| returns[j]).collect();
+                ValueEngine::new(&state.value.net, &states).mse_grad(&targets)
+            }
+        };
         out.value_loss = loss;
         let mut off = 0;
         state.value.visit_mut(&mut |_, prm| {

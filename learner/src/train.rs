@@ -427,7 +427,15 @@ pub fn train(
             if opts.algo.is_gail() {
                 let mut state = match start {
                     Some(s) => s,
-                    None => GailState::new(policy, cfg),
+                    None => {
+                        let state = GailState::new(policy, cfg);
+                        // Version 0 = the BC-pretrained policy: a crash before the first
+                        // periodic checkpoint resumes without re-running BC.
+                        if cfg.checkpoint_every > 0 {
+                            checkpoint(dir, &state, cfg.keep_checkpoints)?;
+                        }
+                        state
+                    }
                 };
                 let mut log = open_metrics_log(dir)?;
                 for it in state.iteration..cfg.gail.iterations {
@@ -680,6 +688,45 @@ mod tests {
                 "the BC report is carried over from bc.json"
             );
         }
+    }
+
+    /// A crash after BC but before the first periodic checkpoint: the BC-pretrained policy
+    /// was checkpointed as version 0, so `--resume` skips BC and ends exactly where an
+    /// uninterrupted run ends.
+    #[test]
+    fn resume_after_bc_skips_bc() {
+        let base = tempfile::tempdir().expect("tmp");
+        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+        cfg.gail.iterations = 2;
+        cfg.checkpoint_every = 2;
+        let o = opts(Algo::MaGail, &base.path().join("run"));
+        train(cfg.clone(), &o, &mut |_| {}).expect("full run");
+        let ck = o.run_dir.join("checkpoints");
+        let final_bytes = std::fs::read(ck.join("ckpt-000002.safetensors")).expect("ckpt 2");
+        // The crash: during iteration 1, so only the post-BC checkpoint exists.
+        std::fs::remove_file(ck.join("ckpt-000002.safetensors")).expect("rm");
+        assert!(
+            ck.join("ckpt-000000.safetensors").exists(),
+            "post-BC checkpoint"
+        );
+        std::fs::remove_file(o.run_dir.join("eval.json")).expect("rm eval");
+        let mut r = o.clone();
+        r.resume = true;
+        let mut stages = Vec::new();
+        let resumed = train(cfg, &r, &mut |p| {
+            if let Progress::Stage(s) = p {
+                stages.push(s)
+            }
+        })
+        .expect("resumed run");
+        assert!(
+            !stages.contains(&"behavioural cloning"),
+            "BC ran again: {stages:?}"
+        );
+        let again = std::fs::read(ck.join("ckpt-000002.safetensors")).expect("ckpt 2 again");
+        crate::checkpoint::same_state(&again, &final_bytes).expect("same final state");
+        assert_eq!(resumed.iterations, 2);
+        assert!(resumed.bc.is_some());
     }
 
     /// The camera observation: the trunk is pre-trained in setup, the demo frames are cached

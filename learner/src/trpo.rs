@@ -80,7 +80,10 @@ pub fn trpo_step(
     let sol = conjugate_gradient(&mut damped, g, cfg.cg_iters, 1e-10);
     stats.cg_iterations = sol.iterations;
     let x = sol.x;
-    let xfx = dot(&x, &damped(&x));
+    // xᵀ(F + damping·I)x from CG's own recursion: one Fisher-vector product fewer than
+    // forming it (the same value in exact arithmetic; a step that overshoots is caught by
+    // the line search's KL check).
+    let xfx = sol.x_a_x;
     if !xfx.is_finite() || xfx <= 0.0 {
         return (theta.to_vec(), stats);
     }
