@@ -137,6 +137,10 @@ pub struct GailConfig {
     pub lambda_info: f64,
     pub gamma: f64,
     pub gae_lambda: f64,
+    /// Episodes that end early (the car lost off the road) continue in an absorbing state
+    /// worth the batch's lowest per-frame reward per step; off (the default) = a terminal
+    /// value of 0 (see `gail::absorbing_value`).
+    pub absorbing: bool,
     /// Passes of the value fit over the batch per iteration.
     pub value_epochs: usize,
     /// Frames per value-fit Adam step (shuffled each epoch); 0 = one full-batch step per
@@ -174,6 +178,7 @@ impl Default for GailConfig {
             lambda_info: 0.1,
             gamma: 0.99,
             gae_lambda: 0.97,
+            absorbing: false,
             value_epochs: 20,
             value_batch: 256,
             value_lr: 1e-3,

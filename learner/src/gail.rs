@@ -387,6 +387,7 @@ pub(crate) fn advantages_and_returns(
     let g = &cfg.gail;
     let mut advantages = vec![0.0; rewards.len()];
     let mut returns = vec![0.0; rewards.len()];
+    let lost_value = absorbing_value(rewards, g);
     let mut offset = 0;
     for gr in &batch.groups {
         let (steps, nb) = (gr.batch.steps, gr.batch.batch);
@@ -396,7 +397,7 @@ pub(crate) fn advantages_and_returns(
                 .map(|t| values_all[offset + t * nb + b])
                 .collect();
             let truncated = steps >= cfg.sim.episode_frames;
-            let bootstrap = if truncated { v[steps - 1] } else { 0.0 };
+            let bootstrap = if truncated { v[steps - 1] } else { lost_value };
             let (a, ret) = gae(&r, &v, bootstrap, g.gamma, g.gae_lambda);
             for t in 0..steps {
                 advantages[offset + t * nb + b] = a[t];
@@ -407,6 +408,23 @@ pub(crate) fn advantages_and_returns(
     }
     standardise(&mut advantages);
     (advantages, returns)
+}
+
+/// The value of the state after an episode that ended before the time limit (the car was
+/// lost off the road). With `absorbing` off (the default), 0 — but rewards are standardised
+/// to mean 0, so wherever the policy scores below average, ending the episode raises the
+/// return: GAIL is not told that giving up is bad. With it on, the lost car sits in an
+/// absorbing state forever (as in Kostrikov et al.'s Discriminator-Actor-Critic): the experts
+/// never reach it, so an ideal critic would score it no higher than anything the policy did,
+/// and it is given the batch's lowest per-frame reward for every remaining step,
+/// r_min / (1 − γ). Off by default because in two quick MA-GAIL runs it did not help (seed 0:
+/// 49.0 off-road frames against 6.7 without; seed 1: 66.1 against 56.3).
+pub(crate) fn absorbing_value(rewards: &[f64], g: &crate::config::GailConfig) -> f64 {
+    let worst = rewards.iter().copied().fold(f64::INFINITY, f64::min);
+    if !g.absorbing || !worst.is_finite() {
+        return 0.0;
+    }
+    worst / (1.0 - g.gamma).max(1e-6)
 }
 
 /// The Adam steps of one value fit over `frames` frames: `value_epochs` passes, each either
@@ -754,6 +772,24 @@ mod tests {
     use crate::mlp32::{PolicyEngine, ValueEngine};
     use magail_model::layers::Act;
     use magail_model::policy::surrogate_and_kl;
+
+    #[test]
+    fn a_lost_car_is_worth_the_worst_reward_forever() {
+        let mut g = crate::config::GailConfig {
+            gamma: 0.9,
+            absorbing: true,
+            ..Default::default()
+        };
+        let r = [0.5, -2.0, 1.0];
+        assert!((absorbing_value(&r, &g) - (-2.0 / 0.1)).abs() < 1e-12);
+        // Ending early is then worse than going on at the worst per-frame reward: the
+        // discounted sum of r_min over any finite horizon is above r_min / (1 − γ).
+        let horizon: f64 = (0..50).map(|k| -2.0 * 0.9f64.powi(k)).sum();
+        assert!(absorbing_value(&r, &g) < horizon);
+        g.absorbing = false;
+        assert_eq!(absorbing_value(&r, &g), 0.0);
+        assert_eq!(absorbing_value(&[], &g), 0.0);
+    }
 
     #[test]
     fn value_minibatches_cover_every_frame_once_per_epoch() {

@@ -638,7 +638,13 @@ async fn training(
                 Some((state, bc)) => (state, bc),
                 None => {
                     let (p, bc) = pretrain(&s, &o.run_dir, &mut log_progress)?;
-                    (GailState::new(p, &s.cfg), Some(bc))
+                    let state = GailState::new(p, &s.cfg);
+                    // As `magail train` does: a crash before the first periodic checkpoint
+                    // then resumes without repeating BC.
+                    if s.cfg.checkpoint_every > 0 {
+                        checkpoint(&o.run_dir, &state, s.cfg.keep_checkpoints)?;
+                    }
+                    (state, Some(bc))
                 }
             };
             Ok::<_, TrainError>((s, state, bc))
