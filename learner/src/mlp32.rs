@@ -202,14 +202,32 @@ impl Dense {
         }
     }
 
+    /// `y ← f(y + b)` column by column, in one pass over `y`.
+    fn add_bias_act(&self, y: &mut [f32], n: usize, act: Act) {
+        if act != Act::Tanh {
+            self.add_bias(y, n);
+            act_forward(act, &mut y[..self.out * n]);
+            return;
+        }
+        for col in y[..self.out * n].chunks_exact_mut(self.out) {
+            for (v, b) in col.iter_mut().zip(&self.b) {
+                *v = tanh32(*v + b);
+            }
+        }
+    }
+
     /// `dx = Wᵀ dy`.
     fn mul_t(&self, dy: &[f32], n: usize, dx: &mut [f32]) {
         let (inp, out) = (self.inp, self.out);
         if self.thin() {
             for j in 0..n {
                 let dxj = &mut dx[j * inp..(j + 1) * inp];
-                dxj.fill(0.0);
-                for r in 0..out {
+                // The first row assigns, the others accumulate (no per-column memset).
+                let d0 = dy[j * out];
+                for (d, w) in dxj.iter_mut().zip(&self.wt[..inp]) {
+                    *d = d0 * w;
+                }
+                for r in 1..out {
                     axpy(dy[r + j * out], &self.wt[r * inp..(r + 1) * inp], dxj);
                 }
             }
@@ -390,8 +408,7 @@ impl Net {
             let input = if i == 0 { x } else { &prev[i - 1] };
             let y = &mut rest[0];
             l.mul(input, n, y, 0.0);
-            l.add_bias(y, n);
-            act_forward(self.act_of(i), &mut y[..l.out * n]);
+            l.add_bias_act(y, n, self.act_of(i));
         }
     }
 
