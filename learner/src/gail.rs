@@ -447,10 +447,45 @@ pub(crate) fn value_minibatches(
     steps
 }
 
+/// The value-fit loss reported for an iteration: the frame-weighted mean over the steps of
+/// the last pass (one minibatch alone would be a noisy figure).
+pub(crate) struct LastPassLoss {
+    from: usize,
+    sum: f64,
+    frames: f64,
+}
+
+impl LastPassLoss {
+    pub(crate) fn new(steps: &[Option<Vec<usize>>], value_epochs: usize) -> LastPassLoss {
+        let per_pass = steps.len() / value_epochs.max(1);
+        LastPassLoss {
+            from: steps.len().saturating_sub(per_pass),
+            sum: 0.0,
+            frames: 0.0,
+        }
+    }
+
+    /// Records step `k`'s loss over `frames` frames.
+    pub(crate) fn add(&mut self, k: usize, loss: f64, frames: usize) {
+        if k >= self.from {
+            self.sum += loss * frames as f64;
+            self.frames += frames as f64;
+        }
+    }
+
+    pub(crate) fn mean(&self) -> f64 {
+        if self.frames > 0.0 {
+            self.sum / self.frames
+        } else {
+            0.0
+        }
+    }
+}
+
 /// What the policy half of an iteration did.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct PolicyUpdate {
-    /// Value-net loss at the last fitting step.
+    /// Value-net loss: the frame-weighted mean over the last pass of the fit.
     pub value_loss: f64,
     pub trpo: TrpoStats,
 }
@@ -488,18 +523,21 @@ pub fn policy_update(
     let values_all = state.value.predict(policy_states);
     let (advantages, returns) = advantages_and_returns(batch, rewards, &values_all, cfg);
     let mut out = PolicyUpdate::default();
-    for step in value_minibatches(returns.len(), g, &mut state.rng) {
-        out.value_loss = match step {
-            None => state.value.mse_grad(policy_states, &returns),
+    let steps = value_minibatches(returns.len(), g, &mut state.rng);
+    let mut last_pass = LastPassLoss::new(&steps, g.value_epochs);
+    for (k, step) in steps.into_iter().enumerate() {
+        let (loss, frames) = match step {
+            None => (state.value.mse_grad(policy_states, &returns), returns.len()),
             Some(idx) => {
                 let targets: Vec<f64> = idx.iter().map(|&j| returns[j]).collect();
-                state
-                    .value
-                    .mse_grad(&select_columns(policy_states, &idx), &targets)
+                let x = select_columns(policy_states, &idx);
+                (state.value.mse_grad(&x, &targets), idx.len())
             }
         };
+        last_pass.add(k, loss, frames);
         state.value_opt.step_module(&mut state.value);
     }
+    out.value_loss = last_pass.mean();
 
     // TRPO on the surrogate, summed over the shards with frame weights; Fisher-vector
     // products on every k-th shard (k = 1 / fvp_fraction), all on the rayon pool.
@@ -789,6 +827,33 @@ mod tests {
         g.absorbing = false;
         assert_eq!(absorbing_value(&r, &g), 0.0);
         assert_eq!(absorbing_value(&[], &g), 0.0);
+    }
+
+    #[test]
+    fn the_reported_value_loss_is_the_last_pass_mean() {
+        let g = crate::config::GailConfig {
+            value_epochs: 2,
+            value_batch: 4,
+            ..Default::default()
+        };
+        // 10 frames: passes of 4 + 4 + 2; only the second pass counts, weighted by frames.
+        let steps = value_minibatches(10, &g, &mut Rng::new(1));
+        let mut l = LastPassLoss::new(&steps, g.value_epochs);
+        for (k, (loss, n)) in [(9.0, 4), (9.0, 4), (9.0, 2), (1.0, 4), (2.0, 4), (4.0, 2)]
+            .into_iter()
+            .enumerate()
+        {
+            l.add(k, loss, n);
+        }
+        assert!((l.mean() - (4.0 + 8.0 + 8.0) / 10.0).abs() < 1e-12);
+        // Full batch: the last step alone, as before.
+        let full = vec![None; 3];
+        let mut l = LastPassLoss::new(&full, 3);
+        [5.0, 3.0, 2.0]
+            .into_iter()
+            .enumerate()
+            .for_each(|(k, v)| l.add(k, v, 10));
+        assert_eq!(l.mean(), 2.0);
     }
 
     #[test]

@@ -23,7 +23,7 @@
 
 use crate::config::TrainConfig;
 use crate::gail::{
-    GailState, PolicyBatch, PolicyUpdate, advantages_and_returns, value_minibatches,
+    GailState, LastPassLoss, PolicyBatch, PolicyUpdate, advantages_and_returns, value_minibatches,
 };
 use crate::trpo::trpo_step;
 use magail_model::layers::{Act, Mlp};
@@ -906,17 +906,23 @@ pub fn policy_update_f32(
     let values_all = value.predict();
     let (advantages, returns) = advantages_and_returns(batch, rewards, &values_all, cfg);
     let mut out = PolicyUpdate::default();
-    for step in value_minibatches(returns.len(), g, &mut state.rng) {
-        let (loss, grad) = match step {
-            None => value.mse_grad(&returns),
+    let steps = value_minibatches(returns.len(), g, &mut state.rng);
+    let mut last_pass = LastPassLoss::new(&steps, g.value_epochs);
+    for (k, step) in steps.into_iter().enumerate() {
+        let ((loss, grad), frames) = match step {
+            None => (value.mse_grad(&returns), returns.len()),
             Some(idx) => {
                 // A minibatch is small: its own engine costs less than one full-batch pass.
                 let states = crate::bc::select_columns(&batch.states, &idx);
                 let targets: Vec<f64> = idx.iter().map(|&j| returns[j]).collect();
-                ValueEngine::new(&state.value.net, &states).mse_grad(&targets)
+                let n = idx.len();
+                (
+                    ValueEngine::new(&state.value.net, &states).mse_grad(&targets),
+                    n,
+                )
             }
         };
-        out.value_loss = loss;
+        last_pass.add(k, loss, frames);
         let mut off = 0;
         state.value.visit_mut(&mut |_, prm| {
             let n = prm.grad.len();
@@ -926,6 +932,7 @@ pub fn policy_update_f32(
         state.value_opt.step_module(&mut state.value);
         value.load(&state.value.net);
     }
+    out.value_loss = last_pass.mean();
 
     let stride = (1.0 / g.fvp_fraction.clamp(1e-3, 1.0)).round().max(1.0) as usize;
     let fvp_shards: Vec<bool> = (0..batch.shards()).map(|k| k % stride == 0).collect();
