@@ -84,6 +84,21 @@ fn random_codes(n: usize, code_dim: usize, rng: &mut Rng) -> Vec<usize> {
         .collect()
 }
 
+/// The episodes `idx` as lockstep batches of `batch` episodes, in order, each with a fresh
+/// code per sequence (drawn when the batch is produced).
+fn episode_batches<'a>(
+    data: &'a ExpertData,
+    idx: &'a [usize],
+    batch: usize,
+    code_dim: usize,
+    rng: &'a mut Rng,
+) -> impl Iterator<Item = (SeqBatch<f64>, DMatrix<f64>)> + 'a {
+    idx.chunks(batch.max(1)).map(move |chunk| {
+        let codes = random_codes(chunk.len(), code_dim, rng);
+        episode_batch(data, chunk, code_dim, &codes)
+    })
+}
+
 fn mean_nll(
     policy: &mut Policy<f64>,
     data: &ExpertData,
@@ -97,9 +112,7 @@ fn mean_nll(
     }
     let mut total = 0.0;
     let mut frames = 0.0;
-    for chunk in idx.chunks(batch.max(1)) {
-        let codes = random_codes(chunk.len(), code_dim, rng);
-        let (sb, act) = episode_batch(data, chunk, code_dim, &codes);
+    for (sb, act) in episode_batches(data, idx, batch, code_dim, rng) {
         let (nll, _) = bc_nll(policy, &sb, &act);
         total += nll * sb.len() as f64;
         frames += sb.len() as f64;
@@ -128,9 +141,7 @@ pub fn refit_log_std(
     let act_dim = policy.act_dim();
     let mut sq = vec![0.0; act_dim];
     let mut n = 0.0;
-    for chunk in idx.chunks(batch.max(1)) {
-        let codes = random_codes(chunk.len(), code_dim, rng);
-        let (sb, act) = episode_batch(data, chunk, code_dim, &codes);
+    for (sb, act) in episode_batches(data, idx, batch, code_dim, rng) {
         let (means, _) = policy.forward(&sb);
         for (col_m, col_a) in means.column_iter().zip(act.column_iter()) {
             for j in 0..act_dim {
@@ -195,13 +206,7 @@ pub fn behavioural_cloning(
                 })
                 .collect()
         } else {
-            order
-                .chunks(cfg.batch_episodes.max(1))
-                .map(|chunk| {
-                    let codes = random_codes(chunk.len(), code_dim, &mut rng);
-                    episode_batch(data, chunk, code_dim, &codes)
-                })
-                .collect()
+            episode_batches(data, &order, cfg.batch_episodes, code_dim, &mut rng).collect()
         };
         for (sb, act) in minibatches {
             let (loss, mut grad) = match (global, &mut *policy) {
