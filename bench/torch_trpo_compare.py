@@ -210,6 +210,7 @@ def main():
         f"73-dim obs, 3-dim actions, CG 10, damping 0.1, max KL 0.01, 10 value steps, "
         f"{args.threads} thread(s) on both sides"
     )
+    print(f"magail's f32 path: {ours.get('f32_kernels', 'matrixmultiply f32 kernels')}")
     t = sb3["train_seconds"]
     print(
         f"  sb3-contrib TRPO.train() (torch {sb3['torch']}, f32): "

@@ -279,6 +279,8 @@ fn bench_model(
 struct LearnerReport {
     machine: Machine,
     threads: usize,
+    /// Which f32 products ran (`MAGAIL_F32_KERNELS=portable` forces matrixmultiply's).
+    f32_kernels: &'static str,
     works: Vec<LearnerWorkReport>,
 }
 
@@ -365,6 +367,7 @@ fn bench_learner(
     Ok(LearnerReport {
         machine: machine(),
         threads,
+        f32_kernels: magail_learner::gemm32::kernel_name(),
         works: out,
     })
 }
@@ -506,8 +509,8 @@ pub(crate) fn write_json<T: Serialize>(path: Option<PathBuf>, report: &T) -> Res
 
 fn print_learner(report: &LearnerReport) {
     println!(
-        "machine: {} cores, {}\nlearner, {} thread(s), one iteration on a fixed synthetic batch:",
-        report.machine.cores, report.machine.cpu, report.threads
+        "machine: {} cores, {}\nlearner, {} thread(s), one iteration on a fixed synthetic batch (f32 path: {}):",
+        report.machine.cores, report.machine.cpu, report.threads, report.f32_kernels
     );
     for w in &report.works {
         println!(

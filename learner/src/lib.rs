@@ -17,6 +17,7 @@ pub mod data;
 pub mod eval;
 pub mod gae;
 pub mod gail;
+pub mod gemm32;
 pub mod mlp32;
 pub mod service;
 pub mod train;

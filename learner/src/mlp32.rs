@@ -25,9 +25,10 @@ use crate::config::TrainConfig;
 use crate::gail::{
     GailState, LastPassLoss, PolicyBatch, PolicyUpdate, advantages_and_returns, value_minibatches,
 };
+use crate::gemm32;
 use crate::trpo::trpo_step;
 use magail_model::layers::{Act, Mlp};
-use magail_model::linalg::{Tr, gemm_slices};
+use magail_model::linalg::Tr;
 use magail_model::nets::{Policy, PolicyCache};
 use magail_model::params::{Module, ModuleExt};
 use magail_model::real::sigmoid;
@@ -122,7 +123,7 @@ struct Dense {
     out: usize,
     /// out × inp, column-major (the f64 parameter's layout).
     w: Vec<f32>,
-    /// The same, transposed (row r of W contiguous); kept for thin layers only.
+    /// The same, transposed (row r of W contiguous): thin layers' loops and `Wᵀ dy` read it.
     wt: Vec<f32>,
     b: Vec<f32>,
 }
@@ -133,11 +134,7 @@ impl Dense {
             inp,
             out,
             w: vec![0.0; out * inp],
-            wt: if out <= THIN {
-                vec![0.0; out * inp]
-            } else {
-                Vec::new()
-            },
+            wt: vec![0.0; out * inp],
             b: vec![0.0; out],
         }
     }
@@ -153,11 +150,9 @@ impl Dense {
         for (d, s) in self.b.iter_mut().zip(b) {
             *d = *s as f32;
         }
-        if self.thin() {
-            for r in 0..self.out {
-                for p in 0..self.inp {
-                    self.wt[r * self.inp + p] = self.w[r + p * self.out];
-                }
+        for r in 0..self.out {
+            for p in 0..self.inp {
+                self.wt[r * self.inp + p] = self.w[r + p * self.out];
             }
         }
     }
@@ -166,6 +161,9 @@ impl Dense {
     fn mul(&self, x: &[f32], n: usize, y: &mut [f32], beta: f32) {
         let (inp, out) = (self.inp, self.out);
         if self.thin() {
+            if gemm32::thin_mul(beta, y, out, n, &self.wt, inp, x) {
+                return;
+            }
             for j in 0..n {
                 let xj = &x[j * inp..(j + 1) * inp];
                 let yj = &mut y[j * out..(j + 1) * out];
@@ -175,19 +173,14 @@ impl Dense {
                 }
             }
         } else {
-            gemm_slices(
+            gemm32::gemm(
                 beta,
                 &mut y[..out * n],
                 out,
                 n,
-                1.0,
+                inp,
                 &self.w,
-                out,
-                inp,
-                Tr::N,
                 &x[..inp * n],
-                inp,
-                n,
                 Tr::N,
             );
         }
@@ -209,6 +202,9 @@ impl Dense {
             act_forward(act, &mut y[..self.out * n]);
             return;
         }
+        if gemm32::bias_tanh(&mut y[..self.out * n], &self.b) {
+            return;
+        }
         for col in y[..self.out * n].chunks_exact_mut(self.out) {
             for (v, b) in col.iter_mut().zip(&self.b) {
                 *v = tanh32(*v + b);
@@ -219,7 +215,7 @@ impl Dense {
     /// `dx = Wᵀ dy`.
     fn mul_t(&self, dy: &[f32], n: usize, dx: &mut [f32]) {
         let (inp, out) = (self.inp, self.out);
-        if self.thin() {
+        if self.thin() && !gemm32::fast() {
             for j in 0..n {
                 let dxj = &mut dx[j * inp..(j + 1) * inp];
                 // The first row assigns, the others accumulate (no per-column memset).
@@ -232,19 +228,15 @@ impl Dense {
                 }
             }
         } else {
-            gemm_slices(
+            // Wᵀ column-major is W row-major.
+            gemm32::gemm(
                 0.0,
                 &mut dx[..inp * n],
                 inp,
                 n,
-                1.0,
-                &self.w,
                 out,
-                inp,
-                Tr::T,
+                &self.wt,
                 &dy[..out * n],
-                out,
-                n,
                 Tr::N,
             );
         }
@@ -303,7 +295,7 @@ impl Grads {
     fn accumulate(&mut self, l: &Dense, i: usize, dy: &[f32], x: &[f32], n: usize) {
         let (inp, out) = (l.inp, l.out);
         let (gw, gb) = (&mut self.w[i], &mut self.b[i]);
-        if l.thin() {
+        if l.thin() && !gemm32::fast() {
             for j in 0..n {
                 let xj = &x[j * inp..(j + 1) * inp];
                 for r in 0..out {
@@ -312,26 +304,17 @@ impl Grads {
                     gb[r] += g;
                 }
             }
+            return;
+        }
+        if l.thin() {
+            // A thin layer's gradient is kept row-major: gWᵀ (inp × out) += x dyᵀ.
+            gemm32::gemm(1.0, gw, inp, out, n, &x[..inp * n], &dy[..out * n], Tr::T);
         } else {
-            gemm_slices(
-                1.0,
-                gw,
-                out,
-                inp,
-                1.0,
-                &dy[..out * n],
-                out,
-                n,
-                Tr::N,
-                &x[..inp * n],
-                inp,
-                n,
-                Tr::T,
-            );
-            for col in dy[..out * n].chunks_exact(out) {
-                for (b, d) in gb.iter_mut().zip(col) {
-                    *b += d;
-                }
+            gemm32::gemm(1.0, gw, out, inp, n, &dy[..out * n], &x[..inp * n], Tr::T);
+        }
+        for col in dy[..out * n].chunks_exact(out) {
+            for (b, d) in gb.iter_mut().zip(col) {
+                *b += d;
             }
         }
     }
