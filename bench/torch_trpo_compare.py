@@ -23,11 +23,13 @@ repeats and thread count (default one thread on both sides: `torch.set_num_threa
 magail's rayon pool). It measures the update at both `[learner] precision` settings (f64, the
 training default, and f32, the MLP fast path).
 
-Prints the samples/s (medians) of each, each ratio magail / sb3, and the ratio of the faster
-precision, labelled (issue target: >= 3).
+The two sides alternate in rounds (default 3; each round is `--repeats` sb3 updates, then one
+`magail bench learner` run of `--repeats` repeats), so both see the same state of a shared
+machine. Prints every round's medians and ratios magail / sb3, and the median over rounds of
+the ratio of the faster precision, labelled (issue target: >= 3).
 
 Usage: python3 bench/torch_trpo_compare.py [--magail target/release/magail] [--repeats 5]
-       [--samples 8000] [--threads 1] [--venv bench/.venv] [--json out.json]
+       [--rounds 3] [--samples 8000] [--threads 1] [--venv bench/.venv] [--json out.json]
 """
 
 import argparse
@@ -64,7 +66,8 @@ def parse_args():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--magail", default=str(REPO / "target" / "release" / "magail"))
     p.add_argument("--samples", type=int, default=8000)
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=5, help="timed repeats per side per round")
+    p.add_argument("--rounds", type=int, default=3, help="alternating sb3 / magail rounds")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--venv", default=str(DEFAULT_VENV))
     p.add_argument("--json", help="also write both results here")
@@ -130,35 +133,47 @@ def build_sb3_model(samples, seed):
     return model
 
 
-def time_sb3(samples, repeats, threads):
-    import copy
+class Sb3Timer:
+    """One sb3 model and its buffer, timed in blocks of repeats from the same start."""
 
-    import torch
+    def __init__(self, samples, threads):
+        import copy
 
-    torch.set_num_threads(threads)
-    model = build_sb3_model(samples, seed=0)
-    start_policy = copy.deepcopy(model.policy.state_dict())
-    start_opt = copy.deepcopy(model.policy.optimizer.state_dict())
-    n_params = sum(p.numel() for p in model.policy.parameters())
-    times = []
-    for k in range(repeats + 1):  # the first run is a warm-up
-        model.policy.load_state_dict(start_policy)
-        model.policy.optimizer.load_state_dict(start_opt)
-        t = time.perf_counter()
-        model.train()
-        dt = time.perf_counter() - t
-        if k > 0:
-            times.append(dt)
-    kl = model.logger.name_to_value.get("train/kl_divergence_loss")
-    return {
-        "torch": torch.__version__,
-        "policy_and_value_params": n_params,
-        "threads": torch.get_num_threads(),
-        "train_seconds": times,
-        "train_seconds_median": statistics.median(times),
-        "samples_per_sec_median": samples / statistics.median(times),
-        "last_kl": kl,
-    }
+        import torch
+
+        torch.set_num_threads(threads)
+        self.torch = torch
+        self.samples = samples
+        self.model = build_sb3_model(samples, seed=0)
+        self.start_policy = copy.deepcopy(self.model.policy.state_dict())
+        self.start_opt = copy.deepcopy(self.model.policy.optimizer.state_dict())
+        self.warm = False
+
+    def block(self, repeats):
+        model = self.model
+        times = []
+        # The very first run is a warm-up.
+        for k in range(repeats + (0 if self.warm else 1)):
+            model.policy.load_state_dict(self.start_policy)
+            model.policy.optimizer.load_state_dict(self.start_opt)
+            t = time.perf_counter()
+            model.train()
+            dt = time.perf_counter() - t
+            if self.warm or k > 0:
+                times.append(dt)
+        self.warm = True
+        return times
+
+    def summary(self, times):
+        return {
+            "torch": self.torch.__version__,
+            "policy_and_value_params": sum(p.numel() for p in self.model.policy.parameters()),
+            "threads": self.torch.get_num_threads(),
+            "train_seconds": times,
+            "train_seconds_median": statistics.median(times),
+            "samples_per_sec_median": self.samples / statistics.median(times),
+            "last_kl": self.model.logger.name_to_value.get("train/kl_divergence_loss"),
+        }
 
 
 def run_magail(binary, samples, repeats, threads):
@@ -189,16 +204,37 @@ def main():
     if not Path(args.magail).exists():
         sys.exit(f"{args.magail} not found: build it with `cargo build --release -p magail`")
     load_before = os.getloadavg()
-    sb3 = time_sb3(args.samples, args.repeats, args.threads)
-    ours = run_magail(args.magail, args.samples, args.repeats, args.threads)
+    timer = Sb3Timer(args.samples, args.threads)
+    # Rounds alternate the two sides so both see the same machine: on a shared VM the speed
+    # of either drifts by tens of percent within a minute, which a single sb3 block followed by
+    # a single magail block turns into the ratio.
+    rounds = []
+    for _ in range(args.rounds):
+        sb3_times = timer.block(args.repeats)
+        ours = run_magail(args.magail, args.samples, args.repeats, args.threads)
+        works = {w["precision"]: w for w in ours["works"] if w["work"] == "mlp-only"}
+        sb3_sps = args.samples / statistics.median(sb3_times)
+        rounds.append(
+            {
+                "sb3_seconds": sb3_times,
+                "sb3_samples_per_sec": sb3_sps,
+                "magail": ours,
+                "ratios": {
+                    p: w["samples_per_sec"]["median"] / sb3_sps for p, w in works.items()
+                },
+            }
+        )
     load_after = os.getloadavg()
+    all_sb3 = [t for r in rounds for t in r["sb3_seconds"]]
+    sb3 = timer.summary(all_sb3)
+    precisions = list(rounds[0]["ratios"])
     # `magail bench learner --mlp-only` measures both `[learner] precision` settings; the
-    # comparison names each and takes the faster one as magail's figure, labelled.
-    works = {w["precision"]: w for w in ours["works"] if w["work"] == "mlp-only"}
-    sb3_sps = sb3["samples_per_sec_median"]
-    ratios = {p: w["samples_per_sec"]["median"] / sb3_sps for p, w in works.items()}
+    # comparison names each and takes the faster one as magail's figure, labelled. The
+    # headline is the median over rounds of each round's ratio.
+    ratios = {p: statistics.median(r["ratios"][p] for r in rounds) for p in precisions}
     best = max(ratios, key=ratios.get)
     ratio = ratios[best]
+    ours = rounds[-1]["magail"]
 
     print()
     print(f"machine: {ours['machine']['cores']} cores, {ours['machine']['cpu']}")
@@ -208,33 +244,41 @@ def main():
     print(
         f"work: one TRPO update, {args.samples} samples, 64x64 tanh policy + value net, "
         f"73-dim obs, 3-dim actions, CG 10, damping 0.1, max KL 0.01, 10 value steps, "
-        f"{args.threads} thread(s) on both sides"
+        f"{args.threads} thread(s) on both sides; {args.rounds} alternating rounds of "
+        f"{args.repeats} repeats per side"
     )
     print(f"magail's f32 path: {ours.get('f32_kernels', 'matrixmultiply f32 kernels')}")
-    t = sb3["train_seconds"]
-    print(
-        f"  sb3-contrib TRPO.train() (torch {sb3['torch']}, f32): "
-        f"{sb3['train_seconds_median']:.4f} s (min {min(t):.4f}, max {max(t):.4f}), "
-        f"{sb3_sps:.0f} samples/s"
-    )
-    for p, work in works.items():
-        it = work["iteration_seconds"]
-        print(
-            f"  magail bench learner --mlp-only ({p}):       "
-            f"{it['median']:.4f} s (min {it['min']:.4f}, max {it['max']:.4f}), "
-            f"{work['samples_per_sec']['median']:.0f} samples/s; iteration / "
-            f"forward+backward = {work['ratio']['median']:.1f}; ratio to sb3 {ratios[p]:.2f}"
+    for k, r in enumerate(rounds):
+        t = r["sb3_seconds"]
+        line = (
+            f"  round {k + 1}: sb3-contrib TRPO.train() (torch {sb3['torch']}, f32) "
+            f"{statistics.median(t):.4f} s (min {min(t):.4f}, max {max(t):.4f})"
         )
+        for p in precisions:
+            w = next(
+                w
+                for w in r["magail"]["works"]
+                if w["work"] == "mlp-only" and w["precision"] == p
+            )
+            it = w["iteration_seconds"]
+            line += (
+                f"; magail {p} {it['median']:.4f} s (min {it['min']:.4f}, "
+                f"max {it['max']:.4f}), ratio {r['ratios'][p]:.2f}"
+            )
+        print(line)
+    for p in precisions:
+        per_round = ", ".join(f"{r['ratios'][p]:.2f}" for r in rounds)
+        print(f"  magail ({p}) / sb3-contrib samples/s per round: {per_round}")
     print(
-        f"  ratio magail ({best}, the faster precision) / sb3-contrib samples/s: "
-        f"{ratio:.2f} (target >= 3)"
+        f"  ratio magail ({best}, the faster precision) / sb3-contrib samples/s, median of "
+        f"{args.rounds} rounds: {ratio:.2f} (target >= 3)"
     )
     if args.json:
         Path(args.json).write_text(
             json.dumps(
                 {
                     "sb3_contrib": sb3,
-                    "magail": ours,
+                    "rounds": rounds,
                     "ratio": ratio,
                     "ratio_precision": best,
                     "ratios": ratios,

@@ -165,17 +165,26 @@ fn build_group(
     let mut actions = DMatrix::zeros(3, steps * batch);
     let mut executed = DMatrix::zeros(3, steps * batch);
     let ranges = [(-1.0, 1.0), (0.0, 1.0), (0.0, 1.0)];
+    // Column slices rather than element indexing: this copy is on every iteration's path.
+    let (o, a_s, e_s) = (
+        obs.as_mut_slice(),
+        actions.as_mut_slice(),
+        executed.as_mut_slice(),
+    );
     for (b, &i) in members.iter().enumerate() {
         let t = &trajs[i];
         for f in 0..steps {
             let col = f * batch + b;
-            for k in 0..dim {
-                obs[(k, col)] = t.obs[f * dim + k] as f64;
+            for (d, s) in o[col * dim..(col + 1) * dim]
+                .iter_mut()
+                .zip(&t.obs[f * dim..(f + 1) * dim])
+            {
+                *d = *s as f64;
             }
             for k in 0..3 {
                 let a = t.actions[f * 3 + k] as f64;
-                actions[(k, col)] = a;
-                executed[(k, col)] = a.clamp(ranges[k].0, ranges[k].1);
+                a_s[col * 3 + k] = a;
+                e_s[col * 3 + k] = a.clamp(ranges[k].0, ranges[k].1);
             }
         }
     }
@@ -226,6 +235,14 @@ fn critic_states(
 ) -> DMatrix<f64> {
     match cache.augmented() {
         Some(aug) => aug.clone(),
+        // An MLP's input is the normalised observation (then the code, if any): the same
+        // numbers, without normalising again.
+        None if let PolicyCache::Mlp(c) = cache
+            && policy.normalizer().dim() == sb.obs.nrows()
+            && c.xs.first().is_some_and(|x| x.nrows() >= sb.obs.nrows()) =>
+        {
+            c.xs[0].rows(0, sb.obs.nrows()).into_owned()
+        }
         None => {
             let mut x = sb.obs.clone();
             if policy.normalizer().dim() == x.nrows() {
