@@ -66,11 +66,40 @@ fn main() -> std::process::ExitCode {
         // its stderr a broken pipe: losing log lines is fine, a panic in the logger is not.
         .log_internal_errors(false)
         .init();
+    if !matches!(cli.command, Command::Actor(_)) {
+        keep_freed_memory();
+    }
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// Keeps the memory the learner frees for its next use (glibc's malloc only). By default
+/// glibc unmaps blocks above a dynamic threshold and trims the heap top, so the learner's
+/// per-update buffers (tens of MB) page-faulted in afresh on every update: ≈ 17 % of an f64
+/// MLP update's time in the kernel's fault path, ≈ 7 % of the f32 one (BENCHMARKS.md, issue
+/// #9). Actors keep glibc's defaults: their few buffers are reused anyway, and mimalloc-style
+/// retention tripled their resident memory.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // Below this, requests come from the heap rather than their own mmap; above this much
+        // free memory at its top, the heap is trimmed.
+        const MMAP_THRESHOLD: i32 = 256 << 20;
+        const TRIM_THRESHOLD: i32 = 512 << 20;
+        #[allow(unsafe_code)]
+        // SAFETY: mallopt only changes allocator parameters (it takes the allocator's own
+        // locks); it has no memory-safety preconditions.
+        let ok = unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
+                && libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
+        };
+        if !ok {
+            tracing::debug!("mallopt refused the learner's allocator settings; keeping glibc's");
         }
     }
 }
