@@ -5,7 +5,7 @@
 //! Why: the MLP layers are narrow (64 rows), so in every product one operand fits in L1 and
 //! matrixmultiply's packing of the other (≈ 15 % of an f32 TRPO iteration in `perf`) buys
 //! nothing. Reading both operands in place, with a 64 × 6 register tile (24 zmm accumulators),
-//! runs ≈ 1.1–1.35× matrixmultiply's AVX-512 rate including its packing on the layer shapes
+//! runs 1.18–1.29× matrixmultiply's AVX-512 rate including its packing on the layer shapes
 //! (see BENCHMARKS.md), and the thin products (3-wide action head, 1-wide value output) get
 //! register tiles instead of one dependent dot chain per output.
 //!
@@ -13,8 +13,8 @@
 //! blocks added in order), whatever the tile it falls in, so the tiling never changes a result;
 //! on the layer shapes the results equal matrixmultiply's bit for bit (tested).
 //!
-//! The one `unsafe` here calls the `#[target_feature(enable = "avx512f")]` entry points after
-//! `is_x86_feature_detected!` has confirmed the CPU has the feature; the kernels themselves
+//! The `unsafe` blocks here only call the `#[target_feature(enable = "avx512f")]` entry points
+//! after `is_x86_feature_detected!` has confirmed the CPU has the feature; the kernels themselves
 //! are safe Rust (slices, bounds-checked), which the compiler vectorises for 512-bit registers
 //! inside those entry points.
 
@@ -28,8 +28,9 @@ const TILE_ROWS: usize = 64;
 /// Columns of the register tile.
 const TILE_COLS: usize = 6;
 
-/// Environment variable that turns the AVX-512 kernels off (`MAGAIL_F32_KERNELS=portable`):
-/// for before/after benchmarks in one binary, or for the results a CPU without AVX-512 gives.
+/// Environment variable that turns the AVX-512 kernels off (`MAGAIL_F32_KERNELS=portable`;
+/// `auto`, the default, uses them where the CPU has them): for before/after benchmarks in one
+/// binary, or for the results a CPU without AVX-512 gives.
 pub const KERNELS_ENV: &str = "MAGAIL_F32_KERNELS";
 
 /// Whether the packing-free AVX-512 kernels run (the CPU has AVX-512F and [`KERNELS_ENV`] is
@@ -37,7 +38,11 @@ pub const KERNELS_ENV: &str = "MAGAIL_F32_KERNELS";
 pub fn fast() -> bool {
     static FAST: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *FAST.get_or_init(|| {
-        let portable = std::env::var(KERNELS_ENV).is_ok_and(|v| v == "portable");
+        let setting = std::env::var(KERNELS_ENV).unwrap_or_default();
+        let portable = setting == "portable";
+        if !portable && !setting.is_empty() && setting != "auto" {
+            tracing::warn!("{KERNELS_ENV}={setting:?} is not \"portable\" or \"auto\"; using auto");
+        }
         cpu_has_avx512() && !portable
     })
 }
