@@ -650,6 +650,8 @@ fn draw_scaling(
         .configure_mesh()
         .x_desc(x_desc)
         .y_desc(y_desc)
+        .x_label_formatter(&|v| tick_label(*v))
+        .y_label_formatter(&|v| tick_label(*v))
         .label_style((FONT, 14))
         .draw()?;
     let palette = [
@@ -685,6 +687,21 @@ fn draw_scaling(
         .draw()?;
     root.present()?;
     Ok(())
+}
+
+/// A tick label with at most three significant digits: log axes hand the formatter values such
+/// as 0.6000000000000001, which the default label printed in full.
+fn tick_label(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    let decimals = (2 - v.abs().log10().floor() as i32).max(0) as usize;
+    let s = format!("{v:.decimals$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
 }
 
 /// The corner of a log–log scaling plot that the curves cross least, so the legend hides no
@@ -741,6 +758,17 @@ mod tests {
             "s".into(),
             points.iter().map(|&(x, y)| (x, y, y, y)).collect(),
         )
+    }
+
+    #[test]
+    fn log_axis_ticks_print_three_significant_digits() {
+        assert_eq!(tick_label(0.6000000000000001), "0.6");
+        assert_eq!(tick_label(0.30000000000000004), "0.3");
+        assert_eq!(tick_label(2000.0), "2000");
+        assert_eq!(tick_label(12.5), "12.5");
+        assert_eq!(tick_label(0.0315), "0.0315");
+        assert_eq!(tick_label(1.0), "1");
+        assert_eq!(tick_label(0.0), "0");
     }
 
     #[test]
