@@ -556,9 +556,28 @@ fn training_curves(path: &Path, methods: &[&MethodResult]) -> DrawResult<()> {
         .max()
         .unwrap_or(1)
         .max(2);
-    let root = BitMapBackend::new(path, (1200, 800)).into_drawing_area();
+    const WIDTH: u32 = 1200;
+    let slots = legend_slots(methods.len(), WIDTH);
+    let strip = slots.last().map_or(0, |s| s.1) + LEGEND_ROW;
+    let root = BitMapBackend::new(path, (WIDTH, 800 + strip as u32)).into_drawing_area();
     root.fill(&WHITE)?;
-    let panels = root.split_evenly((2, 2));
+    // One legend for the four panels, in a strip above them: drawn inside each panel it
+    // covered curves wherever it went.
+    let (legend, grid) = root.split_vertically(strip);
+    for (m, &(x, y)) in methods.iter().zip(&slots) {
+        let c = colour(m.method.variant);
+        let mid = y + LEGEND_ROW / 2;
+        legend.draw(&PathElement::new(
+            vec![(x, mid), (x + 24, mid)],
+            c.stroke_width(3),
+        ))?;
+        legend.draw(&Text::new(
+            m.method.label,
+            (x + 30, mid - 8),
+            (FONT, 14).into_font().color(&BLACK),
+        ))?;
+    }
+    let panels = grid.split_evenly((2, 2));
     for (panel, (name, f)) in panels.iter().zip(panels_def) {
         let vals = methods
             .iter()
@@ -588,15 +607,27 @@ fn training_curves(path: &Path, methods: &[&MethodResult]) -> DrawResult<()> {
                 .enumerate()
                 .filter(|(_, s)| f(s).is_finite())
                 .map(|(i, s)| ((i + 1) as f64, f(s)));
-            chart
-                .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
-                .label(m.method.label)
-                .legend(swatch(c));
+            chart.draw_series(LineSeries::new(pts, c.stroke_width(2)))?;
         }
-        draw_legend(&mut chart, 12)?;
     }
     root.present()?;
     Ok(())
+}
+
+/// Height of one row of the shared legend, pixels.
+const LEGEND_ROW: i32 = 26;
+/// Width of one legend entry (swatch and label), pixels.
+const LEGEND_SLOT: i32 = 230;
+
+/// Top-left corners of `n` legend entries laid out in rows across `width` pixels.
+fn legend_slots(n: usize, width: u32) -> Vec<(i32, i32)> {
+    let per_row = ((width as i32 - 20) / LEGEND_SLOT).max(1) as usize;
+    (0..n)
+        .map(|i| {
+            let (row, col) = (i / per_row, i % per_row);
+            (10 + col as i32 * LEGEND_SLOT, 6 + row as i32 * LEGEND_ROW)
+        })
+        .collect()
 }
 
 /// One curve of a scaling plot: (x, median, min, max) per point.
@@ -758,6 +789,21 @@ mod tests {
             "s".into(),
             points.iter().map(|&(x, y)| (x, y, y, y)).collect(),
         )
+    }
+
+    #[test]
+    fn the_training_legend_wraps_into_rows_within_the_width() {
+        let slots = legend_slots(15, 1200);
+        assert_eq!(slots.len(), 15);
+        for (i, a) in slots.iter().enumerate() {
+            assert!(a.0 >= 0 && a.0 + LEGEND_SLOT <= 1200, "entry {i} at {a:?}");
+            for b in &slots[i + 1..] {
+                let apart = (a.0 - b.0).abs() >= LEGEND_SLOT || (a.1 - b.1).abs() >= LEGEND_ROW;
+                assert!(apart, "{a:?} overlaps {b:?}");
+            }
+        }
+        // Five entries fit in one row of a 1 200-pixel figure.
+        assert!(legend_slots(5, 1200).iter().all(|s| s.1 == slots[0].1));
     }
 
     #[test]
