@@ -5,7 +5,9 @@
 //! predictions, the value fit (`value_epochs` passes, full-batch or minibatch), the surrogate gradient,
 //! CG on Fisher-vector products of every k-th shard and the KL line search. What differs is
 //! how the network passes run:
-//! - in f32 (matrixmultiply's f32 kernels do twice the f64 rate and move half the bytes);
+//! - in f32 (f32 kernels do twice the f64 rate and move half the bytes), every product through
+//!   [`crate::gemm32`]: packing-free AVX-512 kernels where the CPU has them, matrixmultiply
+//!   elsewhere;
 //! - over the whole batch as one set of column blocks of at most [`BLOCK`] columns instead of
 //!   per-shard clones of the policy (an MLP has no recurrence, so shards only matter for which
 //!   frames the Fisher-vector products see), with a block's temporaries small enough for L2;
@@ -13,8 +15,9 @@
 //!   every Fisher-vector product (forward-mode tangent + backward through the cached layers);
 //! - with every buffer allocated once per update: nothing per Fisher-vector product, value
 //!   step or line-search candidate;
-//! - layers at most [`THIN`] wide (the 3-wide action head, the 1-wide value output) use the
-//!   loops below instead of matrixmultiply, which would pad them to its kernel size.
+//! - layers at most [`THIN`] wide (the 3-wide action head, the 1-wide value output) use
+//!   `gemm32`'s thin kernels, or without AVX-512 the loops below rather than matrixmultiply,
+//!   which would pad them to its kernel size.
 //!
 //! CG, the line-search bookkeeping, Adam, the Gaussian log-likelihoods, KLs and every
 //! reduction across blocks stay f64. Blocks are split over the rayon pool in contiguous
