@@ -22,10 +22,13 @@ use magail_model::linalg::{Tr, gemm_slices};
 
 /// Depth of one pass over k: a 64 × 128 panel of A (32 KB) stays in L1 across the column tiles
 /// (256: ≈ 7 % slower on the gradient products, whose k is a 512-column block).
+#[cfg(target_arch = "x86_64")]
 const KC: usize = 128;
 /// Rows of the register tile (four 16-lane vectors).
+#[cfg(target_arch = "x86_64")]
 const TILE_ROWS: usize = 64;
 /// Columns of the register tile.
+#[cfg(target_arch = "x86_64")]
 const TILE_COLS: usize = 6;
 
 /// Environment variable that turns the AVX-512 kernels off (`MAGAIL_F32_KERNELS=portable`;
@@ -71,12 +74,12 @@ pub fn kernel_name() -> &'static str {
 /// (leading dimension m); `tb = N`: `b` is k × n; `tb = T`: `b` is n × k, used transposed.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm(beta: f32, c: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: &[f32], tb: Tr) {
-    let (bp, bj) = match tb {
-        Tr::N => (1, k),
-        Tr::T => (n, 1),
-    };
     #[cfg(target_arch = "x86_64")]
     if fast() && m > 0 && n > 0 {
+        let (bp, bj) = match tb {
+            Tr::N => (1, k),
+            Tr::T => (n, 1),
+        };
         assert!(
             c.len() >= m * n && a.len() >= m * k,
             "gemm32: operand sizes"
@@ -156,23 +159,6 @@ fn bias_tanh_avx512(y: &mut [f32], b: &[f32]) {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
-fn gemm_avx512(
-    beta: f32,
-    c: &mut [f32],
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[f32],
-    b: &[f32],
-    bp: usize,
-    bj: usize,
-) {
-    gemm_blocked(beta, c, m, n, k, a, b, bp, bj);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
 fn thin_mul_avx512(
     beta: f32,
     y: &mut [f32],
@@ -195,10 +181,12 @@ fn thin_mul_avx512(
     }
 }
 
-/// The whole product: k in [`KC`] blocks, rows in 64-, 16- and 1-row tiles.
-#[inline(always)]
+/// The whole product: k in [`KC`] blocks, rows in 64-, 16- and 1-row tiles (the helpers below
+/// are `inline(always)`, so they compile with AVX-512 inside this function).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-fn gemm_blocked(
+fn gemm_avx512(
     beta: f32,
     c: &mut [f32],
     m: usize,
@@ -236,6 +224,7 @@ fn gemm_blocked(
     }
 }
 
+#[cfg(target_arch = "x86_64")]
 fn scale(beta: f32, c: &mut [f32]) {
     if beta == 0.0 {
         c.fill(0.0);
@@ -247,6 +236,7 @@ fn scale(beta: f32, c: &mut [f32]) {
 /// Rows `r0..r0 + R` of C, every column: [`TILE_COLS`]-column tiles, then one tile of the rest.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
+#[cfg(target_arch = "x86_64")]
 fn row_panel<const R: usize>(
     beta: f32,
     c: &mut [f32],
@@ -277,6 +267,7 @@ fn row_panel<const R: usize>(
 /// One R × C block of C: R·C accumulators, one FMA chain each over k.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
+#[cfg(target_arch = "x86_64")]
 fn tile<const R: usize, const C: usize>(
     beta: f32,
     c: &mut [f32],
@@ -315,10 +306,12 @@ fn tile<const R: usize, const C: usize>(
 }
 
 /// Lanes of the thin kernel's partial sums (one zmm register).
+#[cfg(target_arch = "x86_64")]
 const LANES: usize = 16;
 
 /// `y ← beta·y + W x` for O outputs, J columns at a time (O·J independent chains).
 #[inline(always)]
+#[cfg(target_arch = "x86_64")]
 fn thin_cols<const O: usize, const J: usize>(
     beta: f32,
     y: &mut [f32],
@@ -341,6 +334,7 @@ fn thin_cols<const O: usize, const J: usize>(
 }
 
 #[inline(always)]
+#[cfg(target_arch = "x86_64")]
 fn store_thin<const O: usize, const J: usize>(beta: f32, y: &mut [f32], s: &[[f32; O]; J]) {
     for (yj, sj) in y.chunks_exact_mut(O).zip(s) {
         for (d, v) in yj.iter_mut().zip(sj) {
@@ -352,6 +346,7 @@ fn store_thin<const O: usize, const J: usize>(beta: f32, y: &mut [f32], s: &[[f3
 /// `W x_j` for J consecutive columns: lane-wise FMA chains, then a fixed-order tree
 /// reduction of the lanes and the scalar tail.
 #[inline(always)]
+#[cfg(target_arch = "x86_64")]
 fn thin_dots<const O: usize, const J: usize>(wt: &[f32], inp: usize, x: &[f32]) -> [[f32; O]; J] {
     let mut acc = [[[0.0f32; LANES]; O]; J];
     let full = inp / LANES * LANES;
