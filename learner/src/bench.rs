@@ -3,10 +3,12 @@
 //! same batch. The iteration runs the training code itself ([`gail_update`], or
 //! [`PolicyBatch::new`] + [`policy_update`] for the MLP-only work); only the data is made up.
 
+use crate::batch::PolicyBatch;
 use crate::config::{Algo, Precision, TrainConfig};
 use crate::data::{ExpertData, ExpertEpisode};
-use crate::gail::{GailState, PolicyBatch, gail_update, policy_update};
+use crate::gail::{GailState, gail_update};
 use crate::trpo::TrpoStats;
+use crate::update::policy_update;
 use magail_actor::Trajectory;
 use magail_model::Rng;
 use magail_model::config::{FEATURES_DIM, ModelConfig, ObsSpec, PolicyKind};

@@ -139,7 +139,7 @@ pub struct GailConfig {
     pub gae_lambda: f64,
     /// Episodes that end early (the car lost off the road) continue in an absorbing state
     /// worth the batch's lowest per-frame reward per step; off (the default) = a terminal
-    /// value of 0 (see `gail::absorbing_value`).
+    /// value of 0 (see `rewards::absorbing_value`).
     pub absorbing: bool,
     /// Passes of the value fit over the batch per iteration.
     pub value_epochs: usize,

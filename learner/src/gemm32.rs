@@ -152,7 +152,7 @@ pub fn bias_tanh(y: &mut [f32], b: &[f32]) -> bool {
 fn bias_tanh_avx512(y: &mut [f32], b: &[f32]) {
     for col in y.chunks_exact_mut(b.len()) {
         for (v, b) in col.iter_mut().zip(b) {
-            *v = crate::mlp32::tanh32(*v + b);
+            *v = tanh32(*v + b);
         }
     }
 }
@@ -384,9 +384,50 @@ fn thin_dots<const O: usize, const J: usize>(wt: &[f32], inp: usize, x: &[f32]) 
     out
 }
 
+/// tanh in f32 without a libm call (so the loop vectorises): the [13/6] rational minimax
+/// approximation Eigen uses for float tanh, on x clamped to ±7.905 (where it reaches 1 in
+/// f32); absolute error < 5e-7, a few f32 ulp (tested); NaN stays NaN.
+#[inline(always)]
+pub fn tanh32(x: f32) -> f32 {
+    let c = x.clamp(-7.905_311, 7.905_311);
+    let x2 = c * c;
+    let p = x2 * -2.760_768_5e-16 + 2.000_188e-13;
+    let p = x2 * p - 8.604_672e-11;
+    let p = x2 * p + 5.122_297e-8;
+    let p = x2 * p + 1.485_722_4e-5;
+    let p = x2 * p + 6.372_619_3e-4;
+    let p = x2 * p + 4.893_524_6e-3;
+    let q = x2 * 1.198_258_4e-6 + 1.185_347e-4;
+    let q = x2 * q + 2.268_434_6e-3;
+    let q = x2 * q + 4.893_525e-3;
+    let y = c * p / q;
+    if x.is_nan() { x } else { y }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tanh32_is_close_to_libm_tanh() {
+        let mut worst = 0.0f64;
+        let mut x = -12.0f64;
+        while x < 12.0 {
+            for v in [x, x * 1e-2, x * 1e-6] {
+                let e = v.tanh();
+                let y = tanh32(v as f32);
+                assert!(y.abs() <= 1.0, "tanh32({v}) = {y}");
+                worst = worst.max((y as f64 - e).abs());
+            }
+            x += 0.000_37;
+        }
+        assert!(worst < 5e-7, "tanh32 max abs error {worst:e}");
+        assert_eq!(tanh32(0.0), 0.0);
+        assert_eq!(tanh32(f32::INFINITY), 1.0);
+        assert_eq!(tanh32(f32::NEG_INFINITY), -1.0);
+        assert!(tanh32(f32::NAN).is_nan());
+    }
+
     use magail_model::rng::Rng;
 
     fn random(n: usize, rng: &mut Rng) -> Vec<f32> {

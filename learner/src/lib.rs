@@ -7,6 +7,7 @@
 //! directory; [`eval`] scores any agent against the experts on held-out seeds; [`service`] is
 //! the gRPC learner that trains with remote actors.
 
+pub mod batch;
 pub mod bc;
 pub mod bench;
 pub mod camera;
@@ -19,6 +20,8 @@ pub mod gae;
 pub mod gail;
 pub mod gemm32;
 pub mod mlp32;
+pub mod rewards;
 pub mod service;
 pub mod train;
 pub mod trpo;
+pub mod update;

@@ -1,10 +1,7 @@
-//! The f32 path of the policy half of an iteration for MLP policies (`[learner] precision =
-//! "f32"`; the default stays f64).
-//!
-//! Same maths as the f64 path of [`crate::gail::policy_update`]: GAE on the value net's
-//! predictions, the value fit (`value_epochs` passes, full-batch or minibatch), the surrogate gradient,
-//! CG on Fisher-vector products of every k-th shard and the KL line search. What differs is
-//! how the network passes run:
+//! The f32 kernels of [`crate::update::policy_update`] for MLP policies (`[learner] precision =
+//! "f32"`; the default stays f64): [`F32ValueFit`] and [`PolicyEngine`] implement the update's
+//! `ValueFit` and `TrpoObjective`, so the update itself (GAE, the value-fit schedule, CG, the
+//! line search) is the one every precision shares. What differs is how the network passes run:
 //! - in f32 (f32 kernels do twice the f64 rate and move half the bytes), every product through
 //!   [`crate::gemm32`]: packing-free AVX-512 kernels where the CPU has them, matrixmultiply
 //!   elsewhere;
@@ -24,20 +21,17 @@
 //! ranges, one workspace per thread, and summed in a fixed order, so a given thread count
 //! always gives the same result.
 
-use crate::config::TrainConfig;
-use crate::gail::{
-    GailState, LastPassLoss, PolicyBatch, PolicyUpdate, advantages_and_returns, value_minibatches,
-};
+use crate::batch::PolicyBatch;
 use crate::gemm32;
-use crate::trpo::trpo_step;
+pub use crate::gemm32::tanh32;
+use crate::update::{TrpoObjective, ValueFit};
 use magail_model::layers::{Act, Mlp};
 use magail_model::linalg::Tr;
-use magail_model::nets::{Policy, PolicyCache};
+use magail_model::nets::{Policy, PolicyCache, ValueNet};
 use magail_model::params::{Module, ModuleExt};
 use magail_model::real::sigmoid;
 use nalgebra::DMatrix;
 use rayon::prelude::*;
-use std::cell::RefCell;
 
 /// Columns per block: a layer's block (64 × 512 f32 = 128 KB) stays in L2 (256, 512, 1024 and
 /// 2048 measured: 256–512 fastest, by ≈ 5 %).
@@ -46,26 +40,6 @@ pub const BLOCK: usize = 512;
 pub const THIN: usize = 5;
 
 const LN_2PI: f64 = 1.837_877_066_409_345_5;
-
-/// tanh in f32 without a libm call (so the loop vectorises): the [13/6] rational minimax
-/// approximation Eigen uses for float tanh, on x clamped to ±7.905 (where it reaches 1 in
-/// f32); absolute error < 5e-7, a few f32 ulp (tested); NaN stays NaN.
-#[inline(always)]
-pub fn tanh32(x: f32) -> f32 {
-    let c = x.clamp(-7.905_311, 7.905_311);
-    let x2 = c * c;
-    let p = x2 * -2.760_768_5e-16 + 2.000_188e-13;
-    let p = x2 * p - 8.604_672e-11;
-    let p = x2 * p + 5.122_297e-8;
-    let p = x2 * p + 1.485_722_4e-5;
-    let p = x2 * p + 6.372_619_3e-4;
-    let p = x2 * p + 4.893_524_6e-3;
-    let q = x2 * 1.198_258_4e-6 + 1.185_347e-4;
-    let q = x2 * q + 2.268_434_6e-3;
-    let q = x2 * q + 4.893_525e-3;
-    let y = c * p / q;
-    if x.is_nan() { x } else { y }
-}
 
 fn act_forward(act: Act, y: &mut [f32]) {
     match act {
@@ -876,100 +850,87 @@ pub fn forward_backward(policy: &Policy<f64>, batch: &PolicyBatch) -> Option<f64
     Some(mean_logp)
 }
 
-/// The policy half of an iteration in f32 (see the module docs); `None` (and nothing
-/// changed) if the policy is not an MLP.
-pub fn policy_update_f32(
-    state: &mut GailState,
-    cfg: &TrainConfig,
-    batch: &PolicyBatch,
-    rewards: &[f64],
-) -> Option<PolicyUpdate> {
-    if !matches!(state.policy, Policy::Mlp(_)) {
-        return None;
+/// The value half of the update in f32: one engine over the whole batch for predictions and
+/// full-batch steps; a minibatch step builds a small engine of its own (cheaper than one
+/// full-batch pass).
+pub struct F32ValueFit<'a> {
+    states: &'a DMatrix<f64>,
+    engine: ValueEngine,
+}
+
+impl std::fmt::Debug for F32ValueFit<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("F32ValueFit")
+            .field("frames", &self.states.ncols())
+            .finish()
     }
-    let g = &cfg.gail;
-    let mut value = ValueEngine::new(&state.value.net, &batch.states);
-    let values_all = value.predict();
-    let (advantages, returns) = advantages_and_returns(batch, rewards, &values_all, cfg);
-    let mut out = PolicyUpdate::default();
-    let steps = value_minibatches(returns.len(), g, &mut state.rng);
-    let mut last_pass = LastPassLoss::new(&steps, g.value_epochs);
-    for (k, step) in steps.into_iter().enumerate() {
-        let ((loss, grad), frames) = match step {
-            None => (value.mse_grad(&returns), returns.len()),
+}
+
+impl<'a> F32ValueFit<'a> {
+    pub fn new(value: &ValueNet<f64>, states: &'a DMatrix<f64>) -> F32ValueFit<'a> {
+        F32ValueFit {
+            states,
+            engine: ValueEngine::new(&value.net, states),
+        }
+    }
+}
+
+impl ValueFit for F32ValueFit<'_> {
+    fn predict(&mut self, _: &ValueNet<f64>) -> Vec<f64> {
+        self.engine.predict()
+    }
+
+    fn loss_grad(
+        &mut self,
+        value: &mut ValueNet<f64>,
+        idx: Option<&[usize]>,
+        targets: &[f64],
+    ) -> f64 {
+        let (loss, grad) = match idx {
+            None => self.engine.mse_grad(targets),
             Some(idx) => {
-                // A minibatch is small: its own engine costs less than one full-batch pass.
-                let states = crate::bc::select_columns(&batch.states, &idx);
-                let targets: Vec<f64> = idx.iter().map(|&j| returns[j]).collect();
-                let n = idx.len();
-                (
-                    ValueEngine::new(&state.value.net, &states).mse_grad(&targets),
-                    n,
-                )
+                let states = crate::bc::select_columns(self.states, idx);
+                ValueEngine::new(&value.net, &states).mse_grad(targets)
             }
         };
-        last_pass.add(k, loss, frames);
         let mut off = 0;
-        state.value.visit_mut(&mut |_, prm| {
+        value.visit_mut(&mut |_, prm| {
             let n = prm.grad.len();
             prm.grad.as_mut_slice().copy_from_slice(&grad[off..off + n]);
             off += n;
         });
-        state.value_opt.step_module(&mut state.value);
-        value.load(&state.value.net);
+        loss
     }
-    out.value_loss = last_pass.mean();
 
-    let stride = (1.0 / g.fvp_fraction.clamp(1e-3, 1.0)).round().max(1.0) as usize;
-    let fvp_shards: Vec<bool> = (0..batch.shards()).map(|k| k % stride == 0).collect();
-    let eng = PolicyEngine::new(&state.policy, batch, &advantages, &fvp_shards)?;
-    let eng = RefCell::new(eng);
-    let theta = state.policy.flat_params();
-    let (surr_before, grad) = eng.borrow_mut().surrogate_grad();
-    let (next, trpo) = trpo_step(
-        &theta,
-        &grad,
-        |v| eng.borrow_mut().fvp(v),
-        |t| eng.borrow_mut().eval(t),
-        surr_before,
-        &cfg.trpo,
-    );
-    if trpo.accepted {
-        let _ = state.policy.set_flat_params(&next);
+    fn reload(&mut self, value: &ValueNet<f64>) {
+        self.engine.load(&value.net);
     }
-    out.trpo = trpo;
-    Some(out)
+}
+
+impl TrpoObjective for PolicyEngine {
+    fn surrogate_grad(&mut self) -> (f64, Vec<f64>) {
+        PolicyEngine::surrogate_grad(self)
+    }
+
+    fn fvp(&mut self, v: &[f64]) -> Vec<f64> {
+        PolicyEngine::fvp(self, v)
+    }
+
+    fn eval(&mut self, theta: &[f64]) -> (f64, f64) {
+        PolicyEngine::eval(self, theta)
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    #[test]
-    fn tanh32_is_close_to_libm_tanh() {
-        let mut worst = 0.0f64;
-        let mut x = -12.0f64;
-        while x < 12.0 {
-            for v in [x, x * 1e-2, x * 1e-6] {
-                let e = v.tanh();
-                let y = tanh32(v as f32);
-                assert!(y.abs() <= 1.0, "tanh32({v}) = {y}");
-                worst = worst.max((y as f64 - e).abs());
-            }
-            x += 0.000_37;
-        }
-        assert!(worst < 5e-7, "tanh32 max abs error {worst:e}");
-        assert_eq!(tanh32(0.0), 0.0);
-        assert_eq!(tanh32(f32::INFINITY), 1.0);
-        assert_eq!(tanh32(f32::NEG_INFINITY), -1.0);
-        assert!(tanh32(f32::NAN).is_nan());
-    }
-
     /// The Fisher is symmetric: uᵀ F v = vᵀ F u (an independent check of the JVP against the
     /// backward pass), and positive: vᵀ F v > 0.
     #[test]
     fn fisher_vector_products_are_symmetric_and_positive() {
-        use crate::gail::{GailState, PolicyBatch};
+        use crate::batch::PolicyBatch;
+        use crate::gail::GailState;
         let cfg = crate::bench::mlp_only_config();
         let trajs = crate::bench::synthetic_trajectories(cfg.model.obs_dim(), 2_100, 300, 5);
         let state = GailState::new(Policy::new(&cfg.model), &cfg);

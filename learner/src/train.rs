@@ -13,11 +13,12 @@
 use crate::bc::{BcReport, behavioural_cloning};
 use crate::config::{Algo, TrainConfig};
 use crate::data::ExpertData;
+use crate::eval::EvalEpisode;
 use crate::eval::{
     EvalReport, eval_seeds, evaluate_episodes, expert_frames, score, write_frames_csv,
 };
-use crate::gail::{GailState, IterationStats, gail_iteration};
-use magail_actor::{Agent, RolloutError};
+use crate::gail::{GailState, IterationStats, gail_update, rollout_options, train_seeds};
+use magail_actor::{Agent, RolloutError, Trajectory, rollout_parallel};
 use magail_model::ModuleExt;
 use magail_model::baselines::{EmConfig, MixtureRegression, StaticGaussian};
 use magail_model::nets::Policy;
@@ -29,6 +30,7 @@ use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::time::Instant;
 use thiserror::Error;
 
 #[derive(Debug, Error)]
@@ -51,6 +53,10 @@ pub enum TrainError {
     Fit { what: &'static str, why: String },
     #[error("checkpoint: {0}")]
     Checkpoint(String),
+    #[error(
+        "training was stopped after {iterations} iterations; `--resume` continues from the checkpoint"
+    )]
+    Interrupted { iterations: usize },
     #[error("demo file {path} was recorded with another simulator config than this run's")]
     DemoMismatch { path: String },
 }
@@ -337,24 +343,100 @@ pub fn checkpoint_due(cfg: &TrainConfig, iterations: usize) -> bool {
         && (iterations.is_multiple_of(cfg.checkpoint_every) || iterations == cfg.gail.iterations)
 }
 
-/// Trains `opts.algo` with `cfg` and evaluates the result on held-out seeds.
+/// Where a GAIL iteration's on-policy episodes come from: actors inside this process
+/// ([`InProcessActors`], `magail train`) or remote actors over gRPC (the learner service).
+/// The training loop ([`run`]) is the same for both; it only talks to this.
+pub trait RolloutSource {
+    /// From now on the actors act with `state.policy` (version `state.version`). `last`: no
+    /// iteration follows, so nothing will be collected with it (the service then only makes it
+    /// the policy that Evaluate requests score).
+    fn publish(&mut self, state: &GailState, last: bool) -> Result<(), TrainError>;
+    /// `batch_episodes` on-policy episodes of `state.version`, or `None` when the run was
+    /// asked to stop while they were being collected.
+    fn collect(
+        &mut self,
+        state: &GailState,
+        setup: &Setup,
+    ) -> Result<Option<Vec<Trajectory>>, TrainError>;
+    /// Whether the run was asked to stop (checked after every update).
+    fn stop_requested(&self) -> bool;
+    /// Training is over after `iterations` iterations; no more episodes are wanted.
+    fn finished(&mut self, iterations: usize);
+}
+
+/// Rollouts on this process's rayon pool, one seeded batch of episodes per iteration.
+#[derive(Debug, Default)]
+pub struct InProcessActors;
+
+impl RolloutSource for InProcessActors {
+    fn publish(&mut self, _: &GailState, _: bool) -> Result<(), TrainError> {
+        Ok(())
+    }
+
+    fn collect(
+        &mut self,
+        state: &GailState,
+        setup: &Setup,
+    ) -> Result<Option<Vec<Trajectory>>, TrainError> {
+        let cfg = &setup.cfg;
+        let seeds = train_seeds(cfg.seed, state.iteration, cfg.gail.batch_episodes);
+        let opts = rollout_options(state, cfg);
+        let trajs = rollout_parallel(
+            Agent::Policy(&state.policy),
+            &cfg.sim,
+            &setup.track,
+            &seeds,
+            &opts,
+        )?;
+        Ok(Some(trajs))
+    }
+
+    fn stop_requested(&self) -> bool {
+        false
+    }
+
+    fn finished(&mut self, _: usize) {}
+}
+
+/// How a run ended.
+#[derive(Debug)]
+pub enum Outcome {
+    /// Trained and evaluated (eval.json written).
+    Finished(Box<TrainSummary>),
+    /// Stopped by the rollout source after `iterations` iterations, with a checkpoint of them
+    /// on disk.
+    Interrupted { iterations: usize },
+}
+
+/// Trains `opts.algo` with `cfg` and in-process actors, and evaluates the result on held-out
+/// seeds (`magail train`).
 pub fn train(
     cfg: TrainConfig,
     opts: &TrainOptions,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<TrainSummary, TrainError> {
+    match run(cfg, opts, &mut InProcessActors, progress)? {
+        Outcome::Finished(summary) => Ok(*summary),
+        Outcome::Interrupted { iterations } => Err(TrainError::Interrupted { iterations }),
+    }
+}
+
+/// The one training loop, whatever the rollout source: setup, then the algorithm (a fit for
+/// SG and MR; behavioural cloning; or BC followed by GAIL iterations, each collect → update →
+/// metrics line → checkpoint → publish), then the held-out evaluation into `eval.json` and
+/// `eval-frames.csv`.
+pub fn run(
+    cfg: TrainConfig,
+    opts: &TrainOptions,
+    source: &mut dyn RolloutSource,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Outcome, TrainError> {
     let setup = setup(cfg, opts, progress)?;
-    let (cfg, data, track, seeds, reference) = (
-        &setup.cfg,
-        &setup.data,
-        &setup.track,
-        &setup.seeds,
-        &setup.reference,
-    );
+    let (cfg, data) = (&setup.cfg, &setup.data);
     let dir = &opts.run_dir;
-    let mut bc_report = None;
-    let mut iterations = 0;
-    let eval = match opts.algo {
+    let name = variant_name(opts);
+    let evaluate = |agent: Agent<'_, f64>| evaluate_on_held_out(&name, agent, &setup);
+    let (bc, iterations, (eval, episodes)) = match opts.algo {
         Algo::Sg => {
             progress(Progress::Stage("fitting the static Gaussian"));
             let sg =
@@ -365,14 +447,7 @@ pub fn train(
             let model = serde_json::json!({ "mean": sg.mean.as_slice(), "cov": sg.cov.as_slice() });
             write_atomic(&dir.join("sg.json"), model.to_string().as_bytes())?;
             progress(Progress::Stage("evaluating"));
-            evaluate_episodes::<f64>(
-                &variant_name(opts),
-                Agent::StaticGaussian(&sg),
-                &cfg.sim,
-                track,
-                seeds,
-                reference,
-            )?
+            (None, 0, evaluate(Agent::StaticGaussian(&sg))?)
         }
         Algo::Mr => {
             progress(Progress::Stage("fitting the mixture regression (EM)"));
@@ -396,91 +471,183 @@ pub fn train(
                 why: e.to_string(),
             })?;
             progress(Progress::Stage("evaluating"));
-            evaluate_episodes::<f64>(
-                &variant_name(opts),
-                Agent::Mixture(&mr),
-                &cfg.sim,
-                track,
-                seeds,
-                reference,
-            )?
+            (None, 0, evaluate(Agent::Mixture(&mr))?)
+        }
+        algo if !algo.is_gail() => {
+            let (policy, report) = pretrain(&setup, dir, progress)?;
+            let bytes =
+                Snapshot::from_policy(&policy, 0)
+                    .to_bytes()
+                    .map_err(|e| TrainError::Fit {
+                        what: "snapshot",
+                        why: e.to_string(),
+                    })?;
+            write_atomic(
+                &dir.join("checkpoints").join("ckpt-000000.safetensors"),
+                &bytes,
+            )?;
+            progress(Progress::Stage("evaluating"));
+            (Some(report), 0, evaluate(Agent::Policy(&policy))?)
         }
         _ => {
-            let resumed = match opts.algo.is_gail() && opts.resume {
-                true => resume(&setup, dir)?,
-                false => None,
+            let (state, bc) = start_gail(&setup, opts, progress)?;
+            let state = match iterate(&setup, opts, state, source, progress)? {
+                Iterated::Done(state) => state,
+                Iterated::Stopped { iterations } => {
+                    return Ok(Outcome::Interrupted { iterations });
+                }
             };
-            let mut policy;
-            let mut start = None;
-            match resumed {
-                Some((state, bc)) => {
-                    policy = state.policy.clone();
-                    bc_report = bc;
-                    start = Some(state);
-                }
-                None => {
-                    let (p, report) = pretrain(&setup, dir, progress)?;
-                    policy = p;
-                    bc_report = Some(report);
-                }
-            }
-            if opts.algo.is_gail() {
-                let mut state = match start {
-                    Some(s) => s,
-                    None => {
-                        let state = GailState::new(policy, cfg);
-                        // Version 0 = the BC-pretrained policy: a crash before the first
-                        // periodic checkpoint resumes without re-running BC.
-                        if cfg.checkpoint_every > 0 {
-                            checkpoint(dir, &state, cfg.keep_checkpoints)?;
-                        }
-                        state
-                    }
-                };
-                let mut log = open_metrics_log(dir)?;
-                for it in state.iteration..cfg.gail.iterations {
-                    let stats = gail_iteration(&mut state, data, cfg, track)?;
-                    log_iteration(&mut log, dir, &stats)?;
-                    tracing::debug!(iteration = it, kl = stats.trpo.kl, "iteration done");
-                    progress(Progress::Iteration {
-                        stats: Box::new(stats),
-                        of: cfg.gail.iterations,
-                    });
-                    iterations = it + 1;
-                    if checkpoint_due(cfg, iterations) {
-                        checkpoint(dir, &state, cfg.keep_checkpoints)?;
-                    }
-                }
-                iterations = state.iteration;
-                policy = state.policy;
-            } else {
-                let snap = Snapshot::from_policy(&policy, 0);
-                let bytes = snap.to_bytes().map_err(|e| TrainError::Fit {
-                    what: "snapshot",
-                    why: e.to_string(),
-                })?;
-                write_atomic(
-                    &dir.join("checkpoints").join("ckpt-000000.safetensors"),
-                    &bytes,
-                )?;
-            }
             progress(Progress::Stage("evaluating"));
-            evaluate_episodes(
-                &variant_name(opts),
-                Agent::Policy(&policy),
-                &cfg.sim,
-                track,
-                seeds,
-                reference,
-            )?
+            let evaluated = evaluate(Agent::Policy(&state.policy))?;
+            (bc, state.iteration, evaluated)
         }
     };
-    let (eval, episodes) = eval;
     write_atomic(
         &dir.join("eval-frames.csv"),
         write_frames_csv(&episodes).as_bytes(),
     )?;
-    finish(&setup, opts, bc_report, iterations, eval)
+    let summary = finish(&setup, opts, bc, iterations, eval)?;
+    Ok(Outcome::Finished(Box::new(summary)))
+}
+
+/// The held-out evaluation of `agent` on the run's seeds, against the experts' frames there.
+fn evaluate_on_held_out(
+    name: &str,
+    agent: Agent<'_, f64>,
+    setup: &Setup,
+) -> Result<(EvalReport, Vec<EvalEpisode>), TrainError> {
+    Ok(evaluate_episodes(
+        name,
+        agent,
+        &setup.cfg.sim,
+        &setup.track,
+        &setup.seeds,
+        &setup.reference,
+    )?)
+}
+
+/// The GAIL stage's starting state: the newest valid checkpoint with `--resume`, otherwise the
+/// BC-pretrained policy with fresh critic, value net and optimisers, checkpointed as version 0
+/// (so a crash before the first periodic checkpoint resumes without repeating BC).
+fn start_gail(
+    setup: &Setup,
+    opts: &TrainOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(GailState, Option<BcReport>), TrainError> {
+    let dir = &opts.run_dir;
+    if opts.resume
+        && let Some(resumed) = resume(setup, dir)?
+    {
+        return Ok(resumed);
+    }
+    let (policy, report) = pretrain(setup, dir, progress)?;
+    let state = GailState::new(policy, &setup.cfg);
+    if setup.cfg.checkpoint_every > 0 {
+        checkpoint(dir, &state, setup.cfg.keep_checkpoints)?;
+    }
+    Ok((state, Some(report)))
+}
+
+/// How the GAIL iterations ended.
+enum Iterated {
+    Done(GailState),
+    /// The source asked to stop; a checkpoint of the `iterations` completed is on disk.
+    Stopped {
+        iterations: usize,
+    },
+}
+
+/// The GAIL iterations from `state.iteration` on: collect → update → metrics line →
+/// checkpoint (when due) → publish.
+fn iterate(
+    setup: &Setup,
+    opts: &TrainOptions,
+    mut state: GailState,
+    source: &mut dyn RolloutSource,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Iterated, TrainError> {
+    let (cfg, dir) = (&setup.cfg, &opts.run_dir);
+    let total = cfg.gail.iterations;
+    let mut log = open_metrics_log(dir)?;
+    source.publish(&state, state.iteration >= total)?;
+    while state.iteration < total {
+        let n = state.iteration + 1;
+        let span = tracing::info_span!("iteration", n, version = state.version);
+        let _entered = span.enter();
+        let started = Instant::now();
+        let Some(trajs) = source.collect(&state, setup)? else {
+            checkpoint_on_stop(dir, &state, cfg)?;
+            return Ok(Iterated::Stopped {
+                iterations: state.iteration,
+            });
+        };
+        let rollout_seconds = started.elapsed().as_secs_f64();
+        let mut stats = gail_update(&mut state, &setup.data, cfg, &trajs);
+        stats.rollout_seconds = rollout_seconds;
+        log_iteration(&mut log, dir, &stats)?;
+        let due = checkpoint_due(cfg, state.iteration);
+        if due {
+            checkpoint(dir, &state, cfg.keep_checkpoints)?;
+        }
+        progress(Progress::Iteration {
+            stats: Box::new(stats),
+            of: total,
+        });
+        if source.stop_requested() {
+            tracing::info!("stopping after finishing iteration {n}");
+            if due {
+                tracing::info!(
+                    "the checkpoint of iteration {n} (policy version {}) is on disk; `--resume` continues from it",
+                    state.version
+                );
+            } else {
+                checkpoint_on_stop(dir, &state, cfg)?;
+            }
+            return Ok(Iterated::Stopped {
+                iterations: state.iteration,
+            });
+        }
+        source.publish(&state, state.iteration >= total)?;
+    }
+    source.finished(state.iteration);
+    Ok(Iterated::Done(state))
+}
+
+/// The checkpoint a stopped run leaves behind (every completed iteration is in it).
+fn checkpoint_on_stop(dir: &Path, state: &GailState, cfg: &TrainConfig) -> Result<(), TrainError> {
+    let path = checkpoint(dir, state, cfg.keep_checkpoints)?;
+    tracing::info!(
+        "wrote checkpoint {} ({} iterations done, policy version {}); `--resume` continues from it",
+        path.display(),
+        state.iteration,
+        state.version
+    );
+    Ok(())
+}
+
+/// One line for a person: what an iteration did.
+pub fn describe_iteration(stats: &IterationStats, of: usize) -> String {
+    let frames = (stats.episodes as f64 * stats.mean_episode_frames).round();
+    format!(
+        "iteration {}/{of}: {} episodes ({frames} frames) in {:.1}s; critic loss {:.4}, expert/policy score {:.4}/{:.4}; TRPO KL {:.4} ({} backtracks, {}); {:.2} km, {:.2} collisions, {:.1} off-road frames per episode; update {:.1}s",
+        stats.iteration + 1,
+        stats.episodes,
+        stats.rollout_seconds,
+        stats.critic_loss,
+        stats.expert_score,
+        stats.policy_score,
+        stats.trpo.kl,
+        stats.trpo.backtracks,
+        if stats.trpo.accepted {
+            "accepted"
+        } else {
+            "reverted"
+        },
+        stats.distance_km,
+        stats.collisions,
+        stats.offroad_frames,
+        stats.critic_seconds + stats.policy_seconds + stats.global_refresh_seconds
+    )
 }
 
 /// Writes a checkpoint of the whole learner state and keeps the newest `keep`.
@@ -756,7 +923,11 @@ mod tests {
         let theta0 = policy.flat_params();
         let mut state = GailState::new(policy, &s.cfg);
         for _ in 0..2 {
-            gail_iteration(&mut state, &s.data, &s.cfg, &s.track).expect("iteration");
+            let trajs = InProcessActors
+                .collect(&state, &s)
+                .expect("rollouts")
+                .expect("episodes");
+            gail_update(&mut state, &s.data, &s.cfg, &trajs);
         }
         let after = state.policy.trunk().expect("trunk").flat_params();
         assert!(

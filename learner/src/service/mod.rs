@@ -4,9 +4,9 @@
 //! ```text
 //!  actors ──StreamTrajectories──► receive(): validate_trajectory → current version? → Batch
 //!                                                      (bounded: batch_episodes)      │ full
-//!  training task: setup + BC (blocking) → publish v1 → loop { wait for Batch ─────────┘
-//!                 → gail_update on a blocking thread → checkpoint → publish v+1 }
-//!                 → Goodbye(TRAINING_FINISHED) → final evaluation → eval.json
+//!  training task: train::run (the loop `magail train` runs) on a blocking thread, with
+//!                 RemoteActors as its rollout source: publish v → collect waits for Batch ──┘
+//!                 → update → checkpoint → publish v+1 … → Goodbye(TRAINING_FINISHED) → eval
 //!  actors ◄──WatchSnapshots── watch::channel<Broadcast> (newest Arc'd chunk list)
 //! ```
 //!
@@ -44,7 +44,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicI32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use magail_actor::Agent;
+use magail_actor::Trajectory;
 use magail_actor::metrics_http;
 use magail_model::snapshot::Snapshot;
 use magail_proto::auth::ServerAuth;
@@ -56,14 +56,12 @@ use magail_proto::{
 };
 use thiserror::Error;
 use tokio::sync::watch;
-use tracing::Instrument as _;
 
 use crate::config::TrainConfig;
-use crate::eval::{evaluate_episodes, write_frames_csv};
-use crate::gail::{GailState, gail_update};
+use crate::gail::GailState;
 use crate::train::{
-    Progress, TrainError, TrainOptions, TrainSummary, checkpoint, checkpoint_due, finish,
-    log_iteration, open_metrics_log, pretrain, resume, setup, variant_name, write_atomic,
+    Outcome, Progress, RolloutSource, Setup, TrainError, TrainOptions, TrainSummary,
+    describe_iteration,
 };
 use state::{Broadcast, Published, Shared, lock};
 
@@ -502,9 +500,11 @@ impl BoundLearner {
     }
 }
 
-fn log_progress(p: Progress) {
+/// The service's progress sink: stages and BC epochs as log lines; each iteration as the
+/// training loop's one-line description, plus the gauges `/metrics` and Status report.
+fn log_progress(shared: &Shared, p: Progress) {
     match p {
-        Progress::Stage(s) => tracing::info!("learner: {s}"),
+        Progress::Stage(s) => tracing::info!("{s}"),
         Progress::BcEpoch {
             epoch,
             epochs,
@@ -514,60 +514,220 @@ fn log_progress(p: Progress) {
             "BC epoch {}/{epochs}: NLL train {train_nll:.3}, validation {val_nll:.3}",
             epoch + 1
         ),
-        Progress::Iteration { .. } => {}
+        Progress::Iteration { stats, of } => {
+            tracing::info!("{}", describe_iteration(&stats, of));
+            let frames = stats.episodes as f64 * stats.mean_episode_frames;
+            shared
+                .iteration
+                .store(stats.iteration as u64 + 1, Ordering::Relaxed);
+            let mut g = lock(&shared.gauges);
+            g.env_steps_per_second = frames / stats.rollout_seconds.max(1e-9);
+            g.last = Some(*stats);
+        }
     }
 }
 
-async fn blocking<T: Send + 'static>(
-    f: impl FnOnce() -> T + Send + 'static,
-) -> Result<T, ServiceError> {
-    tokio::task::spawn_blocking(f)
-        .await
-        .map_err(|e| ServiceError::Task(e.to_string()))
-}
-
-/// Encodes and broadcasts the policy as `version`; also makes it the one Evaluate uses.
-async fn publish(
-    shared: &Arc<Shared>,
-    policy: Arc<magail_model::Policy<f64>>,
-    version: u64,
-) -> Result<(), ServiceError> {
-    shared.set_phase(Phase::Broadcasting);
-    let p = Arc::clone(&policy);
-    let bytes = blocking(move || Snapshot::from_policy(&p, version).into_f32().to_bytes())
-        .await?
-        .map_err(|e| {
-            ServiceError::Train(TrainError::Fit {
-                what: "snapshot",
-                why: e.to_string(),
-            })
-        })?;
-    let len = bytes.len();
-    let chunks = chunk_snapshot(version, bytes).map_err(|e| ServiceError::Task(e.to_string()))?;
-    *lock(&shared.policy) = Some((version, policy));
-    shared.open_batch(version, shared.cfg.gail.batch_episodes);
-    shared.broadcast.send_modify(|b| {
-        b.snapshot = Some(Arc::new(Published {
-            version,
-            chunks,
-            bytes: len,
-            at: Instant::now(),
-        }));
+/// The training task: [`crate::train::run`] on a blocking thread of training's pool, with the
+/// remote actors as its rollout source. When `stop` turns true during setup, BC or the final
+/// evaluation, that work is abandoned (nothing new to checkpoint); during collection or an
+/// update the loop itself stops after the update in progress and writes a checkpoint.
+async fn training(
+    shared: Arc<Shared>,
+    cfg: TrainConfig,
+    topts: TrainOptions,
+    health: tonic_health::server::HealthReporter,
+    mut stop: watch::Receiver<bool>,
+) -> Result<ServiceOutcome, ServiceError> {
+    shared.set_phase(Phase::Pretraining);
+    let mut actors = RemoteActors {
+        shared: Arc::clone(&shared),
+        runtime: tokio::runtime::Handle::current(),
+        stop: stop.clone(),
+        health,
+        serving: false,
+    };
+    let pool = Arc::clone(&shared.train_pool);
+    let sink = Arc::clone(&shared);
+    let mut job = tokio::task::spawn_blocking(move || {
+        pool.install(|| {
+            crate::train::run(cfg, &topts, &mut actors, &mut |p| log_progress(&sink, p))
+        })
     });
-    shared
-        .counters
-        .snapshots_published
-        .fetch_add(1, Ordering::Relaxed);
-    tracing::info!(
-        "published policy version {version} ({:.1} KiB) to {} connected actor(s)",
-        len as f64 / 1024.0,
-        shared.connected_actors()
-    );
-    Ok(())
+    let joined = tokio::select! {
+        r = &mut job => r,
+        _ = stop.wait_for(|s| *s) => match shared.phase() {
+            Phase::Pretraining => {
+                tracing::info!("stopped before training started; nothing to checkpoint");
+                return Ok(ServiceOutcome::Interrupted { iterations: 0 });
+            }
+            Phase::Evaluating => {
+                let iterations = shared.iteration.load(Ordering::Relaxed) as usize;
+                tracing::info!(
+                    "stopped during the final evaluation; the checkpoint of iteration {iterations} is on disk"
+                );
+                return Ok(ServiceOutcome::Interrupted { iterations });
+            }
+            _ => job.await,
+        },
+    };
+    match joined.map_err(|e| ServiceError::Task(e.to_string()))?? {
+        Outcome::Interrupted { iterations } => Ok(ServiceOutcome::Interrupted { iterations }),
+        Outcome::Finished(summary) => {
+            shared.set_phase(Phase::Finished);
+            tracing::info!(
+                "wrote {} ({} episodes, {:.1}s in all)",
+                shared.run_dir.join("eval.json").display(),
+                summary.eval.episodes,
+                summary.seconds
+            );
+            Ok(ServiceOutcome::Finished(summary))
+        }
+    }
 }
 
-fn to_rollout(p: TrajectoryParts) -> magail_actor::Trajectory {
-    magail_actor::Trajectory {
+/// The remote actors as the training loop's rollout source. Its methods run on the training
+/// thread (never on the async runtime) and reach the runtime only to wait.
+struct RemoteActors {
+    shared: Arc<Shared>,
+    runtime: tokio::runtime::Handle,
+    stop: watch::Receiver<bool>,
+    health: tonic_health::server::HealthReporter,
+    /// Whether health already says SERVING (from the first published policy on).
+    serving: bool,
+}
+
+impl RolloutSource for RemoteActors {
+    /// Encodes and broadcasts the policy as its version (unless `last`) and makes it the one
+    /// Evaluate uses.
+    fn publish(&mut self, state: &GailState, last: bool) -> Result<(), TrainError> {
+        let shared = &self.shared;
+        let version = state.version;
+        let policy = Arc::new(state.policy.clone());
+        shared
+            .iteration
+            .store(state.iteration as u64, Ordering::Relaxed);
+        if last {
+            *lock(&shared.policy) = Some((version, policy));
+            shared.version.store(version, Ordering::Release);
+        } else {
+            shared.set_phase(Phase::Broadcasting);
+            let fit = |why: String| TrainError::Fit {
+                what: "snapshot",
+                why,
+            };
+            let bytes = Snapshot::from_policy(&policy, version)
+                .into_f32()
+                .to_bytes()
+                .map_err(|e| fit(e.to_string()))?;
+            let len = bytes.len();
+            let chunks = chunk_snapshot(version, bytes).map_err(|e| fit(e.to_string()))?;
+            *lock(&shared.policy) = Some((version, policy));
+            shared.open_batch(version, shared.cfg.gail.batch_episodes);
+            shared.broadcast.send_modify(|b| {
+                b.snapshot = Some(Arc::new(Published {
+                    version,
+                    chunks,
+                    bytes: len,
+                    at: Instant::now(),
+                }));
+            });
+            shared
+                .counters
+                .snapshots_published
+                .fetch_add(1, Ordering::Relaxed);
+            tracing::info!(
+                "published policy version {version} ({:.1} KiB) to {} connected actor(s)",
+                len as f64 / 1024.0,
+                shared.connected_actors()
+            );
+        }
+        if !self.serving {
+            self.runtime.block_on(
+                self.health
+                    .set_service_status(SERVICE_NAME, tonic_health::ServingStatus::Serving),
+            );
+            self.serving = true;
+        }
+        Ok(())
+    }
+
+    /// Waits until the batch of the current version is full (or the stop signal).
+    fn collect(
+        &mut self,
+        state: &GailState,
+        _: &Setup,
+    ) -> Result<Option<Vec<Trajectory>>, TrainError> {
+        let shared = Arc::clone(&self.shared);
+        shared.set_phase(Phase::Collecting);
+        let n = state.iteration + 1;
+        let stop = &mut self.stop;
+        let full = self.runtime.block_on(async {
+            let mut last_note = Instant::now();
+            loop {
+                let notified = shared.batch_full.notified();
+                tokio::pin!(notified);
+                notified.as_mut().enable();
+                let (held, needed) = shared.batch_len();
+                if held >= needed {
+                    return true;
+                }
+                if *stop.borrow() {
+                    shared.take_batch();
+                    tracing::info!(
+                        "stopping during iteration {n}: dropping the {held} collected episode(s) of version {}",
+                        state.version
+                    );
+                    return false;
+                }
+                if last_note.elapsed() > Duration::from_secs(15) {
+                    tracing::info!(
+                        "iteration {n}: holding {held} of {needed} episodes of version {} from {} connected actor(s)",
+                        state.version,
+                        shared.connected_actors()
+                    );
+                    last_note = Instant::now();
+                }
+                tokio::select! {
+                    _ = tokio::time::timeout(Duration::from_secs(1), notified) => {}
+                    _ = stop.wait_for(|s| *s) => {}
+                }
+            }
+        });
+        if !full {
+            return Ok(None);
+        }
+        let trajs = shared
+            .take_batch()
+            .into_iter()
+            .map(|v| to_rollout(v.into_parts()))
+            .collect();
+        shared.set_phase(Phase::Training);
+        Ok(Some(trajs))
+    }
+
+    fn stop_requested(&self) -> bool {
+        *self.stop.borrow()
+    }
+
+    /// Says goodbye to the actors first, so the final evaluation has the cores to itself.
+    fn finished(&mut self, iterations: usize) {
+        let shared = &self.shared;
+        shared.take_batch();
+        shared.broadcast.send_modify(|b| {
+            b.goodbye = Some((
+                GoodbyeReason::TrainingFinished,
+                format!("training finished after {iterations} iterations"),
+            ));
+        });
+        tracing::info!(
+            "training finished after {iterations} iterations; evaluating on held-out seeds"
+        );
+        shared.set_phase(Phase::Evaluating);
+    }
+}
+
+fn to_rollout(p: TrajectoryParts) -> Trajectory {
+    Trajectory {
         seed: p.episode_seed,
         version: p.policy_version,
         obs: p.observations,
@@ -577,256 +737,6 @@ fn to_rollout(p: TrajectoryParts) -> magail_actor::Trajectory {
         info: p.info,
         code: p.latent_code.map(|c| c as usize),
     }
-}
-
-/// Runs `f` on a blocking thread unless `stop` turns true first (then `None`; the thread's
-/// work is abandoned).
-async fn blocking_or_stop<T: Send + 'static>(
-    stop: &mut watch::Receiver<bool>,
-    f: impl FnOnce() -> T + Send + 'static,
-) -> Result<Option<T>, ServiceError> {
-    tokio::select! {
-        r = blocking(f) => r.map(Some),
-        _ = stop.wait_for(|s| *s) => Ok(None),
-    }
-}
-
-/// Writes the checkpoint of `state` on a blocking thread (for a shutdown).
-async fn checkpoint_now(
-    state: GailState,
-    dir: PathBuf,
-    keep: usize,
-) -> Result<GailState, ServiceError> {
-    let (state, path) = blocking(move || {
-        let r = checkpoint(&dir, &state, keep);
-        (state, r)
-    })
-    .await?;
-    let path = path?;
-    tracing::info!(
-        "wrote checkpoint {} ({} iterations done, policy version {}); `magail learner --resume` continues from it",
-        path.display(),
-        state.iteration,
-        state.version
-    );
-    Ok(state)
-}
-
-/// The training task: setup and BC (or the newest valid checkpoint with `--resume`), then one
-/// GAIL update per full batch, then the final evaluation. When `stop` turns true it abandons
-/// setup, BC, collection or the evaluation, lets an update in progress finish, writes a
-/// checkpoint of the last completed iteration and returns `Interrupted`.
-async fn training(
-    shared: Arc<Shared>,
-    cfg: TrainConfig,
-    topts: TrainOptions,
-    health: tonic_health::server::HealthReporter,
-    mut stop: watch::Receiver<bool>,
-) -> Result<ServiceOutcome, ServiceError> {
-    shared.set_phase(Phase::Pretraining);
-    let o = topts.clone();
-    let pool = Arc::clone(&shared.train_pool);
-    let started = blocking_or_stop(&mut stop, move || {
-        pool.install(|| {
-            let s = setup(cfg, &o, &mut log_progress)?;
-            let resumed = if o.resume {
-                resume(&s, &o.run_dir)?
-            } else {
-                None
-            };
-            let (state, bc) = match resumed {
-                Some((state, bc)) => (state, bc),
-                None => {
-                    let (p, bc) = pretrain(&s, &o.run_dir, &mut log_progress)?;
-                    let state = GailState::new(p, &s.cfg);
-                    // As `magail train` does: a crash before the first periodic checkpoint
-                    // then resumes without repeating BC.
-                    if s.cfg.checkpoint_every > 0 {
-                        checkpoint(&o.run_dir, &state, s.cfg.keep_checkpoints)?;
-                    }
-                    (state, Some(bc))
-                }
-            };
-            Ok::<_, TrainError>((s, state, bc))
-        })
-    })
-    .await?;
-    let Some(started) = started else {
-        tracing::info!("stopped before training started; nothing to checkpoint");
-        return Ok(ServiceOutcome::Interrupted { iterations: 0 });
-    };
-    let (setup, mut state, bc) = started?;
-    let setup = Arc::new(setup);
-    let gcfg = setup.cfg.gail.clone();
-    let keep = setup.cfg.keep_checkpoints;
-    let mut log = open_metrics_log(&topts.run_dir)?;
-    let mut iterations = state.iteration;
-    shared.iteration.store(iterations as u64, Ordering::Relaxed);
-    if iterations < gcfg.iterations {
-        publish(&shared, Arc::new(state.policy.clone()), state.version).await?;
-    } else {
-        *lock(&shared.policy) = Some((state.version, Arc::new(state.policy.clone())));
-        shared.version.store(state.version, Ordering::Release);
-    }
-    health
-        .set_service_status(SERVICE_NAME, tonic_health::ServingStatus::Serving)
-        .await;
-    let first = state.iteration;
-    for it in first..gcfg.iterations {
-        let span = tracing::info_span!("iteration", n = it + 1, version = state.version);
-        shared.set_phase(Phase::Collecting);
-        let t0 = Instant::now();
-        let mut last_note = Instant::now();
-        loop {
-            let notified = shared.batch_full.notified();
-            tokio::pin!(notified);
-            notified.as_mut().enable();
-            let (held, needed) = shared.batch_len();
-            if held >= needed {
-                break;
-            }
-            if *stop.borrow() {
-                shared.take_batch();
-                tracing::info!(
-                    "stopping during iteration {}: dropping the {held} collected episode(s) of version {}",
-                    it + 1,
-                    state.version
-                );
-                checkpoint_now(state, topts.run_dir.clone(), keep).await?;
-                return Ok(ServiceOutcome::Interrupted { iterations });
-            }
-            if last_note.elapsed() > Duration::from_secs(15) {
-                tracing::info!(
-                    "iteration {}: holding {held} of {needed} episodes of version {} from {} connected actor(s)",
-                    it + 1,
-                    state.version,
-                    shared.connected_actors()
-                );
-                last_note = Instant::now();
-            }
-            tokio::select! {
-                _ = tokio::time::timeout(Duration::from_secs(1), notified) => {}
-                _ = stop.wait_for(|s| *s) => {}
-            }
-        }
-        let collect_seconds = t0.elapsed().as_secs_f64();
-        let trajs: Vec<magail_actor::Trajectory> = shared
-            .take_batch()
-            .into_iter()
-            .map(|v| to_rollout(v.into_parts()))
-            .collect();
-        let frames: usize = trajs.iter().map(|t| t.frames()).sum();
-        shared.set_phase(Phase::Training);
-        let (s, d, dir) = (Arc::clone(&setup), topts.run_dir.clone(), it + 1);
-        let inner = span.clone();
-        let pool = Arc::clone(&shared.train_pool);
-        let (st, stats, checkpointed) = blocking(move || {
-            pool.install(|| {
-                let _entered = inner.enter();
-                let mut state = state;
-                let mut stats = gail_update(&mut state, &s.data, &s.cfg, &trajs);
-                stats.rollout_seconds = collect_seconds;
-                let due = checkpoint_due(&s.cfg, dir);
-                if due {
-                    checkpoint(&d, &state, s.cfg.keep_checkpoints)?;
-                }
-                Ok::<_, TrainError>((state, stats, due))
-            })
-        })
-        .await??;
-        state = st;
-        iterations = it + 1;
-        log_iteration(&mut log, &topts.run_dir, &stats)?;
-        span.in_scope(|| tracing::info!(
-            "iteration {}/{}: {} episodes ({frames} frames) collected in {collect_seconds:.1}s, critic loss {:.4}, expert/policy score {:.4}/{:.4}, TRPO KL {:.4} ({} backtracks, {}), {:.2} km per episode, update {:.1}s",
-            iterations,
-            gcfg.iterations,
-            stats.episodes,
-            stats.critic_loss,
-            stats.expert_score,
-            stats.policy_score,
-            stats.trpo.kl,
-            stats.trpo.backtracks,
-            if stats.trpo.accepted {
-                "accepted"
-            } else {
-                "reverted"
-            },
-            stats.distance_km,
-            stats.critic_seconds + stats.policy_seconds + stats.global_refresh_seconds
-        ));
-        {
-            let mut g = lock(&shared.gauges);
-            g.env_steps_per_second = frames as f64 / collect_seconds.max(1e-9);
-            g.last = Some(stats);
-        }
-        shared.iteration.store(iterations as u64, Ordering::Relaxed);
-        if *stop.borrow() {
-            tracing::info!("stopping after finishing iteration {iterations}");
-            if checkpointed {
-                tracing::info!(
-                    "the checkpoint of iteration {iterations} (policy version {}) is on disk; `magail learner --resume` continues from it",
-                    state.version
-                );
-            } else {
-                checkpoint_now(state, topts.run_dir.clone(), keep).await?;
-            }
-            return Ok(ServiceOutcome::Interrupted { iterations });
-        }
-        if iterations < gcfg.iterations {
-            publish(&shared, Arc::new(state.policy.clone()), state.version)
-                .instrument(span)
-                .await?;
-        } else {
-            *lock(&shared.policy) = Some((state.version, Arc::new(state.policy.clone())));
-            shared.version.store(state.version, Ordering::Release);
-        }
-    }
-    // Actors are done: say goodbye first, so the final evaluation has the cores to itself.
-    shared.take_batch();
-    shared.broadcast.send_modify(|b| {
-        b.goodbye = Some((
-            GoodbyeReason::TrainingFinished,
-            format!("training finished after {iterations} iterations"),
-        ));
-    });
-    tracing::info!("training finished after {iterations} iterations; evaluating on held-out seeds");
-    shared.set_phase(Phase::Evaluating);
-    let policy = state.policy;
-    let pool = Arc::clone(&shared.train_pool);
-    let summary = blocking_or_stop(&mut stop, move || {
-        pool.install(|| {
-            let (eval, episodes) = evaluate_episodes(
-                &variant_name(&topts),
-                Agent::Policy(&policy),
-                &setup.cfg.sim,
-                &setup.track,
-                &setup.seeds,
-                &setup.reference,
-            )?;
-            write_atomic(
-                &topts.run_dir.join("eval-frames.csv"),
-                write_frames_csv(&episodes).as_bytes(),
-            )?;
-            finish(&setup, &topts, bc, iterations, eval)
-        })
-    })
-    .await?;
-    let Some(summary) = summary else {
-        tracing::info!(
-            "stopped during the final evaluation; the checkpoint of iteration {iterations} is on disk"
-        );
-        return Ok(ServiceOutcome::Interrupted { iterations });
-    };
-    let summary = summary?;
-    shared.set_phase(Phase::Finished);
-    tracing::info!(
-        "wrote {} ({} episodes, {:.1}s in all)",
-        shared.run_dir.join("eval.json").display(),
-        summary.eval.episodes,
-        summary.seconds
-    );
-    Ok(ServiceOutcome::Finished(Box::new(summary)))
 }
 
 /// Where a run directory's files are (for callers that print them).
