@@ -1,5 +1,6 @@
 //! `magail`: the one user-facing binary of the MA-GAIL training service.
 
+mod args;
 mod bench;
 mod config;
 mod demos;

@@ -6,13 +6,12 @@
 //! on Ctrl-C / SIGTERM. The children get a per-launch random auth token through the
 //! environment (`MAGAIL_TOKEN`), never on a command line.
 
+use crate::args::{ConfigArgs, MethodArgs};
 use anyhow::{Context, Result, anyhow, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use magail_actor::client::{self, ActorExit, ActorMetrics, ActorOptions};
 use magail_actor::metrics_http;
-use magail_learner::config::{Algo, ObsChoice};
 use magail_learner::service::{self, ServiceOptions, ServiceOutcome};
-use magail_learner::train::TrainOptions;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::Stdio;
@@ -52,21 +51,12 @@ fn follow_launch_parent() -> Result<()> {
     Ok(())
 }
 
-fn parse_algo(s: &str) -> Result<Algo, String> {
-    s.parse()
-}
-
 #[derive(Debug, clap::Args)]
 pub struct LearnerArgs {
-    /// Algorithm: gail-gru, info-gail or ma-gail.
-    #[arg(long, default_value = "ma-gail", value_parser = parse_algo)]
-    pub algo: Algo,
-    /// Configuration preset (`tiny`, `quick`, `paper`).
-    #[arg(long, default_value = "quick")]
-    pub preset: String,
-    /// TOML file overriding preset values.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub method: MethodArgs,
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// Run directory (config, demos, checkpoints, metrics.jsonl, eval.json).
     #[arg(long, default_value = "runs/learner")]
     pub run_dir: PathBuf,
@@ -79,12 +69,6 @@ pub struct LearnerArgs {
     /// Shared token required from actors and evaluators (or set MAGAIL_TOKEN).
     #[arg(long)]
     pub auth_token: Option<String>,
-    /// Base seed (demos, initialisation, evaluation).
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// GAIL iterations (overrides the config).
-    #[arg(long)]
-    pub iterations: Option<usize>,
     /// Train on this demo file instead of generating demonstrations.
     #[arg(long)]
     pub demos: Option<PathBuf>,
@@ -121,14 +105,6 @@ pub struct LearnerArgs {
     /// Evaluations running at once; more are refused with RESOURCE_EXHAUSTED.
     #[arg(long, default_value_t = 1)]
     pub eval_concurrency: usize,
-    /// Observation: `features`, or `camera` (actors encode the raster with the frozen trunk
-    /// the snapshots carry).
-    #[arg(long, value_parser = parse_obs)]
-    pub obs: Option<ObsChoice>,
-}
-
-fn parse_obs(s: &str) -> Result<ObsChoice, String> {
-    s.parse()
 }
 
 #[derive(Debug, clap::Args)]
@@ -169,24 +145,13 @@ pub struct LaunchArgs {
     /// Run directory; everything the job writes goes under it.
     #[arg(long, default_value = "runs/launch")]
     pub run_dir: PathBuf,
-    /// Configuration preset (`tiny`, `quick`, `paper`).
-    #[arg(long, default_value = "quick")]
-    pub preset: String,
-    /// TOML file overriding preset values.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
+    #[command(flatten)]
+    pub method: MethodArgs,
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// Number of actor processes.
     #[arg(long, default_value_t = 2)]
     pub actors: usize,
-    /// Base seed of the run.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Algorithm: gail-gru, info-gail or ma-gail.
-    #[arg(long, default_value = "ma-gail", value_parser = parse_algo)]
-    pub algo: Algo,
-    /// GAIL iterations (overrides the config).
-    #[arg(long)]
-    pub iterations: Option<usize>,
     /// Episodes each actor steps in lockstep (default: the GAIL batch split evenly over the
     /// actors, so each iteration's batch is one lockstep round per actor).
     #[arg(long)]
@@ -199,9 +164,6 @@ pub struct LaunchArgs {
     /// fresh actors join it. Pass the same preset, config, seed and iterations as before.
     #[arg(long)]
     pub resume: bool,
-    /// Observation: `features` or `camera` (passed to the learner).
-    #[arg(long, value_parser = parse_obs)]
-    pub obs: Option<ObsChoice>,
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -251,25 +213,9 @@ fn say(line: &str) {
 
 pub fn learner(args: LearnerArgs) -> Result<()> {
     follow_launch_parent()?;
-    let mut cfg = crate::config::load(&args.preset, args.config.as_deref())?;
-    if let Some(seed) = args.seed {
-        cfg.seed = seed;
-    }
-    if let Some(obs) = args.obs {
-        cfg = cfg.with_obs(obs, &args.preset);
-    }
-    if let Some(n) = args.iterations {
-        cfg.gail.iterations = n;
-    }
-    let train = TrainOptions {
-        algo: args.algo,
-        run_dir: args.run_dir.clone(),
-        demos: args.demos,
-        no_reward_aug: false,
-        no_local_memory: false,
-        no_global_memory: false,
-        resume: args.resume,
-    };
+    let cfg = args.config.load()?;
+    let mut train = crate::train::train_options(&args.method, args.demos, args.resume);
+    train.run_dir = args.run_dir.clone();
     let mut opts = ServiceOptions::new(train, args.listen);
     opts.metrics_addr = args.metrics_addr;
     opts.auth_token = token(args.auth_token);
@@ -293,7 +239,12 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
     }
     opts.serve_after_training = Duration::from_secs(args.serve_after_training);
     if args.check {
-        return check_learner(&cfg, &opts, &args.preset, args.config.as_deref());
+        return check_learner(
+            &cfg,
+            &opts,
+            &args.config.preset,
+            args.config.config.as_deref(),
+        );
     }
     let rt = runtime()?;
     let outcome = rt.block_on(async {
@@ -550,8 +501,9 @@ pub fn launch(args: LaunchArgs, log: &str) -> Result<()> {
         bail!("--actors must be at least 1: the learner trains only on actors' episodes");
     }
     // Fail on a bad config here, before any process starts.
-    let cfg = crate::config::load(&args.preset, args.config.as_deref())?;
-    let iterations = args.iterations.unwrap_or(cfg.gail.iterations);
+    let cfg = args.config.load()?;
+    let iterations = cfg.gail.iterations;
+    let seed = cfg.seed;
     let lockstep = match args.lockstep {
         Some(0) => bail!("--lockstep must be at least 1"),
         Some(n) => n,
@@ -567,6 +519,7 @@ pub fn launch(args: LaunchArgs, log: &str) -> Result<()> {
         exe,
         iterations,
         lockstep,
+        seed,
     ));
     rt.shutdown_timeout(Duration::from_secs(2));
     r
@@ -578,6 +531,7 @@ async fn launch_async(
     exe: PathBuf,
     iterations: usize,
     lockstep: usize,
+    seed: u64,
 ) -> Result<()> {
     let started = Instant::now();
     let token = launch_token();
@@ -592,34 +546,17 @@ async fn launch_async(
         "--log".into(),
         log.clone(),
         "learner".into(),
-        "--algo".into(),
-        args.algo.name().into(),
-        "--preset".into(),
-        args.preset.clone(),
         "--run-dir".into(),
         args.run_dir.display().to_string(),
         "--listen".into(),
         "127.0.0.1:0".into(),
         "--metrics-addr".into(),
         args.metrics_addr.to_string(),
-        "--seed".into(),
-        args.seed.to_string(),
     ];
-    if let Some(c) = &args.config {
-        largs.extend(["--config".into(), c.display().to_string()]);
-    }
-    if let Some(n) = args.iterations {
-        largs.extend(["--iterations".into(), n.to_string()]);
-    }
+    largs.extend(args.method.to_flags());
+    largs.extend(args.config.to_flags());
     if args.resume {
         largs.push("--resume".into());
-    }
-    if let Some(o) = args.obs {
-        let name = match o {
-            ObsChoice::Features => "features",
-            ObsChoice::Camera => "camera",
-        };
-        largs.extend(["--obs".into(), name.into()]);
     }
     let (lines_tx, mut lines_rx) = tokio::sync::mpsc::unbounded_channel();
     let mut learner = spawn_child(&exe, &largs, "learner", &token, &bar, Some(lines_tx))?;
@@ -665,7 +602,7 @@ async fn launch_async(
             "--give-up-after".into(),
             "60".into(),
             "--seed".into(),
-            (args.seed ^ (k as u64) << 32).to_string(),
+            (seed ^ (k as u64) << 32).to_string(),
         ]
     };
     let mut actors: Vec<Proc> = Vec::with_capacity(args.actors);

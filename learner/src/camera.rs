@@ -9,7 +9,7 @@
 
 use crate::config::CameraConfig;
 use crate::data::{ExpertData, ExpertEpisode, shuffle};
-use crate::train::TrainError;
+use crate::error::TrainError;
 use magail_model::layers::{Act, Mlp};
 use magail_model::optim::{Adam, clip_grad_norm};
 use magail_model::params::{Module, ModuleExt, Param, visit_child, visit_child_mut};

@@ -273,6 +273,16 @@ pub enum ObsChoice {
     Camera,
 }
 
+impl ObsChoice {
+    /// The name the command line and `FromStr` use.
+    pub fn name(self) -> &'static str {
+        match self {
+            ObsChoice::Features => "features",
+            ObsChoice::Camera => "camera",
+        }
+    }
+}
+
 impl std::str::FromStr for ObsChoice {
     type Err = String;
     fn from_str(s: &str) -> Result<ObsChoice, String> {

@@ -15,6 +15,7 @@ pub mod cg;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
+pub mod error;
 pub mod eval;
 pub mod gae;
 pub mod gail;

@@ -18,48 +18,21 @@ use crate::eval::{
     EvalReport, eval_seeds, evaluate_episodes, expert_frames, score, write_frames_csv,
 };
 use crate::gail::{GailState, IterationStats, gail_update, rollout_options, train_seeds};
-use magail_actor::{Agent, RolloutError, Trajectory, rollout_parallel};
+use magail_actor::{Agent, Trajectory, rollout_parallel};
 use magail_model::ModuleExt;
 use magail_model::baselines::{EmConfig, MixtureRegression, StaticGaussian};
 use magail_model::nets::Policy;
 use magail_model::normalizer::Normalizer;
 use magail_model::snapshot::Snapshot;
 use magail_sim::Style;
-use magail_sim::demo::{DemoError, DemoSet, generate};
+use magail_sim::demo::{DemoSet, generate};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
-use thiserror::Error;
 
-#[derive(Debug, Error)]
-pub enum TrainError {
-    #[error("invalid configuration: {0}")]
-    Config(String),
-    #[error(transparent)]
-    Demo(#[from] DemoError),
-    #[error(transparent)]
-    Sim(#[from] magail_sim::SimError),
-    #[error(transparent)]
-    Rollout(#[from] RolloutError),
-    #[error("{path}: {source}")]
-    Io {
-        path: String,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("fitting {what} failed: {why}")]
-    Fit { what: &'static str, why: String },
-    #[error("checkpoint: {0}")]
-    Checkpoint(String),
-    #[error(
-        "training was stopped after {iterations} iterations; `--resume` continues from the checkpoint"
-    )]
-    Interrupted { iterations: usize },
-    #[error("demo file {path} was recorded with another simulator config than this run's")]
-    DemoMismatch { path: String },
-}
+pub use crate::error::TrainError;
 
 /// What to train and where.
 #[derive(Clone, Debug)]

@@ -576,7 +576,7 @@ impl Env {
         let nb =
             self.traffic
                 .neighbours_of(t, self.proj.s, self.car_params.length / 2.0, self.lane);
-        let range = crate::obs::SENSOR_RANGE;
+        let range = crate::track::SENSOR_RANGE;
         let (gap, rel) = match nb.leader {
             Some((j, gap)) if gap < range => (gap, self.traffic.cars[j].v - self.car.vx),
             _ => (range, 0.0),

@@ -29,7 +29,7 @@ use crate::track::wrap_angle;
 pub const N_FEATURES: usize = 73;
 pub const RANGE_FINDERS: usize = 19;
 pub const OPPONENT_SECTORS: usize = 36;
-pub const SENSOR_RANGE: f64 = 200.0;
+pub use crate::track::SENSOR_RANGE;
 
 /// Named groups of the features vector: `(name, first index, count)`.
 pub const FEATURE_GROUPS: [(&str, usize, usize); 11] = [

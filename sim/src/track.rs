@@ -12,6 +12,10 @@ use crate::error::SimError;
 use crate::rng::Rng;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
+/// Reach of every range sensor (track-edge range finders, car distances, opponent sectors),
+/// in metres; a sensor that sees nothing within it reads this value.
+pub const SENSOR_RANGE: f64 = 200.0;
+
 /// One straight or arc piece of the centre line.
 #[derive(Clone, Debug)]
 pub struct Segment {
