@@ -184,3 +184,93 @@ fn train_tiny_writes_the_run_directory_and_reports() {
         "{t}"
     );
 }
+
+/// Output that goes to a pipe or a file is plain text: no colour, no progress-bar escapes
+/// (`magail eval … | tee f` must write a readable file).
+#[test]
+fn piped_output_has_no_escape_codes() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = magail(
+        &[
+            "train",
+            "--algo",
+            "bc",
+            "--preset",
+            "tiny",
+            "--run-dir",
+            "run",
+        ],
+        dir.path(),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let t = text(&out);
+    assert!(
+        t.contains("behavioural cloning"),
+        "the log reached the pipe: {t}"
+    );
+    assert!(
+        !t.contains('\u{1b}'),
+        "an escape sequence in piped output: {:?}",
+        t.lines().find(|l| l.contains('\u{1b}'))
+    );
+}
+
+/// CI runs the README's test command, verbatim (.ci/run checks this too, before running it).
+#[test]
+fn ci_runs_the_readme_test_command() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let readme = std::fs::read_to_string(root.join("README.md")).expect("README.md");
+    let block: Vec<&str> = readme
+        .split("```sh\n")
+        .nth(1)
+        .and_then(|b| b.split("```").next())
+        .expect("the README starts with a sh block")
+        .lines()
+        .collect();
+    assert!(
+        block[0].starts_with("cargo run --release -p magail -- launch"),
+        "{block:?}"
+    );
+    let test_command = block[1].split('#').next().unwrap_or_default().trim();
+    let ci = std::fs::read_to_string(root.join(".ci/run")).expect(".ci/run");
+    assert!(
+        ci.contains(&format!("test_command='{test_command}'")),
+        ".ci/run does not run the README's test command {test_command:?}"
+    );
+    assert!(
+        root.join(test_command.trim_start_matches("bash "))
+            .is_file()
+    );
+}
+
+/// Every method leaves a snapshot `magail eval --run` can load, the SG and MR baselines too.
+#[test]
+fn eval_loads_the_baselines_from_their_run_directories() {
+    let dir = tempfile::tempdir().expect("tmp");
+    for algo in ["sg", "mr"] {
+        let out = magail(
+            &[
+                "train",
+                "--algo",
+                algo,
+                "--preset",
+                "tiny",
+                "--run-dir",
+                algo,
+            ],
+            dir.path(),
+        );
+        assert!(out.status.success(), "{algo}: {}", text(&out));
+        let out = magail(
+            &["eval", "--run", algo, "--episodes", "2", "--json", "e.json"],
+            dir.path(),
+        );
+        let t = text(&out);
+        assert!(out.status.success(), "{algo}: {t}");
+        assert!(t.contains("distance"), "{algo}: {t}");
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join("e.json")).expect("json"))
+                .expect("eval json");
+        assert_eq!(v["policy"]["episodes"], 2, "{algo}: {v}");
+    }
+}

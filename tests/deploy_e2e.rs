@@ -707,14 +707,11 @@ const PROMETHEUS: &str = "/usr/bin/prometheus";
 #[test]
 fn a_real_prometheus_scrapes_a_running_learner() {
     if !Path::new(PROMETHEUS).is_file() {
-        let how = "install Debian's package: apt-get install --no-install-recommends prometheus \
-                   (.ci/validate-deploy does)";
-        if std::env::var("CI").is_ok_and(|v| v == "true") {
-            panic!(
-                "CI: {PROMETHEUS} is missing; .ci/run must install it before cargo test ({how})"
-            );
-        }
-        panic!("{PROMETHEUS} is missing: this test runs a real Prometheus server; {how}");
+        panic!(
+            "{PROMETHEUS} is missing: this test runs a real Prometheus server. Run the tests \
+             with `bash scripts/test.sh` (the README's test command), which installs Debian's \
+             package, or install it yourself: apt-get install --no-install-recommends prometheus"
+        );
     }
     let dir = tempfile::tempdir().unwrap();
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_magail"));

@@ -1,9 +1,10 @@
 //! `magail eval`: the evaluation protocol of DESIGN.md §7 on a checkpoint or run directory.
 
 use anyhow::{Context, Result, anyhow, bail};
-use magail_actor::Agent;
 use magail_learner::config::TrainConfig;
-use magail_learner::eval::{SCENARIOS, eval_seeds, evaluate, expert_frames, scenario, score};
+use magail_learner::eval::{
+    LoadedAgent, SCENARIOS, eval_seeds, evaluate, expert_frames, scenario, score,
+};
 use magail_model::snapshot::Snapshot;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -159,22 +160,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let bytes = std::fs::read(&ckpt).with_context(|| format!("cannot read {}", ckpt.display()))?;
     let snap = Snapshot::from_bytes(&bytes)
         .with_context(|| format!("{} is not a valid checkpoint", ckpt.display()))?;
-    let policy = snap
-        .load_policy::<f64>()
-        .with_context(|| format!("{}: cannot load the policy", ckpt.display()))?;
+    let model = LoadedAgent::from_snapshot(&snap)
+        .with_context(|| format!("{}: cannot load its {}", ckpt.display(), snap.kind))?;
     let track = Arc::new(sim.build_track()?);
     let seeds = eval_seeds(args.seed, args.episodes);
-    tracing::info!(checkpoint = %ckpt.display(), scenario = %args.scenario, episodes = args.episodes, "evaluating policy version {}", snap.version);
+    tracing::info!(checkpoint = %ckpt.display(), scenario = %args.scenario, episodes = args.episodes, "evaluating {} version {}", snap.kind, snap.version);
     let reference = expert_frames(&sim, &track, &seeds)?;
     let name = format!("v{}", snap.version);
-    let report = evaluate(
-        &name,
-        Agent::Policy(&policy),
-        &sim,
-        &track,
-        &seeds,
-        &reference,
-    )?;
+    let report = evaluate(&name, model.agent(), &sim, &track, &seeds, &reference)?;
     let experts = score("experts", &reference, &reference);
     println!(
         "scenario {} ({}), {} episodes, checkpoint {}",

@@ -10,6 +10,7 @@ mod load;
 mod pipeline;
 mod report;
 mod service;
+mod term;
 mod train;
 
 use anyhow::Result;
@@ -62,7 +63,8 @@ fn main() -> std::process::ExitCode {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .with_writer(term::log_writer)
+        .with_ansi(term::colour())
         // A child of `launch` outlives a killed launcher (it then checkpoints and exits) with
         // its stderr a broken pipe: losing log lines is fine, a panic in the logger is not.
         .log_internal_errors(false)

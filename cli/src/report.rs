@@ -403,7 +403,7 @@ fn train_or_reuse(
             }
         }
     }
-    let bar = crate::train::progress_bar();
+    let bar = crate::term::Bar::new();
     train(
         cfg.clone(),
         &opts,
@@ -411,7 +411,7 @@ fn train_or_reuse(
     )
     .map_err(|e| anyhow!(e))
     .with_context(|| format!("training {}", m.label))?;
-    bar.finish_and_clear();
+    drop(bar);
     let mut r = load_finished(m, &dir, &expected).map_err(|why| {
         anyhow!(
             "{} was just trained but its run directory cannot be read back: {why}",

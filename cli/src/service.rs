@@ -8,7 +8,7 @@
 
 use crate::args::{ConfigArgs, MethodArgs};
 use anyhow::{Context, Result, anyhow, bail};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use magail_actor::client::{self, ActorExit, ActorMetrics, ActorOptions};
 use magail_actor::metrics_http;
 use magail_learner::service::{self, ServiceOptions, ServiceOutcome};
@@ -535,13 +535,10 @@ async fn launch_async(
 ) -> Result<()> {
     let started = Instant::now();
     let token = launch_token();
-    let bar = ProgressBar::new(iterations as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} ({elapsed})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    bar.set_message("starting the learner");
+    // Dropped (cleared) when launch returns; `bar` draws it.
+    let shown = crate::term::Bar::new();
+    shown.stage("starting the learner", iterations as u64);
+    let bar = shown.handle().clone();
     let mut largs: Vec<String> = vec![
         "--log".into(),
         log.clone(),
@@ -711,17 +708,23 @@ async fn poll_status(url: String, token: String, bar: ProgressBar) {
             Ok(s) => {
                 let s = s.into_inner();
                 let counters = s.counters.clone().unwrap_or_default();
-                bar.set_position(s.iteration);
-                bar.set_message(format!(
-                    "{:?}: v{} {} actors, batch {}/{}, {} accepted {} stale",
-                    s.phase(),
-                    s.policy_version,
-                    s.connected_actors,
-                    s.batch_episodes_held,
-                    s.batch_episodes_needed,
-                    counters.accepted,
-                    counters.stale
-                ));
+                if !s.stage.is_empty() {
+                    crate::term::restage(&bar, &s.stage, s.stage_total);
+                    bar.set_position(s.stage_done);
+                }
+                bar.set_message(if s.phase() == magail_proto::v1::Phase::Pretraining {
+                    String::new()
+                } else {
+                    format!(
+                        "v{}, {} actors, batch {}/{}, {} accepted, {} stale",
+                        s.policy_version,
+                        s.connected_actors,
+                        s.batch_episodes_held,
+                        s.batch_episodes_needed,
+                        counters.accepted,
+                        counters.stale
+                    )
+                });
             }
             Err(_) => client = None,
         }

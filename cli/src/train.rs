@@ -1,8 +1,8 @@
 //! `magail train`: one algorithm in a single process, with in-process actors.
 
 use crate::args::{ConfigArgs, MethodArgs};
+use crate::term::Bar;
 use anyhow::{Result, anyhow};
-use indicatif::{ProgressBar, ProgressStyle};
 use magail_learner::train::{Progress, TrainOptions, TrainSummary, describe_iteration, train};
 use std::path::PathBuf;
 
@@ -45,32 +45,35 @@ pub fn run(args: TrainArgs) -> Result<()> {
         .unwrap_or_else(|| PathBuf::from("runs").join(&variant));
     let preset = &args.config.preset;
     tracing::info!(algo = %variant, preset = %preset, run_dir = %opts.run_dir.display(), "training {variant}");
-    let bar = progress_bar();
+    let bar = Bar::new();
     let summary =
         train(cfg, &opts, &mut progress_logger(&variant, &bar)).map_err(|e| anyhow!(e))?;
-    bar.finish_and_clear();
+    drop(bar);
     print_summary(&summary);
     println!("run directory: {}", opts.run_dir.display());
     Ok(())
 }
 
-/// The progress bar of a training run.
-pub fn progress_bar() -> ProgressBar {
-    let bar = ProgressBar::new(1);
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} {msg} [{bar:30}] {pos}/{len} ({elapsed})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    bar
-}
-
-/// Shows training progress on `bar` and logs every BC epoch and GAIL iteration.
-pub fn progress_logger<'a>(variant: &'a str, bar: &'a ProgressBar) -> impl FnMut(Progress) + 'a {
+/// Shows training progress on `bar` (one stage at a time: BC by minibatch, GAIL by
+/// iteration, each with its ETA) and logs every stage, BC epoch and GAIL iteration above it.
+pub fn progress_logger<'a>(variant: &'a str, bar: &'a Bar) -> impl FnMut(Progress) + 'a {
     move |p| match p {
         Progress::Stage(s) => {
-            bar.set_message(s.to_string());
+            bar.stage(s, 1);
             tracing::info!("{variant}: {s}");
+        }
+        Progress::BcStep {
+            epoch,
+            epochs,
+            step,
+            steps,
+        } => {
+            bar.stage("behavioural cloning", (epochs * steps) as u64);
+            bar.handle().set_position((epoch * steps + step) as u64);
+            if step == 0 {
+                bar.handle()
+                    .set_message(format!("epoch {}/{epochs}", epoch + 1));
+            }
         }
         Progress::BcEpoch {
             epoch,
@@ -78,20 +81,21 @@ pub fn progress_logger<'a>(variant: &'a str, bar: &'a ProgressBar) -> impl FnMut
             train_nll,
             val_nll,
         } => {
-            bar.set_length(epochs as u64);
-            bar.set_position(epoch as u64 + 1);
-            bar.set_message(format!("BC nll train {train_nll:.3} val {val_nll:.3}"));
+            bar.handle().set_message(format!(
+                "epoch {}/{epochs} done: NLL train {train_nll:.3}, validation {val_nll:.3}",
+                epoch + 1
+            ));
             tracing::info!(
                 "{variant}: BC epoch {}/{epochs}: NLL train {train_nll:.3}, validation {val_nll:.3}",
                 epoch + 1
             );
         }
         Progress::Iteration { stats, of } => {
-            bar.set_length(of as u64);
-            bar.set_position(stats.iteration as u64 + 1);
-            bar.set_message(format!(
-                "GAIL critic {:.4} KL {:.4} gain {:.4} dist {:.2} km",
-                stats.critic_loss, stats.trpo.kl, stats.trpo.surrogate_gain, stats.distance_km
+            bar.stage("GAIL iterations", of as u64);
+            bar.handle().set_position(stats.iteration as u64 + 1);
+            bar.handle().set_message(format!(
+                "KL {:.4}, {:.2} km, {:.1} off-road frames",
+                stats.trpo.kl, stats.distance_km, stats.offroad_frames
             ));
             tracing::info!("{variant}: {}", describe_iteration(&stats, of));
         }

@@ -168,12 +168,31 @@ pub fn refit_log_std(
 
 /// Trains `policy` to maximise the likelihood of the expert actions; keeps the parameters of
 /// the epoch with the best validation loss. InfoGAIL policies get a random code per episode.
+/// What behavioural cloning reports as it goes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum BcEvent {
+    /// Minibatch `step` of `steps` of epoch `epoch` (of at most `epochs`) is about to run.
+    Minibatch {
+        epoch: usize,
+        epochs: usize,
+        step: usize,
+        steps: usize,
+    },
+    /// Epoch `epoch` ended with these mean negative log-likelihoods.
+    Epoch {
+        epoch: usize,
+        epochs: usize,
+        train_nll: f64,
+        val_nll: f64,
+    },
+}
+
 pub fn behavioural_cloning(
     policy: &mut Policy<f64>,
     data: &ExpertData,
     cfg: &BcConfig,
     seed: u64,
-    mut on_epoch: impl FnMut(usize, f64, f64),
+    mut on_event: impl FnMut(BcEvent),
 ) -> BcReport {
     let started = std::time::Instant::now();
     let (train, val) = data.split(cfg.val_fraction, seed);
@@ -208,7 +227,14 @@ pub fn behavioural_cloning(
         } else {
             episode_batches(data, &order, cfg.batch_episodes, code_dim, &mut rng).collect()
         };
-        for (sb, act) in minibatches {
+        let steps = minibatches.len();
+        for (step, (sb, act)) in minibatches.into_iter().enumerate() {
+            on_event(BcEvent::Minibatch {
+                epoch,
+                epochs: cfg.epochs,
+                step,
+                steps,
+            });
             let (loss, mut grad) = match (global, &mut *policy) {
                 (true, Policy::Magail(p)) => {
                     // Train the global write controller too: rebuild M^G with gradient over a
@@ -245,7 +271,12 @@ pub fn behavioural_cloning(
         report.train_nll.push(train_nll);
         report.val_nll.push(val_nll);
         report.epochs = epoch + 1;
-        on_epoch(epoch, train_nll, val_nll);
+        on_event(BcEvent::Epoch {
+            epoch,
+            epochs: cfg.epochs,
+            train_nll,
+            val_nll,
+        });
         if val_nll < best.0 {
             best = (val_nll, policy.flat_params(), epoch);
         } else if epoch >= best.2 + cfg.patience {
@@ -370,7 +401,7 @@ mod tests {
             grad_clip: 10.0,
             refit_log_std: true,
         };
-        let report = behavioural_cloning(&mut policy, &data, &bc, 3, |_, _, _| {});
+        let report = behavioural_cloning(&mut policy, &data, &bc, 3, |_| {});
         let best = report.val_nll[report.best_epoch];
         assert!(
             best < report.val_nll[0] - 3.0,

@@ -10,6 +10,36 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+/// Whatever a snapshot holds, ready to act: a neural policy, or the SG or MR baseline.
+#[derive(Debug)]
+pub enum LoadedAgent {
+    Policy(Box<magail_model::Policy<f64>>),
+    StaticGaussian(magail_model::baselines::StaticGaussian),
+    Mixture(Box<magail_model::baselines::MixtureRegression>),
+}
+
+impl LoadedAgent {
+    /// Loads the model a snapshot describes, by its kind.
+    pub fn from_snapshot(
+        snap: &magail_model::snapshot::Snapshot,
+    ) -> Result<LoadedAgent, magail_model::snapshot::SnapshotError> {
+        use magail_model::snapshot::{KIND_MR, KIND_SG};
+        Ok(match snap.kind.as_str() {
+            KIND_SG => LoadedAgent::StaticGaussian(snap.load_static_gaussian()?),
+            KIND_MR => LoadedAgent::Mixture(Box::new(snap.load_mixture()?)),
+            _ => LoadedAgent::Policy(Box::new(snap.load_policy()?)),
+        })
+    }
+
+    pub fn agent(&self) -> Agent<'_, f64> {
+        match self {
+            LoadedAgent::Policy(p) => Agent::Policy(p),
+            LoadedAgent::StaticGaussian(sg) => Agent::StaticGaussian(sg),
+            LoadedAgent::Mixture(mr) => Agent::Mixture(mr),
+        }
+    }
+}
+
 /// The evaluation of one agent.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EvalReport {

@@ -10,7 +10,7 @@
 //! RUN_DIR/eval-frames.csv  every frame of that evaluation: action chosen and what it led to
 //! ```
 
-use crate::bc::{BcReport, behavioural_cloning};
+use crate::bc::{BcEvent, BcReport, behavioural_cloning};
 use crate::config::{Algo, TrainConfig};
 use crate::data::ExpertData;
 use crate::eval::EvalEpisode;
@@ -53,6 +53,14 @@ pub struct TrainOptions {
 #[derive(Clone, Debug)]
 pub enum Progress {
     Stage(&'static str),
+    /// Minibatch `step` of `steps` in BC epoch `epoch` (of at most `epochs`: early stopping
+    /// may end it sooner) is about to run.
+    BcStep {
+        epoch: usize,
+        epochs: usize,
+        step: usize,
+        steps: usize,
+    },
     BcEpoch {
         epoch: usize,
         epochs: usize,
@@ -246,21 +254,32 @@ pub fn pretrain(
     let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut rng);
     policy.rebuild_global(&gobs, n);
     progress(Progress::Stage("behavioural cloning"));
-    let epochs = cfg.bc.epochs;
-    let report = behavioural_cloning(
-        &mut policy,
-        data,
-        &cfg.bc,
-        cfg.seed,
-        |epoch, train_nll, val_nll| {
-            progress(Progress::BcEpoch {
+    let report = behavioural_cloning(&mut policy, data, &cfg.bc, cfg.seed, |e| {
+        progress(match e {
+            BcEvent::Minibatch {
+                epoch,
+                epochs,
+                step,
+                steps,
+            } => Progress::BcStep {
+                epoch,
+                epochs,
+                step,
+                steps,
+            },
+            BcEvent::Epoch {
                 epoch,
                 epochs,
                 train_nll,
                 val_nll,
-            })
-        },
-    );
+            } => Progress::BcEpoch {
+                epoch,
+                epochs,
+                train_nll,
+                val_nll,
+            },
+        })
+    });
     write_atomic(
         &run_dir.join("bc.json"),
         &serde_json::to_vec_pretty(&report).unwrap_or_default(),
@@ -417,8 +436,7 @@ pub fn run(
                     what: "SG",
                     why: e.to_string(),
                 })?;
-            let model = serde_json::json!({ "mean": sg.mean.as_slice(), "cov": sg.cov.as_slice() });
-            write_atomic(&dir.join("sg.json"), model.to_string().as_bytes())?;
+            save_snapshot(dir, &Snapshot::from_static_gaussian(&sg, &cfg.model, 0))?;
             progress(Progress::Stage("evaluating"));
             (None, 0, evaluate(Agent::StaticGaussian(&sg))?)
         }
@@ -443,6 +461,7 @@ pub fn run(
                 what: "MR",
                 why: e.to_string(),
             })?;
+            save_snapshot(dir, &Snapshot::from_mixture(&mr, &cfg.model, 0))?;
             progress(Progress::Stage("evaluating"));
             (None, 0, evaluate(Agent::Mixture(&mr))?)
         }
@@ -481,6 +500,19 @@ pub fn run(
     )?;
     let summary = finish(&setup, opts, bc, iterations, eval)?;
     Ok(Outcome::Finished(Box::new(summary)))
+}
+
+/// The result of a method without GAIL iterations (SG, MR, BC) as `checkpoints/ckpt-000000`:
+/// the snapshot `magail eval --run` loads.
+fn save_snapshot(dir: &Path, snap: &Snapshot) -> Result<(), TrainError> {
+    let bytes = snap.to_bytes().map_err(|e| TrainError::Fit {
+        what: "snapshot",
+        why: e.to_string(),
+    })?;
+    write_atomic(
+        &dir.join("checkpoints").join("ckpt-000000.safetensors"),
+        &bytes,
+    )
 }
 
 /// The held-out evaluation of `agent` on the run's seeds, against the experts' frames there.

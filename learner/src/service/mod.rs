@@ -63,7 +63,7 @@ use crate::train::{
     Outcome, Progress, RolloutSource, Setup, TrainError, TrainOptions, TrainSummary,
     describe_iteration,
 };
-use state::{Broadcast, Published, Shared, lock};
+use state::{Broadcast, Published, Shared, StageProgress, lock};
 
 #[derive(Debug, Error)]
 pub enum ServiceError {
@@ -342,6 +342,7 @@ pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner
         rejection_log: Default::default(),
         counters: Default::default(),
         gauges: Default::default(),
+        stage: Default::default(),
         cfg: resolved,
     });
     Ok(BoundLearner {
@@ -503,8 +504,24 @@ impl BoundLearner {
 /// The service's progress sink: stages and BC epochs as log lines; each iteration as the
 /// training loop's one-line description, plus the gauges `/metrics` and Status report.
 fn log_progress(shared: &Shared, p: Progress) {
+    let stage = |name, done: usize, total: usize| {
+        *lock(&shared.stage) = StageProgress {
+            name,
+            done: done as u64,
+            total: total as u64,
+        }
+    };
     match p {
-        Progress::Stage(s) => tracing::info!("{s}"),
+        Progress::Stage(s) => {
+            stage(s, 0, 0);
+            tracing::info!("{s}");
+        }
+        Progress::BcStep {
+            epoch,
+            epochs,
+            step,
+            steps,
+        } => stage("behavioural cloning", epoch * steps + step, epochs * steps),
         Progress::BcEpoch {
             epoch,
             epochs,
@@ -515,6 +532,7 @@ fn log_progress(shared: &Shared, p: Progress) {
             epoch + 1
         ),
         Progress::Iteration { stats, of } => {
+            stage("GAIL iterations", stats.iteration + 1, of);
             tracing::info!("{}", describe_iteration(&stats, of));
             let frames = stats.episodes as f64 * stats.mean_episode_frames;
             shared
@@ -603,6 +621,11 @@ impl RolloutSource for RemoteActors {
         let shared = &self.shared;
         let version = state.version;
         let policy = Arc::new(state.policy.clone());
+        *lock(&shared.stage) = StageProgress {
+            name: "GAIL iterations",
+            done: state.iteration as u64,
+            total: shared.cfg.gail.iterations as u64,
+        };
         shared
             .iteration
             .store(state.iteration as u64, Ordering::Relaxed);

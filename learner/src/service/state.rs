@@ -27,6 +27,14 @@ pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
+/// The stage in progress and how far it is (steps done of total; 0 of 0 when uncounted).
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct StageProgress {
+    pub name: &'static str,
+    pub done: u64,
+    pub total: u64,
+}
+
 /// One snapshot as published: its chunks share one buffer.
 #[derive(Debug)]
 pub(crate) struct Published {
@@ -140,6 +148,8 @@ pub(crate) struct Counters {
 #[derive(Debug)]
 pub(crate) struct Shared {
     pub cfg: TrainConfig,
+    /// What Status reports as the stage in progress.
+    pub stage: Mutex<StageProgress>,
     pub run_dir: PathBuf,
     pub instance: String,
     pub started: Instant,
@@ -373,6 +383,7 @@ impl Shared {
             v
         };
         let (held, needed) = self.batch_len();
+        let stage = *lock(&self.stage);
         v1::StatusResponse {
             iteration: self.iteration.load(Ordering::Relaxed),
             policy_version: self.version.load(Ordering::Relaxed),
@@ -392,6 +403,9 @@ impl Shared {
             actors,
             uptime_seconds: self.started.elapsed().as_secs_f64(),
             learner_instance: self.instance.clone(),
+            stage: stage.name.to_string(),
+            stage_done: stage.done,
+            stage_total: stage.total,
         }
     }
 
