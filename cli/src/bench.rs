@@ -1,5 +1,7 @@
 //! `magail bench`: throughput figures, each the median of repeated runs with min and max.
 
+use crate::measure::{Figure, Machine, machine};
+use crate::pipeline::PipelineArgs;
 use anyhow::{Context, Result};
 use magail_sim::demo::record_episode;
 use magail_sim::{Action, Env, Expert, N_FEATURES, SimConfig, Style};
@@ -105,97 +107,6 @@ pub enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
-}
-
-#[derive(Debug, Clone, clap::Args)]
-pub struct PipelineArgs {
-    /// Configuration preset of every setup.
-    #[arg(long, default_value = "quick")]
-    pub preset: String,
-    /// GAIL iterations per setup; the first is a warm-up, each later one gives one
-    /// collection time.
-    #[arg(long, default_value_t = 5)]
-    pub iterations: usize,
-    /// Actor process counts to launch (one `magail launch` each).
-    #[arg(long, value_delimiter = ',', default_value = "1,2")]
-    pub actors: Vec<usize>,
-    /// Load-generator client counts standing in for more actors (`magail bench load`, valid
-    /// episodes only); none by default.
-    #[arg(long, value_delimiter = ',')]
-    pub load_clients: Vec<usize>,
-    /// Seconds each load-generator run streams.
-    #[arg(long, default_value_t = 20)]
-    pub load_seconds: u64,
-    /// Also write the results as JSON.
-    #[arg(long)]
-    pub json: Option<PathBuf>,
-}
-
-impl Default for PipelineArgs {
-    fn default() -> Self {
-        PipelineArgs {
-            preset: "quick".into(),
-            iterations: 5,
-            actors: vec![1, 2],
-            load_clients: Vec::new(),
-            load_seconds: 20,
-            json: None,
-        }
-    }
-}
-
-/// One measured figure.
-#[derive(Debug, Serialize)]
-pub struct Figure {
-    pub name: String,
-    pub unit: String,
-    pub median: f64,
-    pub min: f64,
-    pub max: f64,
-    pub repeats: usize,
-}
-
-impl Figure {
-    pub(crate) fn from_samples(name: &str, unit: &str, mut samples: Vec<f64>) -> Figure {
-        samples.sort_by(f64::total_cmp);
-        let n = samples.len();
-        let median = if n % 2 == 1 {
-            samples[n / 2]
-        } else {
-            0.5 * (samples[n / 2 - 1] + samples[n / 2])
-        };
-        Figure {
-            name: name.into(),
-            unit: unit.into(),
-            median,
-            min: samples[0],
-            max: samples[n - 1],
-            repeats: n,
-        }
-    }
-}
-
-/// The machine a benchmark ran on.
-#[derive(Debug, Serialize)]
-pub struct Machine {
-    pub cores: usize,
-    pub cpu: String,
-}
-
-pub fn machine() -> Machine {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into());
-    Machine {
-        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        cpu,
-    }
 }
 
 #[derive(Debug, Serialize)]

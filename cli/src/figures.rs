@@ -1,7 +1,7 @@
 //! PNG figures of `magail report`, drawn with plotters on its bitmap backend. The font is
 //! embedded so a figure looks the same on every machine and needs no system font lookup.
 
-use crate::report::MethodResult;
+use crate::methods::MethodResult;
 use anyhow::{Result, anyhow};
 use magail_learner::eval::EvalEpisode;
 use magail_sim::env::FRAME_DT;
@@ -30,21 +30,10 @@ fn register_font() -> Result<()> {
     }
 }
 
-/// A method's colour, fixed per method so every figure agrees (a camera run shares its
-/// algorithm's colour; figures show one of the two).
+/// A method's colour, fixed per method so every figure agrees ([`crate::methods`]).
 fn colour(variant: &str) -> RGBColor {
-    match variant.strip_suffix("-camera").unwrap_or(variant) {
-        "experts" => RGBColor(0, 0, 0),
-        "ma-gail" => RGBColor(214, 39, 40),
-        "gail-gru" => RGBColor(31, 119, 180),
-        "bc" => RGBColor(44, 160, 44),
-        "info-gail" => RGBColor(148, 103, 189),
-        "sg" => RGBColor(140, 86, 75),
-        "mr" => RGBColor(127, 127, 127),
-        "ma-gail-no-local" => RGBColor(255, 127, 14),
-        "ma-gail-no-global" => RGBColor(23, 190, 207),
-        _ => RGBColor(188, 189, 34),
-    }
+    let (r, g, b) = crate::methods::colour_of(variant);
+    RGBColor(r, g, b)
 }
 
 /// Draws every figure into `dir`; returns `(file name, caption)` of each.

@@ -7,6 +7,8 @@ mod demos;
 mod eval;
 mod figures;
 mod load;
+mod measure;
+mod methods;
 mod pipeline;
 mod report;
 mod service;

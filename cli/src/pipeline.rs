@@ -15,11 +15,48 @@
 //! learner per second × frames per episode, i.e. how fast the learner's ingest path decodes,
 //! validates and answers episodes (most are answered QUEUE_FULL once the batch is full).
 
-use crate::bench::{Figure, PipelineArgs, machine};
+use crate::measure::{Figure, Machine, machine};
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct PipelineArgs {
+    /// Configuration preset of every setup.
+    #[arg(long, default_value = "quick")]
+    pub preset: String,
+    /// GAIL iterations per setup; the first is a warm-up, each later one gives one
+    /// collection time.
+    #[arg(long, default_value_t = 5)]
+    pub iterations: usize,
+    /// Actor process counts to launch (one `magail launch` each).
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    pub actors: Vec<usize>,
+    /// Load-generator client counts standing in for more actors (`magail bench load`, valid
+    /// episodes only); none by default.
+    #[arg(long, value_delimiter = ',')]
+    pub load_clients: Vec<usize>,
+    /// Seconds each load-generator run streams.
+    #[arg(long, default_value_t = 20)]
+    pub load_seconds: u64,
+    /// Also write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+impl Default for PipelineArgs {
+    fn default() -> Self {
+        PipelineArgs {
+            preset: "quick".into(),
+            iterations: 5,
+            actors: vec![1, 2],
+            load_clients: Vec::new(),
+            load_seconds: 20,
+            json: None,
+        }
+    }
+}
 
 #[derive(Debug, Serialize)]
 pub struct PipelineSetup {
@@ -33,7 +70,7 @@ pub struct PipelineSetup {
 
 #[derive(Debug, Serialize)]
 pub struct PipelineReport {
-    pub machine: crate::bench::Machine,
+    pub machine: Machine,
     pub preset: String,
     pub iterations: usize,
     pub loadavg_before: String,

@@ -14,11 +14,11 @@
 //! ```
 
 use crate::figures;
+use crate::methods::{METHODS, Method, MethodResult};
 use anyhow::{Context, Result, anyhow};
-use magail_learner::config::{Algo, ObsChoice, TrainConfig};
+use magail_learner::config::{Algo, TrainConfig};
 use magail_learner::eval::{EvalEpisode, eval_seeds, read_frames_csv};
-use magail_learner::gail::IterationStats;
-use magail_learner::train::{TrainOptions, TrainSummary, run_name, train};
+use magail_learner::train::{TrainSummary, run_name, train};
 use magail_sim::Style;
 use magail_sim::demo::{DemoSet, generate, record_episode};
 use std::path::{Path, PathBuf};
@@ -45,130 +45,6 @@ pub struct ReportArgs {
     /// features: bc, info-gail, ma-gail, ma-gail-no-local, ma-gail-no-global, ma-gail-no-ra.
     #[arg(long, value_delimiter = ',')]
     pub methods: Vec<String>,
-}
-
-/// One row of the comparison: an algorithm plus its ablation switches.
-#[derive(Debug)]
-pub struct Method {
-    /// The run directory's name (`run_name` of the training options and config).
-    pub variant: &'static str,
-    /// The row label in the paper's tables.
-    pub label: &'static str,
-    pub algo: Algo,
-    pub no_reward_aug: bool,
-    pub no_local_memory: bool,
-    pub no_global_memory: bool,
-    /// Learns from the camera observation (the frozen conv trunk) instead of the features.
-    pub camera: bool,
-}
-
-impl Method {
-    const fn new(variant: &'static str, label: &'static str, algo: Algo) -> Method {
-        Method {
-            variant,
-            label,
-            algo,
-            no_reward_aug: false,
-            no_local_memory: false,
-            no_global_memory: false,
-            camera: false,
-        }
-    }
-
-    /// The method's training config: the report's, with its observation.
-    fn config(&self, cfg: &TrainConfig, preset: &str) -> TrainConfig {
-        let obs = if self.camera {
-            ObsChoice::Camera
-        } else {
-            ObsChoice::Features
-        };
-        cfg.clone().with_obs(obs, preset)
-    }
-
-    fn is_ablation(&self) -> bool {
-        self.no_reward_aug || self.no_local_memory || self.no_global_memory
-    }
-
-    fn options(&self, run_dir: PathBuf, demos: PathBuf) -> TrainOptions {
-        TrainOptions {
-            algo: self.algo,
-            run_dir,
-            demos: Some(demos),
-            no_reward_aug: self.no_reward_aug,
-            no_local_memory: self.no_local_memory,
-            no_global_memory: self.no_global_memory,
-            resume: false,
-        }
-    }
-}
-
-/// Every method, in the order of the paper's tables (ablations last, as in its Table 4): first
-/// the paper's assignment of inputs (camera for BC, InfoGAIL and MA-GAIL; features for SG, MR
-/// and GAIL-GRU), then every camera method again on features, so the effect of the visual
-/// state shows row against row.
-pub const METHODS: [Method; 15] = [
-    Method::new("sg", "SG", Algo::Sg),
-    Method::new("mr", "MR", Algo::Mr),
-    Method::new("gail-gru", "GAIL-GRU", Algo::GailGru),
-    Method {
-        camera: true,
-        ..Method::new("bc-camera", "BC", Algo::Bc)
-    },
-    Method {
-        camera: true,
-        ..Method::new("info-gail-camera", "InfoGAIL", Algo::InfoGail)
-    },
-    Method {
-        camera: true,
-        ..Method::new("ma-gail-camera", "MA-GAIL", Algo::MaGail)
-    },
-    Method::new("bc", "BC (features)", Algo::Bc),
-    Method::new("info-gail", "InfoGAIL (features)", Algo::InfoGail),
-    Method::new("ma-gail", "MA-GAIL (features)", Algo::MaGail),
-    Method {
-        no_local_memory: true,
-        camera: true,
-        ..Method::new("ma-gail-no-local-camera", "MA-GAIL / M^L", Algo::MaGail)
-    },
-    Method {
-        no_global_memory: true,
-        camera: true,
-        ..Method::new("ma-gail-no-global-camera", "MA-GAIL / M^G", Algo::MaGail)
-    },
-    Method {
-        no_reward_aug: true,
-        camera: true,
-        ..Method::new("ma-gail-no-ra-camera", "MA-GAIL / RA", Algo::MaGail)
-    },
-    Method {
-        no_local_memory: true,
-        ..Method::new("ma-gail-no-local", "MA-GAIL / M^L (features)", Algo::MaGail)
-    },
-    Method {
-        no_global_memory: true,
-        ..Method::new(
-            "ma-gail-no-global",
-            "MA-GAIL / M^G (features)",
-            Algo::MaGail,
-        )
-    },
-    Method {
-        no_reward_aug: true,
-        ..Method::new("ma-gail-no-ra", "MA-GAIL / RA (features)", Algo::MaGail)
-    },
-];
-
-/// A trained method's results, read back from its run directory.
-#[derive(Debug)]
-pub struct MethodResult {
-    pub method: &'static Method,
-    pub summary: TrainSummary,
-    /// Every frame of the held-out evaluation.
-    pub episodes: Vec<EvalEpisode>,
-    /// The GAIL iterations (empty for SG, MR and BC).
-    pub curve: Vec<IterationStats>,
-    /// Whether this invocation reused an earlier training run.
-    pub reused: bool,
 }
 
 fn select(names: &[String]) -> Result<Vec<&'static Method>> {
