@@ -21,7 +21,7 @@ fn text(o: &Output) -> String {
     )
 }
 
-const TABLES: [(&str, usize); 3] = [("kl.csv", 9), ("emergent.csv", 10), ("ablation.csv", 8)];
+const TABLES: [(&str, usize); 3] = [("kl.csv", 9), ("emergent.csv", 10), ("ablation.csv", 9)];
 const FIGURES: [&str; 9] = [
     "hist-speed.png",
     "hist-accel.png",
@@ -108,6 +108,7 @@ fn issue_6_tiny_report_writes_every_table_and_figure_with_finite_numbers() {
         );
     }
     assert!(read(&out.join("emergent.csv")).contains("Experts (human row),"));
+    assert!(read(&out.join("ablation.csv")).contains("\nExperts,"));
     let ablation = read(&out.join("ablation.csv"));
     for label in [
         "MA-GAIL / M^L",

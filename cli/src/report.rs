@@ -298,11 +298,15 @@ fn train_or_reuse(
     Ok(r)
 }
 
-/// Whether a lower or a higher value of a column is better (the best one is set in bold).
+/// Which value of a column is best (set in bold).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Better {
     Lower,
     Higher,
+    /// Closest to the first reference row (the experts): the paper's Table 3 reads its
+    /// emergent measures against the human row, so neither fewer lane changes nor more
+    /// distance is better in itself.
+    ClosestToReference,
 }
 
 /// One table of the report.
@@ -345,12 +349,20 @@ impl Table {
                 match self.columns[j].1 {
                     Better::Lower => vals.reduce(f64::min),
                     Better::Higher => vals.reduce(f64::max),
+                    Better::ClosestToReference => {
+                        let target = self.rows.get(competing).map(|r| r.1[j])?;
+                        vals.min_by(|a, b| (a - target).abs().total_cmp(&(b - target).abs()))
+                    }
                 }
             })
             .collect();
         let mut s = format!("**{}**\n\n| Method |", self.title);
         for (c, b, _) in &self.columns {
-            let arrow = if *b == Better::Lower { "↓" } else { "↑" };
+            let arrow = match b {
+                Better::Lower => "↓",
+                Better::Higher => "↑",
+                Better::ClosestToReference => "≈",
+            };
             s.push_str(&format!(" {c} {arrow} |"));
         }
         s.push_str("\n|---|");
@@ -393,11 +405,11 @@ const KL_COLUMNS: [(&str, &str); 5] = [
 
 fn emergent_columns() -> Vec<(&'static str, Better, usize)> {
     vec![
-        ("Lane changes", Better::Lower, 2),
-        ("Off-road frames", Better::Lower, 1),
-        ("Hard brakes", Better::Lower, 2),
-        ("Traverse km", Better::Higher, 3),
-        ("Collisions", Better::Lower, 2),
+        ("Lane changes", Better::ClosestToReference, 2),
+        ("Off-road frames", Better::ClosestToReference, 1),
+        ("Hard brakes", Better::ClosestToReference, 2),
+        ("Traverse km", Better::ClosestToReference, 3),
+        ("Collisions", Better::ClosestToReference, 2),
     ]
 }
 
@@ -447,7 +459,7 @@ impl Tables {
         }
         let emergent = Table {
             title: format!(
-                "Emergent behaviour per {frames}-frame trajectory (mean of the evaluation episodes)"
+                "Emergent behaviour per {frames}-frame trajectory (mean of the evaluation episodes; bold = closest to the experts)"
             ),
             columns: emergent_columns(),
             rows,
@@ -470,21 +482,27 @@ impl Tables {
                 }));
             }
         }
+        let mut ablation_rows: Vec<(String, Vec<f64>)> = abl
+            .iter()
+            .map(|r| {
+                let label = match (r.method.is_ablation(), r.method.camera) {
+                    (true, _) => r.method.label.to_string(),
+                    (false, true) => "MA-GAIL (full)".to_string(),
+                    (false, false) => "MA-GAIL full (features)".to_string(),
+                };
+                (label, emergent_row(&r.summary.eval.emergent))
+            })
+            .collect();
+        // The experts' row is what every ablation is read against (closest is best).
+        let experts = abl.first().map(|r| emergent_row(&r.summary.experts.emergent));
+        let reference_rows = usize::from(experts.is_some());
+        ablation_rows.extend(experts.map(|e| ("Experts".to_string(), e)));
         let ablation = Table {
-            title: "Ablations of MA-GAIL (emergent behaviour)".into(),
+            title: "Ablations of MA-GAIL (emergent behaviour; bold = closest to the experts)"
+                .into(),
             columns: emergent_columns(),
-            rows: abl
-                .iter()
-                .map(|r| {
-                    let label = match (r.method.is_ablation(), r.method.camera) {
-                        (true, _) => r.method.label.to_string(),
-                        (false, true) => "MA-GAIL (full)".to_string(),
-                        (false, false) => "MA-GAIL full (features)".to_string(),
-                    };
-                    (label, emergent_row(&r.summary.eval.emergent))
-                })
-                .collect(),
-            reference_rows: 0,
+            rows: ablation_rows,
+            reference_rows,
         };
         Tables {
             kl,
@@ -606,6 +624,37 @@ mod tests {
         // The reference row is better in both columns but never bold.
         assert!(md.contains("| ref | 0.00 | 9.0 |"), "{md}");
         assert!(md.contains("a ↓") && md.contains("b ↑"), "{md}");
+    }
+
+    /// An emergent column's best value is the one closest to the experts' row, whether the
+    /// experts have more or less of it (issue #20: the paper's Table 3 reads against the
+    /// human row).
+    #[test]
+    fn emergent_columns_bold_the_value_closest_to_the_experts() {
+        let t = Table {
+            title: "t".into(),
+            columns: vec![
+                ("lanes", Better::ClosestToReference, 2),
+                ("km", Better::ClosestToReference, 3),
+            ],
+            rows: vec![
+                ("fewest".into(), vec![0.10, 1.200]),
+                ("closest".into(), vec![1.30, 0.950]),
+                ("most".into(), vec![3.00, 0.500]),
+                ("experts".into(), vec![1.38, 1.021]),
+            ],
+            reference_rows: 1,
+        };
+        let md = t.to_markdown();
+        assert!(md.contains("| closest | **1.30** | **0.950** |"), "{md}");
+        assert!(md.contains("| fewest | 0.10 | 1.200 |"), "{md}");
+        assert!(md.contains("| experts | 1.38 | 1.021 |"), "{md}");
+        assert!(md.contains("lanes ≈"), "{md}");
+        assert!(
+            emergent_columns()
+                .iter()
+                .all(|c| c.1 == Better::ClosestToReference)
+        );
     }
 
     #[test]
