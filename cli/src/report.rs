@@ -302,7 +302,6 @@ fn train_or_reuse(
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Better {
     Lower,
-    Higher,
     /// Closest to the first reference row (the experts): the paper's Table 3 reads its
     /// emergent measures against the human row, so neither fewer lane changes nor more
     /// distance is better in itself.
@@ -348,7 +347,6 @@ impl Table {
                     .filter(|v| v.is_finite());
                 match self.columns[j].1 {
                     Better::Lower => vals.reduce(f64::min),
-                    Better::Higher => vals.reduce(f64::max),
                     Better::ClosestToReference => {
                         let target = self.rows.get(competing).map(|r| r.1[j])?;
                         vals.min_by(|a, b| (a - target).abs().total_cmp(&(b - target).abs()))
@@ -360,7 +358,6 @@ impl Table {
         for (c, b, _) in &self.columns {
             let arrow = match b {
                 Better::Lower => "↓",
-                Better::Higher => "↑",
                 Better::ClosestToReference => "≈",
             };
             s.push_str(&format!(" {c} {arrow} |"));
@@ -606,7 +603,7 @@ mod tests {
     fn table() -> Table {
         Table {
             title: "t".into(),
-            columns: vec![("a", Better::Lower, 2), ("b", Better::Higher, 1)],
+            columns: vec![("a", Better::Lower, 2), ("b", Better::ClosestToReference, 1)],
             rows: vec![
                 ("x".into(), vec![0.5, 1.0]),
                 ("y".into(), vec![0.25, 3.0]),
@@ -623,7 +620,7 @@ mod tests {
         assert!(md.contains("| x | 0.50 | 1.0 |"), "{md}");
         // The reference row is better in both columns but never bold.
         assert!(md.contains("| ref | 0.00 | 9.0 |"), "{md}");
-        assert!(md.contains("a ↓") && md.contains("b ↑"), "{md}");
+        assert!(md.contains("a ↓") && md.contains("b ≈"), "{md}");
     }
 
     /// An emergent column's best value is the one closest to the experts' row, whether the
