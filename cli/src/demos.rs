@@ -1,8 +1,8 @@
 //! `magail demos generate | inspect`.
 
 use crate::config::RunConfig;
+use crate::term::Bar;
 use anyhow::{Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use magail_sim::Style;
 use magail_sim::demo::{DemoSet, generate, style_stats};
 use std::path::{Path, PathBuf};
@@ -84,18 +84,13 @@ pub fn generate_to(cfg: &RunConfig, seed: u64, out: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     let total = cfg.demos_per_style * Style::ALL.len();
-    let bar = ProgressBar::new(total as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} demos ({elapsed})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    bar.set_message("recording expert demos");
+    let bar = Bar::new();
+    bar.stage("recording expert demos", total as u64);
     let started = std::time::Instant::now();
     let set = generate(&cfg.sim, &Style::ALL, cfg.demos_per_style, seed, |n| {
-        bar.set_position(n as u64)
+        bar.handle().set_position(n as u64)
     })?;
-    bar.finish_and_clear();
+    drop(bar);
     set.save(out)?;
     let frames: usize = set.episodes.iter().map(|e| e.frames()).sum();
     tracing::info!(

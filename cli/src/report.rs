@@ -491,7 +491,9 @@ impl Tables {
             })
             .collect();
         // The experts' row is what every ablation is read against (closest is best).
-        let experts = abl.first().map(|r| emergent_row(&r.summary.experts.emergent));
+        let experts = abl
+            .first()
+            .map(|r| emergent_row(&r.summary.experts.emergent));
         let reference_rows = usize::from(experts.is_some());
         ablation_rows.extend(experts.map(|e| ("Experts".to_string(), e)));
         let ablation = Table {
@@ -603,7 +605,10 @@ mod tests {
     fn table() -> Table {
         Table {
             title: "t".into(),
-            columns: vec![("a", Better::Lower, 2), ("b", Better::ClosestToReference, 1)],
+            columns: vec![
+                ("a", Better::Lower, 2),
+                ("b", Better::ClosestToReference, 1),
+            ],
             rows: vec![
                 ("x".into(), vec![0.5, 1.0]),
                 ("y".into(), vec![0.25, 3.0]),

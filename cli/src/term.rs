@@ -3,9 +3,10 @@
 //! the lines scroll above one live bar and no stale copy of it is left behind. Colour and the
 //! bar only appear on a terminal: piped or redirected output is plain text.
 
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressState, ProgressStyle};
 use std::io::{IsTerminal, Write};
 use std::sync::Mutex;
+use std::time::Duration;
 
 /// The bar log lines must not run through, if one is shown.
 static ACTIVE: Mutex<Option<ProgressBar>> = Mutex::new(None);
@@ -56,9 +57,15 @@ impl Bar {
         let bar = ProgressBar::with_draw_target(Some(1), ProgressDrawTarget::stderr());
         bar.set_style(
             ProgressStyle::with_template(
-                "{spinner} {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}, ETA {eta})",
+                "{spinner} {prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed}, ETA {stage_eta})",
             )
             .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .with_key(
+                "stage_eta",
+                |s: &ProgressState, w: &mut dyn std::fmt::Write| {
+                    let _ = w.write_str(&stage_eta(s.elapsed(), s.pos(), s.len()));
+                },
+            )
             .progress_chars("=> "),
         );
         bar.enable_steady_tick(std::time::Duration::from_millis(250));
@@ -80,6 +87,26 @@ impl Bar {
     }
 }
 
+/// The time left at the stage's average pace so far: steps arrive in bursts (an iteration
+/// every half minute, a BC epoch's validation pass between minibatches), which a recent-rate
+/// estimate misreads as a stall.
+fn stage_eta(elapsed: Duration, done: u64, total: Option<u64>) -> String {
+    match total {
+        Some(total) if done > 0 && total >= done => {
+            let secs = elapsed.as_secs_f64() * (total - done) as f64 / done as f64;
+            let secs = secs.round() as u64;
+            if secs >= 3600 {
+                format!("{}h{:02}m", secs / 3600, secs % 3600 / 60)
+            } else if secs >= 60 {
+                format!("{}m{:02}s", secs / 60, secs % 60)
+            } else {
+                format!("{secs}s")
+            }
+        }
+        _ => "…".into(),
+    }
+}
+
 /// Puts `bar` on stage `name` of `len` steps unless it already shows it, so the ETA is always
 /// the stage's own.
 pub fn restage(bar: &ProgressBar, name: &str, len: u64) {
@@ -98,5 +125,20 @@ impl Drop for Bar {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner);
         *active = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_eta_is_the_remaining_steps_at_the_average_pace() {
+        let d = Duration::from_secs;
+        assert_eq!(stage_eta(d(180), 7, Some(20)), "5m34s");
+        assert_eq!(stage_eta(d(10), 10, Some(20)), "10s");
+        assert_eq!(stage_eta(d(3600), 1, Some(3)), "2h00m");
+        assert_eq!(stage_eta(d(5), 0, Some(3)), "…");
+        assert_eq!(stage_eta(d(5), 2, None), "…");
     }
 }
