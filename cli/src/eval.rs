@@ -1,4 +1,4 @@
-//! `magail eval`: the evaluation protocol of DESIGN.md §7 on a checkpoint or run directory.
+//! `magail eval`: the evaluation protocol of docs/design.md §7 on a checkpoint or run directory.
 
 use anyhow::{Context, Result, anyhow, bail};
 use magail_actor::Agent;

@@ -682,7 +682,7 @@ fn report_markdown(
         s.push_str(&format!("\n(`{name}.csv`)\n\n"));
     }
     s.push_str(
-        "Definitions (DESIGN.md §7): KL(expert ‖ method) over 100 equal-width bins with an \
+        "Definitions (docs/design.md §7): KL(expert ‖ method) over 100 equal-width bins with an \
          add-one prior on the method's counts; lane changes, off-road frames (more than 1 m \
          outside the outer marker), collisions and hard brakes (acceleration < −3 m/s²) are \
          counts per trajectory; traverse is the distance along the track in km. Neural \

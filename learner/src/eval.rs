@@ -1,5 +1,5 @@
 //! Evaluation on held-out seeds: KL divergences of the emergent distributions against the
-//! experts driving the same seeds, and emergent behaviour metrics (DESIGN.md §7).
+//! experts driving the same seeds, and emergent behaviour metrics (docs/design.md §7).
 
 use magail_actor::{Agent, RolloutError, RolloutOptions, rollout_parallel};
 use magail_model::Real;

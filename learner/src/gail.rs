@@ -1,6 +1,6 @@
 //! One iteration of (MA-/Info-)GAIL: on-policy rollouts, WGAN critic (RMSprop, weight
 //! clipping), rewards (critic score + memory smoothness + InfoGAIL term), GAE with a fitted
-//! value net, and a TRPO step (DESIGN.md §5).
+//! value net, and a TRPO step (docs/design.md §5.2–§5.7).
 
 use crate::bc::select_columns;
 use crate::config::{CriticActions, Precision, TrainConfig};

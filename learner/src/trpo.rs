@@ -5,7 +5,7 @@
 use crate::cg::{conjugate_gradient, dot};
 use serde::{Deserialize, Serialize};
 
-/// TRPO hyper-parameters (DESIGN.md §5.6).
+/// TRPO hyper-parameters (docs/design.md §5.6).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrpoConfig {

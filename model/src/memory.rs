@@ -1,4 +1,4 @@
-//! The neural memory module (paper §4.1, DESIGN.md §4) with truncated BPTT.
+//! The neural memory module (paper §4.1, docs/design.md §4.3–§4.6) with truncated BPTT.
 //!
 //! A memory is `l × k`, one slot per column. Per step, for a batch of B sequences in lockstep:
 //! `q = f_r(s)` (LSTM hidden output), `a_j = q · M_j`, `α = softmax(a)`, `m = Σ_j α_j M_j`,
@@ -598,7 +598,7 @@ impl<T: Real> Module<T> for LocalMemory<T> {
     }
 }
 
-/// Build a global memory from expert embeddings (DESIGN.md §4): the slots start as the
+/// Build a global memory from expert embeddings (docs/design.md §4.4): the slots start as the
 /// embeddings `e` (l × k_G, frames of n_demos demos laid out demo-major, each `len` frames),
 /// then every frame is streamed through the module (read with its query, write its m̀).
 ///

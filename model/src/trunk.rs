@@ -1,4 +1,4 @@
-//! The frozen camera trunk of the `camera` observation (DESIGN.md §4, issue #10).
+//! The frozen camera trunk of the `camera` observation (docs/design.md §4.2, issue #10).
 //!
 //! A stack of conv(k4, s2, p1) → ReLU layers over the `[C, H, W]` camera raster. It is
 //! pre-trained once by behavioural cloning on the demos (learner `camera` module) and then

@@ -3,7 +3,7 @@
 //! Each is IDM (longitudinal) + MOBIL (lane choice) + a pure-pursuit lateral controller that
 //! tracks lane centres with quintic lane-change profiles, mapping the desired acceleration to
 //! throttle/brake through the car model, with small temporally correlated (Ornstein–Uhlenbeck)
-//! noise. The styles differ in the IDM/MOBIL parameters of DESIGN.md §3, their curve speed, their
+//! noise. The styles differ in the IDM/MOBIL parameters of docs/design.md §3.4, their curve speed, their
 //! lane-change duration and their behaviour at the merge: the cautious driver moves out of
 //! lane 0 for merging cars, the normal driver slows to let them in, the aggressive driver does
 //! neither.

@@ -1,4 +1,4 @@
-//! Driving metrics (DESIGN.md §7): per-frame quantities, per-trajectory emergent metrics, and
+//! Driving metrics (docs/design.md §7.2–§7.3): per-frame quantities, per-trajectory emergent metrics, and
 //! KL divergences of 100-bin histograms with an add-one prior on the model's counts.
 
 use crate::env::{FRAME_DT, FrameInfo};
@@ -25,7 +25,7 @@ impl Quantity {
         Quantity::InverseTtc,
     ];
 
-    /// The fixed histogram range of DESIGN.md §7.
+    /// The fixed histogram range of docs/design.md §7.2.
     pub fn range(self) -> (f64, f64) {
         match self {
             Quantity::Speed => (0.0, 50.0),

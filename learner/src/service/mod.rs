@@ -1,5 +1,5 @@
 //! The learner as a gRPC service: `magail.v1.Learner` plus health and reflection on one port,
-//! `/metrics` on another, and the training loop as a task (DESIGN.md §5–§6).
+//! `/metrics` on another, and the training loop as a task (docs/design.md §5–§6).
 //!
 //! ```text
 //!  actors ──StreamTrajectories──► receive(): validate_trajectory → current version? → Batch
