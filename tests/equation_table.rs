@@ -82,6 +82,11 @@ fn defines_fn(source: &str, name: &str) -> bool {
     })
 }
 
+/// Whether a table line is the `|---|---|` row under the header.
+fn is_separator(line: &str) -> bool {
+    line.chars().all(|c| "-:| ".contains(c))
+}
+
 /// The data rows of the table: (line number, cells).
 fn table_rows(architecture: &str) -> Vec<(usize, Vec<String>)> {
     let mut lines = architecture.lines().enumerate();
@@ -93,7 +98,7 @@ fn table_rows(architecture: &str) -> Vec<(usize, Vec<String>)> {
         .take_while(|(_, l)| !l.starts_with("## "))
         .filter(|(_, l)| l.trim_start().starts_with('|'))
         .skip(1) // header row
-        .filter(|(_, l)| !l.trim().trim_matches('|').chars().all(|c| "-:| ".contains(c)))
+        .filter(|(_, l)| !is_separator(l))
         .map(|(i, l)| (i + 1, cells(l)))
         .collect()
 }
