@@ -71,7 +71,7 @@ mod tests {
     fn random_spd(n: usize, rng: &mut Rng) -> Vec<Vec<f64>> {
         // A = Mᵀ M + n I is symmetric positive definite.
         let m: Vec<Vec<f64>> = (0..n)
-            .map(|_| (0..n).map(|_| rng.normal()).collect())
+            .map(|_| (0..n).map(|_| rng.normal_uncached()).collect())
             .collect();
         (0..n)
             .map(|i| {
@@ -90,7 +90,7 @@ mod tests {
         let mut rng = Rng::new(3);
         let n = 12;
         let a = random_spd(n, &mut rng);
-        let b: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+        let b: Vec<f64> = (0..n).map(|_| rng.normal_uncached()).collect();
         let mul = |v: &[f64]| a.iter().map(|row| dot(row, v)).collect::<Vec<_>>();
         let sol = conjugate_gradient(mul, &b, n, 1e-20);
         let ax = mul(&sol.x);
@@ -108,7 +108,7 @@ mod tests {
         let mut rng = Rng::new(4);
         let n = 60;
         let a = random_spd(n, &mut rng);
-        let b: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+        let b: Vec<f64> = (0..n).map(|_| rng.normal_uncached()).collect();
         let mul = |v: &[f64]| a.iter().map(|row| dot(row, v)).collect::<Vec<_>>();
         let sol = conjugate_gradient(mul, &b, 10, 1e-10);
         assert_eq!(sol.iterations, 10);

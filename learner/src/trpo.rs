@@ -195,10 +195,10 @@ mod tests {
         let start = expected_return(&theta, sigma);
         let mut accepted = 0;
         for _ in 0..30 {
-            let xs: Vec<f64> = (0..2000).map(|_| rng.normal()).collect();
+            let xs: Vec<f64> = (0..2000).map(|_| rng.normal_uncached()).collect();
             let acts: Vec<f64> = xs
                 .iter()
-                .map(|&x| Bandit::mean(&theta, x) + sigma * rng.normal())
+                .map(|&x| Bandit::mean(&theta, x) + sigma * rng.normal_uncached())
                 .collect();
             let rewards: Vec<f64> = xs
                 .iter()

@@ -38,9 +38,12 @@ pub mod optim;
 pub mod params;
 pub mod policy;
 pub mod real;
-pub mod rng;
 pub mod snapshot;
 pub mod trunk;
+
+/// The workspace's random generator (`magail-rng`), so `magail_model::rng::Rng` keeps its
+/// path. The model draws with `normal`, `below` and `fork`.
+pub use magail_rng as rng;
 
 pub use config::{ModelConfig, ObsSpec, PolicyKind};
 pub use nets::{Critic, Policy, Posterior, ValueNet};

@@ -407,7 +407,7 @@ impl Env {
         let mut rng = Rng::new(seed);
         let track = Arc::clone(&self.track);
         let s0 = track.wrap(track.merge.start - rng.range(40.0, 80.0));
-        let lane = rng.below(track.lanes) as i32;
+        let lane = rng.below_mul_shift(track.lanes) as i32;
         let d0 = track.lane_centre(lane);
         let (x, y, h) = track.pose(s0, d0, 0);
         self.car = CarState {
@@ -424,7 +424,7 @@ impl Env {
             speed_limit: self.cfg.speed_limit,
             speed_range: (self.cfg.traffic_speed_min, self.cfg.traffic_speed_max),
         };
-        let mut traffic_rng = rng.fork(1);
+        let mut traffic_rng = rng.fork_stream(1);
         self.traffic = Traffic::spawn(&track, spec, &mut traffic_rng, s0);
         let n = self.traffic.cars.len();
         self.contacts.clear();

@@ -335,8 +335,10 @@ impl Expert {
 
         let rho = (-FRAME_DT / NOISE_TIME).exp();
         let k = (1.0 - rho * rho).sqrt();
-        self.accel_noise = rho * self.accel_noise + k * self.params.accel_noise * self.rng.normal();
-        self.steer_noise = rho * self.steer_noise + k * self.params.steer_noise * self.rng.normal();
+        self.accel_noise =
+            rho * self.accel_noise + k * self.params.accel_noise * self.rng.normal_uncached();
+        self.steer_noise =
+            rho * self.steer_noise + k * self.params.steer_noise * self.rng.normal_uncached();
         let steer = (delta / cp.max_steer + self.steer_noise).clamp(-1.0, 1.0);
 
         let a_des = a_des + self.accel_noise;
@@ -354,9 +356,10 @@ impl Expert {
         let (throttle, brake) = pedals(a_des);
         self.command =
             Action::clamped(&[steer as f32, throttle as f32, brake as f32]).unwrap_or_default();
-        self.recovery = rho * self.recovery + k * self.params.recovery_steer * self.rng.normal();
+        self.recovery =
+            rho * self.recovery + k * self.params.recovery_steer * self.rng.normal_uncached();
         self.recovery_accel =
-            rho * self.recovery_accel + k * self.params.recovery_accel * self.rng.normal();
+            rho * self.recovery_accel + k * self.params.recovery_accel * self.rng.normal_uncached();
         let executed = (steer + self.recovery).clamp(-1.0, 1.0);
         let (throttle, brake) = pedals(a_des + self.recovery_accel);
         Action::clamped(&[executed as f32, throttle as f32, brake as f32]).unwrap_or_default()

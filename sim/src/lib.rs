@@ -22,9 +22,12 @@ pub mod error;
 pub mod expert;
 pub mod metrics;
 pub mod obs;
-pub mod rng;
 pub mod track;
 pub mod traffic;
+
+/// The workspace's random generator (`magail-rng`), so `magail_sim::rng::Rng` keeps its path.
+/// The simulator draws with `normal_uncached`, `below_mul_shift` and `fork_stream`.
+pub use magail_rng as rng;
 
 pub use env::{Action, Env, FrameInfo, SimConfig};
 pub use error::SimError;
