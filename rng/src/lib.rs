@@ -289,7 +289,10 @@ mod tests {
             mul_shift[r.below_mul_shift(5)] += 1;
         }
         for h in rejection.iter().chain(&mul_shift) {
-            assert!((*h as f64 - 10_000.0).abs() < 400.0, "{rejection:?} {mul_shift:?}");
+            assert!(
+                (*h as f64 - 10_000.0).abs() < 400.0,
+                "{rejection:?} {mul_shift:?}"
+            );
         }
         assert_eq!(r.below(0), 0);
     }

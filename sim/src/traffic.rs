@@ -162,7 +162,10 @@ impl Traffic {
                 let span = (0.2 * (track.merge.end - track.merge.start)).max(10.0);
                 (track.merge.start + rng.range(0.0, span), RAMP_LANE)
             } else {
-                (rng.range(0.0, track.length), rng.below_mul_shift(track.lanes) as i32)
+                (
+                    rng.range(0.0, track.length),
+                    rng.below_mul_shift(track.lanes) as i32,
+                )
             };
             if !on_ramp && track.delta(ego_s, s).abs() < 45.0 {
                 continue;
