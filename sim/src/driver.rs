@@ -77,6 +77,116 @@ pub fn mobil_incentive(p: &MobilParams, c: &MobilCase) -> Option<f64> {
     Some(c.own_after - c.own_now + p.politeness * others + bias - p.threshold)
 }
 
+/// The nearest vehicles ahead and behind in one lane: `(vehicle index, bumper gap)`.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Neighbours {
+    pub leader: Option<(usize, f64)>,
+    pub follower: Option<(usize, f64)>,
+}
+
+/// The surroundings of one car making a MOBIL decision. Vehicle indices are the view's own
+/// (the traffic's occupants, or its cars as the expert sees them).
+pub trait LaneView {
+    /// Nearest vehicles in `lane` ahead of and behind the deciding car.
+    fn neighbours(&self, lane: i32) -> Neighbours;
+    /// Speed of vehicle `j` (m/s).
+    fn speed(&self, j: usize) -> f64;
+    /// IDM acceleration vehicle `j` would have behind `leader` = (bumper gap, leader speed).
+    fn follower_accel(&self, j: usize, leader: Option<(f64, f64)>) -> f64;
+}
+
+/// The car making a MOBIL decision, for [`mobil_choose_lane`].
+#[derive(Clone, Copy, Debug)]
+pub struct MobilDriver<'a> {
+    pub idm: &'a IdmParams,
+    pub mobil: &'a MobilParams,
+    pub lane: i32,
+    /// Main lanes are `0..lanes`.
+    pub lanes: usize,
+    /// Speed (m/s) and length (m).
+    pub v: f64,
+    pub length: f64,
+    /// Speed cap at the car's position (curves), for its IDM.
+    pub cap: f64,
+    /// Its acceleration staying where it is.
+    pub own_now: f64,
+    /// A target lane is skipped when the new leader or follower is closer than these (m).
+    pub min_leader_gap: f64,
+    pub min_follower_gap: f64,
+}
+
+/// MOBIL's choice between the two adjacent main lanes: the one with the largest positive
+/// incentive ([`mobil_incentive`]), or `None` to stay. Traffic and the scripted experts share
+/// it; `adjust(target, gain)` lets a caller add a bonus to a lane's incentive or veto the lane
+/// (`None`), and is called only for lanes that pass the gap and safety tests.
+pub fn mobil_choose_lane(
+    d: &MobilDriver<'_>,
+    view: &impl LaneView,
+    mut adjust: impl FnMut(i32, f64) -> Option<f64>,
+) -> Option<i32> {
+    // The old follower, now behind us and after we leave (then following our leader).
+    let here = view.neighbours(d.lane);
+    let (old_now, old_after) = match here.follower {
+        Some((f, gap)) => {
+            let bridged = here
+                .leader
+                .map(|(l, lgap)| (gap + lgap + d.length, view.speed(l)));
+            (
+                view.follower_accel(f, Some((gap, d.v))),
+                view.follower_accel(f, bridged),
+            )
+        }
+        None => (0.0, 0.0),
+    };
+    let mut best: Option<(i32, f64)> = None;
+    for target in [d.lane + 1, d.lane - 1] {
+        if target < 0 || target >= d.lanes as i32 {
+            continue;
+        }
+        let nb = view.neighbours(target);
+        if nb.leader.is_some_and(|(_, g)| g < d.min_leader_gap)
+            || nb.follower.is_some_and(|(_, g)| g < d.min_follower_gap)
+        {
+            continue;
+        }
+        let own_after = idm_accel(
+            d.idm,
+            d.v,
+            d.cap,
+            nb.leader.map(|(j, g)| (g, view.speed(j))),
+        );
+        // The new follower, now (behind the new leader) and after we cut in.
+        let (new_now, new_after) = match nb.follower {
+            Some((f, gap)) => {
+                let ahead_of_f = nb
+                    .leader
+                    .map(|(l, lgap)| (gap + lgap + d.length, view.speed(l)));
+                (
+                    view.follower_accel(f, ahead_of_f),
+                    view.follower_accel(f, Some((gap, d.v))),
+                )
+            }
+            None => (0.0, 0.0),
+        };
+        let case = MobilCase {
+            own_now: d.own_now,
+            own_after,
+            new_follower_now: new_now,
+            new_follower_after: new_after,
+            old_follower_now: old_now,
+            old_follower_after: old_after,
+            to_right: target < d.lane,
+        };
+        let Some(gain) = mobil_incentive(d.mobil, &case).and_then(|g| adjust(target, g)) else {
+            continue;
+        };
+        if gain > 0.0 && best.is_none_or(|(_, g)| gain > g) {
+            best = Some((target, gain));
+        }
+    }
+    best.map(|(target, _)| target)
+}
+
 /// Quintic smooth step on [0, 1] (zero velocity and acceleration at both ends).
 #[inline]
 pub fn smoothstep5(t: f64) -> f64 {
@@ -154,6 +264,86 @@ mod tests {
         assert!((g - 1.1).abs() < 1e-12, "{g}");
         c.new_follower_after = -4.5;
         assert!(mobil_incentive(&m, &c).is_none());
+    }
+
+    /// Cars at fixed positions on a straight: (lane, s, v), all with the IDM of `P`.
+    struct Road(Vec<(i32, f64, f64)>);
+
+    impl LaneView for Road {
+        fn neighbours(&self, lane: i32) -> Neighbours {
+            // The deciding car is at s = 0 with length 4; every car is 4 m long.
+            let mut nb = Neighbours::default();
+            for (j, &(l, s, _)) in self.0.iter().enumerate() {
+                if l != lane {
+                    continue;
+                }
+                let gap = s.abs() - 4.0;
+                let slot = if s >= 0.0 {
+                    &mut nb.leader
+                } else {
+                    &mut nb.follower
+                };
+                if slot.is_none_or(|(_, g)| gap < g) {
+                    *slot = Some((j, gap));
+                }
+            }
+            nb
+        }
+        fn speed(&self, j: usize) -> f64 {
+            self.0[j].2
+        }
+        fn follower_accel(&self, j: usize, leader: Option<(f64, f64)>) -> f64 {
+            idm_accel(&P, self.0[j].2, f64::INFINITY, leader)
+        }
+    }
+
+    #[test]
+    fn mobil_leaves_a_slow_leader_for_a_free_lane_unless_vetoed() {
+        let mobil = MobilParams {
+            politeness: 0.3,
+            threshold: 0.2,
+            safe_decel: 3.0,
+            right_bias: 0.0,
+        };
+        // Lane 1: a slow car 20 m ahead. Lane 0 is free; lane 2 has a close follower.
+        let road = Road(vec![(1, 20.0, 10.0), (2, -6.0, 25.0)]);
+        let leader = Some((20.0 - 4.0, 10.0));
+        let d = MobilDriver {
+            idm: &P,
+            mobil: &mobil,
+            lane: 1,
+            lanes: 3,
+            v: 20.0,
+            length: 4.0,
+            cap: f64::INFINITY,
+            own_now: idm_accel(&P, 20.0, f64::INFINITY, leader),
+            min_leader_gap: 1.0,
+            min_follower_gap: 6.0,
+        };
+        assert!(d.own_now < -1.0, "the slow leader brakes us: {}", d.own_now);
+        let mut asked = Vec::new();
+        let choice = mobil_choose_lane(&d, &road, |t, g| {
+            asked.push(t);
+            Some(g)
+        });
+        assert_eq!(choice, Some(0));
+        assert_eq!(asked, [0], "lane 2's follower is within the minimum gap");
+        assert_eq!(mobil_choose_lane(&d, &road, |_, _| None), None);
+        // Two equally good lanes: the first candidate (left) wins a tie, a bonus decides.
+        let road = Road(vec![(1, 20.0, 10.0)]);
+        assert_eq!(mobil_choose_lane(&d, &road, |_, g| Some(g)), Some(2));
+        let bonus = |t: i32, g: f64| Some(if t == 0 { g + 1.0 } else { g });
+        assert_eq!(mobil_choose_lane(&d, &road, bonus), Some(0));
+        // Nothing to gain on an empty road at the desired speed.
+        let free = MobilDriver {
+            v: 30.0,
+            own_now: idm_accel(&P, 30.0, f64::INFINITY, None),
+            ..d
+        };
+        assert_eq!(
+            mobil_choose_lane(&free, &Road(vec![]), |_, g| Some(g)),
+            None
+        );
     }
 
     #[test]

@@ -11,11 +11,14 @@
 //! Experts read the simulator's state directly (they are part of the world, not learners).
 
 use crate::car::{Surface, drive_force_limit, resistance};
-use crate::driver::{IdmParams, MobilCase, MobilParams, idm_accel, mobil_incentive, smoothstep5};
+use crate::driver::{
+    IdmParams, LaneView, MobilDriver, MobilParams, Neighbours, idm_accel, mobil_choose_lane,
+    smoothstep5,
+};
 use crate::env::{Action, Env, FRAME_DT};
 use crate::rng::Rng;
-use crate::track::{Section, SpeedProfile};
-use crate::traffic::RAMP_LANE;
+use crate::track::{Section, SpeedProfile, Track};
+use crate::traffic::{RAMP_LANE, Traffic};
 use serde::{Deserialize, Serialize};
 #[cfg(test)]
 use std::sync::Arc;
@@ -383,23 +386,12 @@ impl Expert {
         let traffic = env.traffic();
         let p = env.projection();
         let v = env.car().vx;
-        let hl = env.car_params().length / 2.0;
-        let follower_accel = |j: usize, leader: Option<(f64, f64)>| {
-            let c = &traffic.cars[j];
-            idm_accel(&c.idm, c.v, traffic.profile().at(c.s), leader)
-        };
-        let here = traffic.neighbours_of(track, p.s, hl, self.lane);
-        let (old_now, old_after) = match here.follower {
-            Some((f, gap)) => {
-                let bridged = here
-                    .leader
-                    .map(|(l, lg)| (gap + lg + 2.0 * hl, traffic.cars[l].v));
-                (
-                    follower_accel(f, Some((gap, v))),
-                    follower_accel(f, bridged),
-                )
-            }
-            None => (0.0, 0.0),
+        let length = env.car_params().length;
+        let view = TrafficView {
+            traffic,
+            track,
+            s: p.s,
+            half_len: length / 2.0,
         };
         // The cautious style clears lane 0 for waiting ramp cars, like a courteous driver.
         let ramp_waiting = traffic
@@ -410,60 +402,33 @@ impl Expert {
             && self.lane == 0
             && in_merge_approach
             && ramp_waiting;
-        let mut best: Option<(i32, f64)> = None;
-        for target in [self.lane + 1, self.lane - 1] {
-            if target < 0 || target >= track.lanes as i32 {
-                continue;
-            }
-            let nb = traffic.neighbours_of(track, p.s, hl, target);
-            let min_lead = (0.4 * v).max(6.0);
-            if nb.leader.is_some_and(|(_, g)| g < min_lead)
-                || nb.follower.is_some_and(|(_, g)| g < 6.0)
-            {
-                continue;
-            }
-            let own_after = idm_accel(
-                &self.params.idm,
-                v,
-                cap,
-                nb.leader.map(|(j, g)| (g, traffic.cars[j].v)),
-            );
-            let (new_now, new_after) = match nb.follower {
-                Some((f, gap)) => {
-                    let ahead = nb
-                        .leader
-                        .map(|(l, lg)| (gap + lg + 2.0 * hl, traffic.cars[l].v));
-                    (follower_accel(f, ahead), follower_accel(f, Some((gap, v))))
-                }
-                None => (0.0, 0.0),
+        let driver = MobilDriver {
+            idm: &self.params.idm,
+            mobil: &self.params.mobil,
+            lane: self.lane,
+            lanes: track.lanes,
+            v,
+            length,
+            cap,
+            own_now,
+            // Experts want more room than traffic before they change lanes.
+            min_leader_gap: (0.4 * v).max(6.0),
+            min_follower_gap: 6.0,
+        };
+        let merge = self.params.merge;
+        let target = mobil_choose_lane(&driver, &view, |target, gain| {
+            // Only the cautious style steps aside, and only the aggressive one cuts into
+            // lane 0 in front of waiting ramp cars.
+            let gain = if make_room && target == 1 {
+                gain + 1.0
+            } else {
+                gain
             };
-            let case = MobilCase {
-                own_now,
-                own_after,
-                new_follower_now: new_now,
-                new_follower_after: new_after,
-                old_follower_now: old_now,
-                old_follower_after: old_after,
-                to_right: target < self.lane,
-            };
-            let Some(mut gain) = mobil_incentive(&self.params.mobil, &case) else {
-                continue;
-            };
-            if make_room && target == 1 {
-                gain += 1.0;
-            }
-            if in_merge_approach
-                && target == 0
-                && self.params.merge != MergeBehaviour::Ignore
-                && ramp_waiting
-            {
-                continue;
-            }
-            if gain > 0.0 && best.is_none_or(|(_, g)| gain > g) {
-                best = Some((target, gain));
-            }
-        }
-        if let Some((target, _)) = best {
+            let blocks_ramp =
+                in_merge_approach && target == 0 && merge != MergeBehaviour::Ignore && ramp_waiting;
+            (!blocks_ramp).then_some(gain)
+        });
+        if let Some(target) = target {
             let frame = env.frame();
             self.change = Some(LaneChange {
                 from_d: self.reference_d(env, frame),
@@ -475,6 +440,29 @@ impl Expert {
             self.lane = target;
             self.last_change_frame = frame;
         }
+    }
+}
+
+/// The traffic around an expert at arc length `s`, as MOBIL sees it (indices into
+/// `traffic.cars`).
+struct TrafficView<'a> {
+    traffic: &'a Traffic,
+    track: &'a Track,
+    s: f64,
+    half_len: f64,
+}
+
+impl LaneView for TrafficView<'_> {
+    fn neighbours(&self, lane: i32) -> Neighbours {
+        self.traffic
+            .neighbours_of(self.track, self.s, self.half_len, lane)
+    }
+    fn speed(&self, j: usize) -> f64 {
+        self.traffic.cars[j].v
+    }
+    fn follower_accel(&self, j: usize, leader: Option<(f64, f64)>) -> f64 {
+        let c = &self.traffic.cars[j];
+        idm_accel(&c.idm, c.v, self.traffic.profile().at(c.s), leader)
     }
 }
 

@@ -9,7 +9,10 @@
 //! Traffic cars do not collide with one another: IDM keeps the gaps and MOBIL's safety test
 //! (which sees cars that are mid-change in both of their lanes) guards every lane change.
 
-use crate::driver::{IdmParams, MobilCase, MobilParams, idm_accel, mobil_incentive, smoothstep5};
+pub use crate::driver::Neighbours;
+use crate::driver::{
+    IdmParams, LaneView, MobilDriver, MobilParams, idm_accel, mobil_choose_lane, smoothstep5,
+};
 use crate::rng::Rng;
 use crate::track::{SpeedProfile, Track};
 
@@ -72,13 +75,6 @@ pub struct Occupant {
     pub idm: IdmParams,
 }
 
-/// The nearest vehicles ahead and behind in one lane: `(occupant index, bumper gap)`.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct Neighbours {
-    pub leader: Option<(usize, f64)>,
-    pub follower: Option<(usize, f64)>,
-}
-
 /// Nearest occupants of `lane` ahead of and behind arc length `s`, skipping index `skip`.
 pub fn find_neighbours(
     occupants: &[Occupant],
@@ -114,6 +110,36 @@ pub fn find_neighbours(
         }
     }
     out
+}
+
+/// Traffic car `me` at `s` as MOBIL sees it: every occupant, the ego car included.
+struct OccupantView<'a> {
+    occupants: &'a [Occupant],
+    profile: &'a SpeedProfile,
+    track_len: f64,
+    s: f64,
+    half_len: f64,
+    me: usize,
+}
+
+impl LaneView for OccupantView<'_> {
+    fn neighbours(&self, lane: i32) -> Neighbours {
+        find_neighbours(
+            self.occupants,
+            self.track_len,
+            self.s,
+            self.half_len,
+            lane,
+            self.me,
+        )
+    }
+    fn speed(&self, j: usize) -> f64 {
+        self.occupants[j].v
+    }
+    fn follower_accel(&self, j: usize, leader: Option<(f64, f64)>) -> f64 {
+        let o = &self.occupants[j];
+        idm_accel(&o.idm, o.v, self.profile.at(o.s), leader)
+    }
 }
 
 /// Parameters of the traffic population.
@@ -353,65 +379,27 @@ impl Traffic {
 
     fn consider_lane_change(&mut self, track: &Track, i: usize, frame: usize) {
         let car = &self.cars[i];
-        let hl = car.length / 2.0;
-        let cap = self.profile.at(car.s);
-        let own_now = self.accels[i];
-        let here = find_neighbours(&self.occupants, track.length, car.s, hl, car.lane, i);
-        let (old_now, old_after) = match here.follower {
-            Some((f, gap)) => {
-                let behind_me = self.follower_accel(f, Some((gap, car.v)));
-                let bridged = here
-                    .leader
-                    .map(|(l, lgap)| (gap + lgap + car.length, self.occupants[l].v));
-                (behind_me, self.follower_accel(f, bridged))
-            }
-            None => (0.0, 0.0),
+        let view = OccupantView {
+            occupants: &self.occupants,
+            profile: &self.profile,
+            track_len: track.length,
+            s: car.s,
+            half_len: car.length / 2.0,
+            me: i,
         };
-        let mut best: Option<(i32, f64)> = None;
-        for target in [car.lane + 1, car.lane - 1] {
-            if target < 0 || target >= track.lanes as i32 {
-                continue;
-            }
-            let nb = find_neighbours(&self.occupants, track.length, car.s, hl, target, i);
-            if nb.leader.is_some_and(|(_, g)| g < 1.0) || nb.follower.is_some_and(|(_, g)| g < 1.0)
-            {
-                continue;
-            }
-            let own_after = idm_accel(
-                &car.idm,
-                car.v,
-                cap,
-                nb.leader.map(|(j, g)| (g, self.occupants[j].v)),
-            );
-            let (new_now, new_after) = match nb.follower {
-                Some((f, gap)) => {
-                    let ahead_of_f = nb
-                        .leader
-                        .map(|(l, lgap)| (gap + lgap + car.length, self.occupants[l].v));
-                    (
-                        self.follower_accel(f, ahead_of_f),
-                        self.follower_accel(f, Some((gap, car.v))),
-                    )
-                }
-                None => (0.0, 0.0),
-            };
-            let case = MobilCase {
-                own_now,
-                own_after,
-                new_follower_now: new_now,
-                new_follower_after: new_after,
-                old_follower_now: old_now,
-                old_follower_after: old_after,
-                to_right: target < car.lane,
-            };
-            if let Some(gain) = mobil_incentive(&car.mobil, &case)
-                && gain > 0.0
-                && best.is_none_or(|(_, g)| gain > g)
-            {
-                best = Some((target, gain));
-            }
-        }
-        if let Some((target, _)) = best {
+        let driver = MobilDriver {
+            idm: &car.idm,
+            mobil: &car.mobil,
+            lane: car.lane,
+            lanes: track.lanes,
+            v: car.v,
+            length: car.length,
+            cap: self.profile.at(car.s),
+            own_now: self.accels[i],
+            min_leader_gap: 1.0,
+            min_follower_gap: 1.0,
+        };
+        if let Some(target) = mobil_choose_lane(&driver, &view, |_, gain| Some(gain)) {
             self.start_change(i, target, frame);
         }
     }
