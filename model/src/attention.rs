@@ -1,4 +1,4 @@
-//! Softmax dot-product attention over memory slots (paper eqs. 2–4).
+//! Softmax dot-product attention over memory slots (paper Eqs. 5–7).
 //!
 //! A memory is `l × k` (one slot per column, so a slot is contiguous). For queries `Q` (l × B):
 //! scores `A = Mᵀ Q` (k × B), `α = softmax` per column, read `m = M α` (l × B). With a memory

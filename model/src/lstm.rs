@@ -7,7 +7,7 @@ use crate::real::{Real, sigmoid};
 use crate::rng::Rng;
 use nalgebra::DMatrix;
 
-/// LSTM cell (paper eqs. 6–11). Gate rows are stacked `[i; f; g; o]` in `wx` (4h × in),
+/// LSTM cell (paper Eqs. 10–15). Gate rows are stacked `[i; f; g; o]` in `wx` (4h × in),
 /// `wh` (4h × h) and `b` (4h × 1). The forget bias starts at 1 so early memories persist.
 #[derive(Clone, Debug)]
 pub struct Lstm<T: Real> {
