@@ -1,5 +1,5 @@
-//! One iteration of (MA-/Info-)GAIL on a batch of on-policy trajectories (docs/design.md §5,
-//! steps 2–7), in the order it runs: the batch's forward pass at θ_old ([`PolicyBatch`]), the
+//! One iteration of (MA-/Info-)GAIL on a batch of on-policy trajectories (docs/design.md
+//! §5.2–§5.7), in the order it runs: the batch's forward pass at θ_old ([`PolicyBatch`]), the
 //! WGAN critic (RMSprop, weight clipping), the rewards ([`crate::rewards`]), the policy update
 //! ([`crate::update::policy_update`]: GAE, value fit, TRPO) and the global-memory refresh.
 //! Where the trajectories come from is the training loop's business ([`crate::train`]).
