@@ -174,6 +174,44 @@ fn train_tiny_writes_the_run_directory_and_reports() {
         t.contains("held-out evaluation") && t.contains("experts"),
         "{t}"
     );
+    // Same seed, another process (other hash seeds): byte-identical checkpoints.
+    let o = magail(
+        &[
+            "train",
+            "--algo",
+            "ma-gail",
+            "--preset",
+            "tiny",
+            "--run-dir",
+            "run2",
+        ],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let ckpts = |run: &str| {
+        let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir.path().join(run).join("checkpoints"))
+            .expect("checkpoints")
+            .filter_map(|e| e.ok())
+            .filter(|e| e.path().is_file())
+            .map(|e| {
+                (
+                    e.file_name().to_string_lossy().into_owned(),
+                    std::fs::read(e.path()).expect("read"),
+                )
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let (a, b) = (ckpts("run"), ckpts("run2"));
+    assert!(!a.is_empty());
+    assert_eq!(
+        a.iter().map(|(n, _)| n).collect::<Vec<_>>(),
+        b.iter().map(|(n, _)| n).collect::<Vec<_>>()
+    );
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        assert!(x == y, "{name} differs between two runs with the same seed");
+    }
     let o = magail(
         &["train", "--algo", "dagger", "--preset", "tiny"],
         dir.path(),

@@ -21,7 +21,7 @@ use crate::policy::GaussianPolicy;
 use crate::real::Real;
 use nalgebra::DMatrix;
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use thiserror::Error;
 
 /// `kind` of a policy snapshot.
@@ -226,6 +226,43 @@ fn crc_payload(
     h.finalize()
 }
 
+/// `plain` (safetensors bytes without metadata) with `meta` as its `__metadata__`, keys in
+/// sorted order, as the first entry of the header. Tensor offsets count from the end of the
+/// header, so they stay valid; the header is padded with spaces to a multiple of 8 bytes, as
+/// safetensors itself does.
+fn with_metadata(plain: &[u8], meta: &BTreeMap<&str, String>) -> Result<Vec<u8>, SnapshotError> {
+    let bad = |m: &str| SnapshotError::Format(format!("re-encoding the header: {m}"));
+    let n = plain
+        .get(..8)
+        .and_then(|b| <[u8; 8]>::try_from(b).ok())
+        .map(u64::from_le_bytes)
+        .and_then(|n| usize::try_from(n).ok())
+        .ok_or_else(|| bad("no header length"))?;
+    let header = plain
+        .get(8..8usize.saturating_add(n))
+        .and_then(|h| std::str::from_utf8(h).ok())
+        .ok_or_else(|| bad("header out of range"))?;
+    let tensors = header
+        .trim_end()
+        .strip_prefix('{')
+        .and_then(|h| h.strip_suffix('}'))
+        .ok_or_else(|| bad("header is not a JSON object"))?;
+    let meta_json = serde_json::to_string(meta).map_err(|e| bad(&e.to_string()))?;
+    let mut out_header = format!("{{\"__metadata__\":{meta_json}");
+    if !tensors.is_empty() {
+        out_header.push(',');
+        out_header.push_str(tensors);
+    }
+    out_header.push('}');
+    let padded = out_header.len().next_multiple_of(8);
+    let mut out = Vec::with_capacity(8 + padded + plain.len() - 8 - n);
+    out.extend_from_slice(&(padded as u64).to_le_bytes());
+    out.extend_from_slice(out_header.as_bytes());
+    out.resize(8 + padded, b' ');
+    out.extend_from_slice(&plain[8 + n..]);
+    Ok(out)
+}
+
 impl Snapshot {
     /// Snapshot a policy: its parameters, normaliser and global memory.
     pub fn from_policy<T: Real>(policy: &Policy<T>, version: u64) -> Self {
@@ -306,17 +343,21 @@ impl Snapshot {
             .map(|(n, s)| (n.clone(), s.shape.clone(), s.bytes.as_slice()))
             .collect();
         let crc = crc_payload(&self.kind, &version, &config, &self.extra, dtype, &items);
-        let mut meta = HashMap::new();
-        meta.insert("format".to_string(), FORMAT_NAME.to_string());
-        meta.insert("format_version".to_string(), FORMAT_VERSION.to_string());
-        meta.insert("kind".to_string(), self.kind.clone());
-        meta.insert("version".to_string(), version);
-        meta.insert("dtype".to_string(), dtype.to_string());
-        meta.insert("config".to_string(), config);
-        meta.insert("extra".to_string(), self.extra.clone());
-        meta.insert("crc32".to_string(), format!("{crc:08x}"));
-        safetensors::serialize(stored.iter().map(|(n, s)| (n.as_str(), s)), Some(meta))
-            .map_err(|e| SnapshotError::Format(e.to_string()))
+        let mut meta = BTreeMap::new();
+        meta.insert("format", FORMAT_NAME.to_string());
+        meta.insert("format_version", FORMAT_VERSION.to_string());
+        meta.insert("kind", self.kind.clone());
+        meta.insert("version", version);
+        meta.insert("dtype", dtype.to_string());
+        meta.insert("config", config);
+        meta.insert("extra", self.extra.clone());
+        meta.insert("crc32", format!("{crc:08x}"));
+        // safetensors takes the metadata as a HashMap and writes it in hash order, which
+        // differs between maps; written without it and spliced in sorted, the same snapshot
+        // always gives the same bytes.
+        let plain = safetensors::serialize(stored.iter().map(|(n, s)| (n.as_str(), s)), None)
+            .map_err(|e| SnapshotError::Format(e.to_string()))?;
+        with_metadata(&plain, &meta)
     }
 
     /// Decode and verify bytes (format, version, checksum, dtypes, finiteness). Never panics.
@@ -741,13 +782,10 @@ mod tests {
         let mut c2 = Critic::<f32>::new(8, 3, &[16], crate::layers::Act::Relu, 99);
         back.load_module("critic", &mut c2).expect("critic");
         assert_eq!(c2.flat_params(), critic.flat_params());
-        // bytes are deterministic
+        // Bytes are deterministic: the same policy loaded back encodes to the same bytes.
         assert_eq!(
-            Snapshot::from_policy(&q, 17)
-                .to_bytes()
-                .ok()
-                .map(|b| b.len()),
-            Some(Snapshot::from_policy(&p, 17).to_bytes().expect("e").len())
+            Snapshot::from_policy(&q, 17).to_bytes().expect("e"),
+            Snapshot::from_policy(&p, 17).to_bytes().expect("e")
         );
         for kind in [PolicyKind::Gru, PolicyKind::Mlp] {
             let p = Policy::<f64>::new(&ModelConfig::tiny().with_kind(kind));
@@ -762,6 +800,41 @@ mod tests {
                     .all(|(x, y)| x.to_bits() == y.to_bits())
             );
         }
+    }
+
+    /// safetensors writes a HashMap's metadata in that map's hash order, and every map has
+    /// its own hash keys: encoding the same snapshot many times used to give headers with the
+    /// keys in different orders (and so different file hashes).
+    #[test]
+    fn the_same_snapshot_always_encodes_to_the_same_bytes() {
+        let mut snap = Snapshot::from_policy(&policy_f32(), 5);
+        snap.extra = "{\"iteration\":4}".into();
+        let first = snap.to_bytes().expect("encode");
+        for _ in 0..32 {
+            assert_eq!(snap.clone().to_bytes().expect("encode"), first);
+        }
+        // The metadata comes first in the header, keys sorted; the file still reads back.
+        let n = u64::from_le_bytes(first[..8].try_into().expect("8 bytes")) as usize;
+        assert_eq!(n % 8, 0);
+        let header = std::str::from_utf8(&first[8..8 + n]).expect("utf-8");
+        assert!(
+            header.starts_with("{\"__metadata__\":{\"config\":"),
+            "{header}"
+        );
+        let keys = ["config", "crc32", "dtype", "extra", "format", "format_version", "kind", "version"];
+        let at: Vec<usize> = keys
+            .iter()
+            .map(|k| header.find(&format!("\"{k}\":")).expect("key"))
+            .collect();
+        assert!(at.windows(2).all(|w| w[0] < w[1]), "{header}");
+        assert_eq!(Snapshot::from_bytes(&first).expect("decode"), snap);
+        // A snapshot without tensors too.
+        let empty = Snapshot {
+            tensors: BTreeMap::new(),
+            ..snap.clone()
+        };
+        let bytes = empty.to_bytes().expect("encode");
+        assert_eq!(Snapshot::from_bytes(&bytes).expect("decode"), empty);
     }
 
     #[test]
