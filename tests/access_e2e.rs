@@ -275,3 +275,52 @@ fn a_learner_with_an_unusable_certificate_refuses_to_start() {
     assert!(t.contains("TLS certificate or key"), "{t}");
     assert!(!t.contains("listening on"), "{t}");
 }
+
+/// `magail learner` on an address other machines can reach refuses to start without a token
+/// unless told `--insecure` (and then warns). Checked with `--check`, which runs the same
+/// decision as a start but binds nothing, so no traffic ever leaves loopback.
+#[test]
+fn a_learner_open_to_the_network_needs_a_token_or_insecure() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |extra: &[&str], token: Option<&str>| {
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_magail"));
+        cmd.args(["learner", "--preset", "tiny", "--check"])
+            .args(extra)
+            .current_dir(dir.path())
+            .env("NO_COLOR", "1")
+            .env_remove("MAGAIL_TOKEN");
+        if let Some(t) = token {
+            cmd.env("MAGAIL_TOKEN", t);
+        }
+        let out = cmd.output().unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        (out.status.success(), text)
+    };
+    let (ok, t) = run(&["--listen", "0.0.0.0:50051"], None);
+    assert!(!ok, "{t}");
+    assert!(
+        t.contains("refusing to listen on 0.0.0.0:50051 without an auth token")
+            && t.contains("MAGAIL_TOKEN")
+            && t.contains("--insecure"),
+        "{t}"
+    );
+    assert!(!t.contains("check: learner OK"), "{t}");
+    let (ok, t) = run(&["--listen", "0.0.0.0:50051", "--insecure"], None);
+    assert!(ok, "{t}");
+    assert!(
+        t.contains("check: learner OK") && t.contains("not required (--insecure)"),
+        "{t}"
+    );
+    assert!(
+        t.lines()
+            .any(|l| l.contains("WARN") && l.contains("0.0.0.0:50051") && l.contains("--insecure")),
+        "{t}"
+    );
+    let (ok, t) = run(&["--listen", "0.0.0.0:50051"], Some(TOKEN));
+    assert!(ok && t.contains("auth token required"), "{t}");
+    // Loopback needs neither (the default address).
+    let (ok, t) = run(&[], None);
+    assert!(ok && t.contains("gRPC on 127.0.0.1:50051"), "{t}");
+    assert!(!dir.path().join("runs").exists(), "--check writes nothing");
+}

@@ -77,7 +77,7 @@ fn port_of(addr: &str) -> u16 {
 }
 
 /// One container's command line as a manifest gives it, with what it needs from outside.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 struct Container {
     origin: String,
     args: Vec<String>,
@@ -422,11 +422,25 @@ fn the_check_refuses_what_the_containers_would_refuse() {
     let (ok, _, stderr) = check(
         &Container {
             token: Some("has a space".into()),
-            ..without_resume
+            ..without_resume.clone()
         },
         None,
     );
     assert!(!ok && stderr.contains("auth token"), "{stderr}");
+    // The manifests listen on every interface: that is allowed only because they carry the
+    // Secret's token; without it the learner refuses to start, naming the address.
+    let listen = flag(&learner.args, "--listen").unwrap().to_string();
+    let (ok, _, stderr) = check(
+        &Container {
+            token: None,
+            ..without_resume
+        },
+        None,
+    );
+    assert!(
+        !ok && stderr.contains(&format!("refusing to listen on {listen} without an auth token")),
+        "{stderr}"
+    );
 
     let actor = k8s.iter().find(|c| c.args[0] == "actor").unwrap();
     let mut args = actor.args.clone();

@@ -237,8 +237,10 @@ async fn a_learner_killed_mid_iteration_resumes_on_the_same_port_and_actors_reco
         log.iter().map(|(i, v, _)| (*i, *v)).collect::<Vec<_>>(),
         (0..iterations).map(|i| (i, i + 1)).collect::<Vec<_>>()
     );
+    // The counters continued from the checkpoint: over both learners, exactly the episodes
+    // trained were accepted (the killed one's partial batch died with it, uncounted).
     let counters = done.counters.unwrap();
-    assert_eq!(counters.accepted, (iterations - k) * BATCH, "{counters:?}");
+    assert_eq!(counters.accepted, iterations * BATCH, "{counters:?}");
     for a in &mut actors {
         let st = a.wait_exit(Duration::from_secs(20));
         let t = a.text();
@@ -320,6 +322,189 @@ async fn sigterm_checkpoints_says_goodbye_and_everyone_exits_0() {
             "{at}"
         );
     }
+}
+
+/// The counters of a Status, for "did not go back" comparisons.
+fn counters_of(s: &magail_proto::v1::StatusResponse) -> Vec<(String, u64)> {
+    let c = s.counters.clone().unwrap();
+    let mut v = vec![
+        ("accepted".to_string(), c.accepted),
+        ("stale".to_string(), c.stale),
+        ("rejected".to_string(), c.rejected),
+        ("frames_accepted".to_string(), c.frames_accepted),
+        ("snapshots_published".to_string(), c.snapshots_published),
+        ("snapshot_bytes_sent".to_string(), c.snapshot_bytes_sent),
+    ];
+    for r in c.rejected_by_reason {
+        v.push((format!("reason {}", r.reason), r.count));
+    }
+    v
+}
+
+/// Issue #22, items 1 and 2. Every checkpoint of a finished run is corrupt; `--resume` starts
+/// from the beginning. That fresh lineage's checkpoints used to be pruned at once (the corrupt
+/// files, numbered higher, were never moved away and counted as "the newest 3"), so the
+/// checkpoint SIGTERM reported on disk was not there, the next `--resume` started from
+/// scratch again and metrics.jsonl repeated iterations. And the Status counters started at
+/// zero on every resume. Now the corrupt files are set aside (named in the log, kept), the
+/// next resume continues from the reported checkpoint, metrics.jsonl holds each iteration
+/// once, and the counters continue.
+#[tokio::test(flavor = "current_thread")]
+async fn a_resume_over_corrupt_checkpoints_sets_them_aside_and_the_next_resume_continues() {
+    let dir = tempfile::tempdir().unwrap();
+    slow_config(dir.path());
+    let run = dir.path().join("run");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_magail"))
+        .args([
+            "train",
+            "--preset",
+            "tiny",
+            "--config",
+            "slow.toml",
+            "--iterations",
+            "10",
+            "--run-dir",
+            "run",
+        ])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(metrics_log(&run).len(), 10);
+    let ckpts = run.join("checkpoints");
+    let names: Vec<String> = (8..=10)
+        .map(|i| format!("ckpt-{i:06}.safetensors"))
+        .collect();
+    let mut listed: Vec<String> = std::fs::read_dir(&ckpts)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    listed.sort();
+    assert_eq!(listed, names);
+    // Corrupt every one: cut short, one bit flipped, overwritten.
+    for (k, name) in names.iter().enumerate() {
+        let p = ckpts.join(name);
+        let mut b = std::fs::read(&p).unwrap();
+        match k {
+            0 => b.truncate(b.len() - 100),
+            1 => {
+                let mid = b.len() / 2;
+                b[mid] ^= 0x08;
+            }
+            _ => b.iter_mut().for_each(|x| *x = b'x'),
+        }
+        std::fs::write(&p, &b).unwrap();
+    }
+
+    let mut l1 = Proc::spawn(
+        "learner",
+        &learner_args("500", "127.0.0.1:0", &["--resume"]),
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = l1.wait_line("listening on ", Duration::from_secs(30));
+    let url = format!("http://{addr}");
+    l1.wait_text("holds no valid checkpoint", Duration::from_secs(30));
+    let mut c = client(&addr, Some(TOKEN)).await;
+    let mut actors = [
+        actor("actor-1", &url, dir.path()),
+        actor("actor-2", &url, dir.path()),
+    ];
+    wait_status(&mut c, Duration::from_secs(60), "4 iterations", |s| {
+        s.iteration >= 4
+    })
+    .await;
+    let before = status(&mut c).await;
+    drop(c);
+    l1.terminate();
+    let st = l1.wait_exit(Duration::from_secs(30));
+    let t = l1.text();
+    assert!(st.success(), "learner:\n{t}");
+    let n: u64 = t
+        .lines()
+        .find_map(|l| l.strip_prefix("stopped after "))
+        .and_then(|r| r.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no `stopped after N iterations` line:\n{t}"));
+    assert!(n >= 4, "{t}");
+    assert!(t.contains("`magail learner --resume` continues from it"), "{t}");
+    let claimed = ckpts.join(format!("ckpt-{n:06}.safetensors"));
+    assert!(
+        claimed.exists(),
+        "the checkpoint the learner reported is not on disk:\n{t}"
+    );
+    // Each corrupt file is named in the log and kept under checkpoints/corrupt/.
+    for name in &names {
+        assert!(
+            t.lines()
+                .any(|l| l.contains("WARN") && l.contains(name.as_str()) && l.contains("corrupt/")),
+            "{name} not reported as set aside:\n{t}"
+        );
+        assert!(ckpts.join("corrupt").join(name).exists(), "{name}");
+        assert!(!ckpts.join(name).exists(), "{name}");
+    }
+    for a in &mut actors {
+        let st = a.wait_exit(Duration::from_secs(20));
+        assert!(st.success(), "{} failed:\n{}", a.name, a.text());
+    }
+
+    // The next resume continues from the reported checkpoint, counters included.
+    let total = n + 2;
+    let it = total.to_string();
+    let mut l2 = Proc::spawn(
+        "learner-resumed",
+        &learner_args(&it, "127.0.0.1:0", &["--resume", "--serve-after-training", "60"]),
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = l2.wait_line("listening on ", Duration::from_secs(30));
+    l2.wait_text("resuming from", Duration::from_secs(30));
+    let t2 = l2.text();
+    assert!(
+        t2.contains(&format!("{n} iterations done, policy version {}", n + 1)),
+        "did not resume from iteration {n}:\n{t2}"
+    );
+    assert!(!t2.contains("holds no valid checkpoint"), "{t2}");
+    let mut c = client(&addr, Some(TOKEN)).await;
+    let resumed = wait_status(&mut c, Duration::from_secs(30), "version n+1", |s| {
+        s.policy_version == n + 1
+    })
+    .await;
+    let (b, r) = (counters_of(&before), counters_of(&resumed));
+    for (name, v) in &b {
+        let now = r.iter().find(|(k, _)| k == name).map_or(0, |(_, v)| *v);
+        assert!(now >= *v, "{name} went back from {v} to {now}: {b:?} -> {r:?}");
+    }
+    assert!(
+        resumed.counters.as_ref().unwrap().accepted >= n * BATCH,
+        "{resumed:?}"
+    );
+    let url = format!("http://{addr}");
+    let mut actors = [
+        actor("actor-3", &url, dir.path()),
+        actor("actor-4", &url, dir.path()),
+    ];
+    wait_status(&mut c, Duration::from_secs(60), "training finished", |s| {
+        s.phase() == Phase::Finished
+    })
+    .await;
+    // One line per iteration of this lineage, none repeated; the earlier run's lines were
+    // moved aside, not appended to.
+    let log = metrics_log(&run);
+    assert_eq!(
+        log.iter().map(|(i, v, _)| (*i, *v)).collect::<Vec<_>>(),
+        (0..total).map(|i| (i, i + 1)).collect::<Vec<_>>()
+    );
+    let old = std::fs::read_to_string(run.join("superseded/metrics.jsonl")).unwrap();
+    assert_eq!(old.lines().count(), 10);
+    for a in &mut actors {
+        let st = a.wait_exit(Duration::from_secs(20));
+        assert!(st.success(), "{} failed:\n{}", a.name, a.text());
+    }
+    drop(c);
+    l2.terminate();
+    let st = l2.wait_exit(Duration::from_secs(15));
+    assert!(st.success(), "learner:\n{}", l2.text());
 }
 
 #[test]
@@ -596,4 +781,120 @@ async fn an_episode_cut_off_mid_message_is_dropped_and_never_accepted() {
     learner.terminate();
     let st = learner.wait_exit(Duration::from_secs(20));
     assert!(st.success(), "learner:\n{}", learner.text());
+}
+
+/// Issue #22 item 6: a client holding a `grpc.health.v1.Health/Watch` open used to keep a
+/// SIGTERMed learner alive for 5 s (the server's graceful stop waited for that stream, then
+/// gave up). Now the watches end on shutdown, after telling NOT_SERVING, and the learner exits
+/// at once.
+#[test]
+fn sigterm_ends_open_health_watches_and_the_learner_exits_at_once() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let dir = tempfile::tempdir().unwrap();
+    let mut learner = Proc::spawn(
+        "learner",
+        &[
+            "learner",
+            "--preset",
+            "tiny",
+            "--iterations",
+            "500",
+            "--run-dir",
+            "run",
+            "--listen",
+            "127.0.0.1:0",
+        ],
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = learner.wait_line("listening on ", Duration::from_secs(30));
+    learner.wait_text("published policy version 1", Duration::from_secs(40));
+    // The watcher lives on its own runtime thread, so its connection keeps answering the
+    // server (GOAWAY, pings) while this thread waits for the learner to exit.
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let (first_tx, first_rx) = std::sync::mpsc::channel();
+    let watcher = rt.spawn(async move {
+        let ch = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+            .unwrap()
+            .connect_timeout(Duration::from_secs(5))
+            .connect()
+            .await
+            .unwrap();
+        let mut health = tonic_health::pb::health_client::HealthClient::new(ch);
+        let mut stream = health
+            .watch(tonic_health::pb::HealthCheckRequest {
+                service: magail_proto::SERVICE_NAME.into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let mut seen = Vec::new();
+        let ended = loop {
+            match tokio::time::timeout(Duration::from_secs(30), stream.message()).await {
+                Ok(Ok(Some(m))) => {
+                    if seen.is_empty() {
+                        let _ = first_tx.send(());
+                    }
+                    seen.push(m.status());
+                }
+                Ok(Ok(None)) => break "ended".to_string(),
+                Ok(Err(e)) => break format!("failed: {e}"),
+                Err(_) => break "still open after 30 s".to_string(),
+            }
+        };
+        (seen, ended)
+    });
+    first_rx
+        .recv_timeout(Duration::from_secs(10))
+        .expect("the health watch answers");
+    let t0 = std::time::Instant::now();
+    learner.terminate();
+    let st = learner.wait_exit(Duration::from_secs(20));
+    let took = t0.elapsed();
+    let t = learner.text();
+    assert!(st.success(), "learner:\n{t}");
+    assert!(!t.contains("did not stop within"), "{t}");
+    assert!(
+        took < Duration::from_secs(3),
+        "the learner took {took:?} to stop:\n{t}"
+    );
+    let (seen, ended) = rt.block_on(watcher).unwrap();
+    assert_eq!(ended, "ended", "{seen:?}");
+    assert_eq!(seen.last(), Some(&ServingStatus::NotServing), "{seen:?}");
+}
+
+/// Issue #22 item 6: `--give-up-after 4` gave up after 6-7 s, the last backoff step running
+/// past the budget; now the last sleep is cut to what is left of it.
+#[test]
+fn an_actor_gives_up_when_its_budget_ends_not_a_backoff_step_later() {
+    // A loopback port nobody listens on (bound, then released).
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let t0 = std::time::Instant::now();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_magail"))
+        .args([
+            "actor",
+            "--learner",
+            &format!("http://127.0.0.1:{port}"),
+            "--give-up-after",
+            "4",
+        ])
+        .env_remove("MAGAIL_TOKEN")
+        .output()
+        .unwrap();
+    let took = t0.elapsed();
+    let t = String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{t}");
+    assert!(t.contains("giving up"), "{t}");
+    assert!(
+        took >= Duration::from_secs(4) && took < Duration::from_secs(5),
+        "gave up after {took:?}:\n{t}"
+    );
 }

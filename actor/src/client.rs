@@ -317,6 +317,16 @@ pub fn backoff(attempt: u32, min: Duration, max: Duration, rng: &mut Rng) -> Dur
     Duration::from_secs_f64((capped * jitter).max(0.001))
 }
 
+/// `delay`, shortened so that the next attempt comes no later than the end of the give-up
+/// budget (`limit` after the learner became unreachable, `elapsed` ago): the last attempt is
+/// made on time, and giving up does not wait a whole backoff step past the budget.
+pub fn within_budget(delay: Duration, elapsed: Duration, limit: Option<Duration>) -> Duration {
+    match limit {
+        Some(limit) => delay.min(limit.saturating_sub(elapsed)),
+        None => delay,
+    }
+}
+
 /// Runs the actor until the learner says goodbye or `shutdown` turns true. Reconnects with
 /// backoff in between; gives up after `give_up_after` without a working session.
 /// Everything [`run`] checks before it first connects: at least one episode in lockstep, a
@@ -393,7 +403,7 @@ pub async fn run(
         }
         let since = *unreachable_since.get_or_insert_with(Instant::now);
         if let Some(limit) = opts.give_up_after
-            && since.elapsed() > limit
+            && since.elapsed() >= limit
         {
             return Err(ActorError::GaveUp {
                 url: opts.learner.clone(),
@@ -401,7 +411,11 @@ pub async fn run(
                 last: err.to_string(),
             });
         }
-        let delay = backoff(attempt, opts.min_backoff, opts.max_backoff, &mut rng);
+        let delay = within_budget(
+            backoff(attempt, opts.min_backoff, opts.max_backoff, &mut rng),
+            since.elapsed(),
+            opts.give_up_after,
+        );
         attempt = attempt.saturating_add(1);
         if worked || joined_before != 0 {
             tracing::warn!(
@@ -921,6 +935,16 @@ mod tests {
                 "{attempt}: {d}"
             );
         }
+    }
+
+    #[test]
+    fn the_last_backoff_sleep_ends_with_the_give_up_budget() {
+        let s = Duration::from_secs_f64;
+        // 3 s into a 4 s budget, a 3.2 s step would end at 6.2 s: cut to the 1 s left.
+        assert_eq!(within_budget(s(3.2), s(3.0), Some(s(4.0))), s(1.0));
+        assert_eq!(within_budget(s(0.4), s(1.0), Some(s(4.0))), s(0.4));
+        assert_eq!(within_budget(s(2.0), s(5.0), Some(s(4.0))), Duration::ZERO);
+        assert_eq!(within_budget(s(9.0), s(100.0), None), s(9.0));
     }
 
     #[test]

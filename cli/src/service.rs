@@ -79,6 +79,10 @@ pub struct LearnerArgs {
     /// Shared token required from actors and evaluators (or set MAGAIL_TOKEN).
     #[arg(long)]
     pub auth_token: Option<String>,
+    /// Allow a --listen address other machines can reach without an auth token (refused
+    /// otherwise: anyone reaching it could feed episodes and read the policy).
+    #[arg(long)]
+    pub insecure: bool,
     /// Base seed (demos, initialisation, evaluation).
     #[arg(long)]
     pub seed: Option<u64>,
@@ -273,6 +277,7 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
     let mut opts = ServiceOptions::new(train, args.listen);
     opts.metrics_addr = args.metrics_addr;
     opts.auth_token = token(args.auth_token);
+    opts.insecure = args.insecure;
     opts.max_actors = args.max_actors;
     opts.eval_threads = args.eval_threads;
     if let Some(n) = args.ingest_threads {
@@ -355,10 +360,10 @@ fn check_learner(
         c.gail.batch_episodes,
         c.sim.layout,
         opts.listen,
-        if opts.auth_token.is_some() {
-            "required"
-        } else {
-            "not required"
+        match (&opts.auth_token, opts.insecure) {
+            (Some(_), _) => "required",
+            (None, true) => "not required (--insecure)",
+            (None, false) => "not required",
         },
         opts.train.run_dir.display()
     ));

@@ -16,8 +16,16 @@
 //! Optimiser hyper-parameters (learning rates, decays) come from the run's config, as in a
 //! fresh run. Files are `RUN_DIR/checkpoints/ckpt-NNNNNN.safetensors` (NNNNNN = completed
 //! iterations), written atomically: temporary file, fsync, rename, fsync of the directory.
-//! [`latest_valid`] walks them newest first and skips, with a warning naming the file and the
-//! fault, any that is truncated, corrupt, or belongs to another model.
+//! The learner service adds its cumulative counters to `extra` ([`ServiceCounters`]).
+//!
+//! No checkpoint file is ever deleted unless it verifies. [`latest_valid`] walks them newest
+//! first; one that is truncated or corrupt is moved into `checkpoints/corrupt/`, one written
+//! for another model into `checkpoints/superseded/`, each with a warning naming the file and
+//! the fault. So after it, `checkpoints/` holds only the chosen checkpoint and older valid
+//! ones: the run's lineage. [`save`] keeps that true: a file numbered above the one written
+//! belongs to a run this one does not continue (a fresh start over an old run directory) and
+//! is moved into `superseded/`; pruning to the newest `keep` removes only older files that
+//! verify (one that does not goes to `corrupt/`).
 
 use crate::config::TrainConfig;
 use crate::gail::GailState;
@@ -81,6 +89,21 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     Ok(())
 }
 
+/// The learner service's cumulative counters (Status, `/metrics`), carried in its checkpoints
+/// so that `--resume` continues them instead of starting again at zero.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ServiceCounters {
+    pub accepted: u64,
+    pub stale: u64,
+    pub rejected: u64,
+    pub frames_accepted: u64,
+    pub snapshots_published: u64,
+    pub snapshot_bytes_sent: u64,
+    pub streams_broken: u64,
+    /// Rejections (stale included) by `magail.v1.RejectReason` number.
+    pub rejected_by_reason: std::collections::BTreeMap<i32, u64>,
+}
+
 /// The scalar part of the state, carried as JSON in the snapshot's `extra`.
 #[derive(Debug, Serialize, Deserialize)]
 struct Extra {
@@ -91,6 +114,9 @@ struct Extra {
     posterior_adam_t: Option<u64>,
     rng: [u64; 4],
     rng_spare_normal_bits: Option<u64>,
+    /// Absent in `magail train`'s checkpoints (and in those of older builds).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    service: Option<ServiceCounters>,
 }
 
 fn column(v: &[f64]) -> Tensor {
@@ -99,6 +125,14 @@ fn column(v: &[f64]) -> Tensor {
 
 /// Encodes the whole learner state as checkpoint bytes.
 pub fn encode(state: &GailState) -> Result<Vec<u8>, CheckpointError> {
+    encode_with(state, None)
+}
+
+/// Encodes the whole learner state, and the service's counters when given.
+pub fn encode_with(
+    state: &GailState,
+    counters: Option<&ServiceCounters>,
+) -> Result<Vec<u8>, CheckpointError> {
     let mut snap = Snapshot::from_policy(&state.policy, state.version);
     snap.add_module("critic", &state.critic);
     snap.add_module("value", &state.value);
@@ -122,6 +156,7 @@ pub fn encode(state: &GailState) -> Result<Vec<u8>, CheckpointError> {
         posterior_adam_t: state.posterior.as_ref().map(|(_, o)| o.t),
         rng,
         rng_spare_normal_bits: spare,
+        service: counters.cloned(),
     };
     snap.extra = serde_json::to_string(&extra)
         .map_err(|e| CheckpointError::NotCheckpoint(format!("encoding extra: {e}")))?;
@@ -204,8 +239,8 @@ pub fn decode(bytes: &[u8], cfg: &TrainConfig) -> Result<GailState, CheckpointEr
 
 /// Whether two checkpoint files hold bit-identical state: the same metadata (version, config,
 /// iteration, optimiser step counts, RNG) and every tensor with the same name, shape and f64
-/// bits. (The files' bytes may still differ: safetensors writes its metadata map in hash
-/// order.) `Err` says what differs.
+/// bits. (Since snapshots write their metadata in sorted order, equal state also means equal
+/// bytes; this says *what* differs when they are not.) `Err` says what differs.
 pub fn same_state(a: &[u8], b: &[u8]) -> Result<(), String> {
     let (a, b) = (
         Snapshot::from_bytes(a).map_err(|e| format!("first: {e}"))?,
@@ -234,16 +269,36 @@ pub fn same_state(a: &[u8], b: &[u8]) -> Result<(), String> {
     Ok(())
 }
 
-fn checkpoint_files(ckpts: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
-    let mut files: Vec<PathBuf> = match std::fs::read_dir(ckpts) {
+/// Where unreadable, truncated or corrupt checkpoint files are moved (never deleted).
+pub const CORRUPT_DIR: &str = "corrupt";
+/// Where valid checkpoints that are not this run's are moved: another model's, or those of an
+/// earlier run that a fresh start does not continue.
+pub const SUPERSEDED_DIR: &str = "superseded";
+
+/// The file of the checkpoint after `iteration` iterations.
+pub fn checkpoint_path(run_dir: &Path, iteration: usize) -> PathBuf {
+    run_dir
+        .join("checkpoints")
+        .join(format!("ckpt-{iteration:06}.safetensors"))
+}
+
+/// The iteration in a name `ckpt-NNNNNN.safetensors`.
+fn iteration_of(path: &Path) -> Option<usize> {
+    let name = path.file_name()?.to_str()?;
+    let digits = name.strip_prefix("ckpt-")?.strip_suffix(".safetensors")?;
+    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
+/// `(iteration, file)` of every checkpoint in `ckpts` (not its subdirectories), oldest first.
+fn checkpoint_files(ckpts: &Path) -> Result<Vec<(usize, PathBuf)>, CheckpointError> {
+    let mut files: Vec<(usize, PathBuf)> = match std::fs::read_dir(ckpts) {
         Ok(rd) => rd
             .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                p.extension().is_some_and(|x| x == "safetensors")
-                    && p.file_name()
-                        .and_then(|n| n.to_str())
-                        .is_some_and(|n| n.starts_with("ckpt-"))
-            })
+            .filter(|p| p.is_file())
+            .filter_map(|p| iteration_of(&p).map(|i| (i, p)))
             .collect(),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
         Err(e) => return Err(io(ckpts)(e)),
@@ -252,18 +307,104 @@ fn checkpoint_files(ckpts: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
     Ok(files)
 }
 
+/// Moves `path` into `dir` (created if needed) under its own name, or `NAME.1`, `NAME.2`, …
+/// when that is taken, and makes the rename durable. Returns the new path.
+pub fn move_aside(path: &Path, dir: &Path) -> std::io::Result<PathBuf> {
+    std::fs::create_dir_all(dir)?;
+    let name = path.file_name().unwrap_or_default().to_os_string();
+    let mut target = dir.join(&name);
+    let mut k = 1u32;
+    while target.exists() {
+        let mut n = name.clone();
+        n.push(format!(".{k}"));
+        target = dir.join(n);
+        k += 1;
+    }
+    std::fs::rename(path, &target)?;
+    #[cfg(unix)]
+    for d in [dir, path.parent().unwrap_or(Path::new("."))] {
+        let d = if d.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            d
+        };
+        std::fs::File::open(d)?.sync_all()?;
+    }
+    Ok(target)
+}
+
+/// Moves a checkpoint file this run cannot use out of the way, saying where and why.
+fn set_aside(path: &Path, sub: &str, why: &str) -> Result<(), CheckpointError> {
+    let dir = path.parent().unwrap_or(Path::new(".")).join(sub);
+    let to = move_aside(path, &dir).map_err(io(path))?;
+    tracing::warn!(
+        "set checkpoint {} aside as {}: {why}",
+        path.display(),
+        to.display()
+    );
+    Ok(())
+}
+
+/// Whether `path` holds an intact learner checkpoint (checksum, format, kind); the model is
+/// not checked.
+fn verifies(path: &Path) -> Result<(), String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read it: {e}"))?;
+    let snap = Snapshot::from_bytes(&bytes).map_err(|e| e.to_string())?;
+    let extra: Extra = serde_json::from_str(&snap.extra)
+        .map_err(|e| format!("not a learner checkpoint: its `extra` does not parse ({e})"))?;
+    if extra.kind != CHECKPOINT_KIND {
+        return Err(format!("not a learner checkpoint: its kind is `{}`", extra.kind));
+    }
+    Ok(())
+}
+
 /// Writes the checkpoint of `state` as `ckpt-<iteration>.safetensors` under
 /// `run_dir/checkpoints` and keeps the newest `keep` (at least one). Returns the file.
 pub fn save(run_dir: &Path, state: &GailState, keep: usize) -> Result<PathBuf, CheckpointError> {
-    let bytes = encode(state)?;
+    save_with(run_dir, state, keep, None)
+}
+
+/// [`save`], carrying the service's counters.
+pub fn save_with(
+    run_dir: &Path,
+    state: &GailState,
+    keep: usize,
+    counters: Option<&ServiceCounters>,
+) -> Result<PathBuf, CheckpointError> {
+    let bytes = encode_with(state, counters)?;
     let ckpts = run_dir.join("checkpoints");
     std::fs::create_dir_all(&ckpts).map_err(io(&ckpts))?;
-    let path = ckpts.join(format!("ckpt-{:06}.safetensors", state.iteration));
+    let path = checkpoint_path(run_dir, state.iteration);
     write_atomic(&path, &bytes).map_err(io(&path))?;
-    let mut existing = checkpoint_files(&ckpts)?;
-    while existing.len() > keep.max(1) {
-        let old = existing.remove(0);
-        std::fs::remove_file(&old).map_err(io(&old))?;
+    let mut older = Vec::new();
+    for (i, file) in checkpoint_files(&ckpts)? {
+        if i > state.iteration {
+            // Counted as newer, it would make this run's own checkpoints the ones pruned, and
+            // a later --resume would pick it over them.
+            set_aside(
+                &file,
+                SUPERSEDED_DIR,
+                &format!(
+                    "it is from a run this one does not continue: this run just wrote \
+                     iteration {}",
+                    state.iteration
+                ),
+            )?;
+        } else if i < state.iteration {
+            older.push(file);
+        }
+    }
+    // `older` is oldest first; the one just written counts as one of the `keep`.
+    let mut held = older.len() + 1;
+    for old in older {
+        if held <= keep.max(1) {
+            break;
+        }
+        match verifies(&old) {
+            Ok(()) => std::fs::remove_file(&old).map_err(io(&old))?,
+            Err(why) => set_aside(&old, CORRUPT_DIR, &why)?,
+        }
+        held -= 1;
     }
     tracing::debug!(
         "wrote checkpoint {} (iteration {}, version {})",
@@ -275,34 +416,67 @@ pub fn save(run_dir: &Path, state: &GailState, keep: usize) -> Result<PathBuf, C
 }
 
 /// The newest checkpoint under `run_dir/checkpoints` that verifies and fits `cfg`, with its
-/// file. Every file skipped on the way is logged with what is wrong with it. `Ok(None)` when
-/// there is no usable checkpoint.
+/// file. Every file that does not is moved aside (`corrupt/` or `superseded/`) and logged
+/// with its size and fault; older checkpoints are verified too, so none that is corrupt is
+/// later pruned as if it were a good one. `Ok(None)` when there is no usable checkpoint
+/// (then `checkpoints/` holds none at all).
 pub fn latest_valid(
     run_dir: &Path,
     cfg: &TrainConfig,
 ) -> Result<Option<(PathBuf, GailState)>, CheckpointError> {
     let ckpts = run_dir.join("checkpoints");
-    for path in checkpoint_files(&ckpts)?.into_iter().rev() {
+    let mut found = None;
+    for (_, path) in checkpoint_files(&ckpts)?.into_iter().rev() {
         let bytes = match std::fs::read(&path) {
             Ok(b) => b,
             Err(e) => {
-                tracing::warn!(
-                    "skipping checkpoint {}: cannot read it ({e})",
-                    path.display()
-                );
+                set_aside(&path, CORRUPT_DIR, &format!("skipped, cannot read it ({e})"))?;
                 continue;
             }
         };
-        match decode(&bytes, cfg) {
-            Ok(state) => return Ok(Some((path, state))),
-            Err(e) => tracing::warn!(
-                "skipping checkpoint {} ({} bytes): {e}",
-                path.display(),
-                bytes.len()
-            ),
+        let len = bytes.len();
+        let result = match &found {
+            None => decode(&bytes, cfg).map(Some),
+            // Older than the one chosen: only whether it is intact and this model's matters.
+            Some(_) => decode(&bytes, cfg).map(|_| None),
+        };
+        match result {
+            Ok(Some(state)) => found = Some((path, state)),
+            Ok(None) => {}
+            Err(e) => {
+                let sub = match e {
+                    CheckpointError::OtherModel(_) => SUPERSEDED_DIR,
+                    _ => CORRUPT_DIR,
+                };
+                set_aside(&path, sub, &format!("skipped ({len} bytes): {e}"))?;
+            }
         }
     }
-    Ok(None)
+    Ok(found)
+}
+
+/// The service counters recorded in the checkpoint of `iteration` (`None` when it has none,
+/// e.g. one written by `magail train`, or when it cannot be read, with a warning).
+pub fn service_counters(run_dir: &Path, iteration: usize) -> Option<ServiceCounters> {
+    let path = checkpoint_path(run_dir, iteration);
+    let read = match std::fs::read(&path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
+        other => other,
+    };
+    let read = read
+        .map_err(|e| e.to_string())
+        .and_then(|b| Snapshot::from_bytes(&b).map_err(|e| e.to_string()))
+        .and_then(|s| serde_json::from_str::<Extra>(&s.extra).map_err(|e| e.to_string()));
+    match read {
+        Ok(extra) => extra.service,
+        Err(e) => {
+            tracing::warn!(
+                "cannot read the counters of checkpoint {} ({e}); they start at zero",
+                path.display()
+            );
+            None
+        }
+    }
 }
 
 #[cfg(test)]
@@ -355,6 +529,22 @@ mod tests {
         assert_eq!(q1.flat_params(), q2.flat_params());
         // Encoding the restored state gives the same state.
         same_state(&encode(&r).expect("encode"), &bytes).expect("same state");
+    }
+
+    /// Two states built separately from the same seed give byte-identical checkpoint files
+    /// (each encoding builds its own metadata map, with its own hash keys).
+    #[test]
+    fn the_same_state_gives_byte_identical_checkpoint_files() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let (a, _) = state();
+        let (b, _) = state();
+        let pa = save(&dir.path().join("a"), &a, 3).expect("save a");
+        let pb = save(&dir.path().join("b"), &b, 3).expect("save b");
+        let (x, y) = (std::fs::read(pa).expect("a"), std::fs::read(pb).expect("b"));
+        assert!(x == y, "two encodings of the same state differ");
+        for _ in 0..16 {
+            assert!(encode(&a).expect("encode") == x);
+        }
     }
 
     #[test]
@@ -416,17 +606,159 @@ mod tests {
             e.to_string().contains("checksum") || e.to_string().contains("corrupt"),
             "{e}"
         );
-        // Keeping: a fourth save leaves three files.
-        s.iteration = 4;
-        save(dir.path(), &s, 3).expect("save 4");
-        assert_eq!(
-            checkpoint_files(&dir.path().join("checkpoints"))
-                .expect("ls")
-                .len(),
-            3
-        );
+        // Both were moved aside, not deleted; the scan leaves the valid one alone.
+        let ck = dir.path().join("checkpoints");
+        for f in ["ckpt-000002.safetensors", "ckpt-000003.safetensors"] {
+            assert!(ck.join(CORRUPT_DIR).join(f).exists(), "{f}");
+            assert!(!ck.join(f).exists(), "{f}");
+        }
+        assert_eq!(iterations_in(&ck), vec![1]);
+        // Keeping: more saves leave the newest three.
+        for i in 4..=6 {
+            s.iteration = i;
+            save(dir.path(), &s, 3).expect("save");
+        }
+        assert_eq!(iterations_in(&ck), vec![4, 5, 6]);
         // No checkpoints at all: None.
         let empty = tempfile::tempdir().expect("tmp");
         assert!(latest_valid(empty.path(), &cfg).expect("scan").is_none());
+    }
+
+    fn iterations_in(ckpts: &Path) -> Vec<usize> {
+        checkpoint_files(ckpts)
+            .expect("ls")
+            .into_iter()
+            .map(|(i, _)| i)
+            .collect()
+    }
+
+    fn corrupt_in_three_ways(paths: &[PathBuf]) {
+        for (k, p) in paths.iter().enumerate() {
+            let mut b = std::fs::read(p).expect("read");
+            match k % 3 {
+                0 => b.truncate(b.len() / 3),
+                1 => {
+                    let mid = b.len() / 2;
+                    b[mid] ^= 0x40;
+                }
+                _ => b.iter_mut().for_each(|x| *x = 0x5a),
+            }
+            std::fs::write(p, &b).expect("corrupt");
+        }
+    }
+
+    /// Issue #22: with every checkpoint corrupt, a resume starts afresh; its new checkpoints
+    /// used to be pruned at once ("keep the newest 3" counted the corrupt, higher-numbered
+    /// files), so the checkpoint a SIGTERM reported on disk was not there. Now the corrupt
+    /// files are moved aside (kept, never deleted) and the new lineage is what is kept.
+    #[test]
+    fn corrupt_checkpoints_are_set_aside_and_a_fresh_lineage_is_kept() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let ck = dir.path().join("checkpoints");
+        let (mut s, cfg) = state();
+        let mut written = Vec::new();
+        for i in 8..=10 {
+            s.iteration = i;
+            s.version = i as u64 + 1;
+            written.push(save(dir.path(), &s, 3).expect("save"));
+        }
+        corrupt_in_three_ways(&written);
+        assert!(latest_valid(dir.path(), &cfg).expect("scan").is_none());
+        assert_eq!(iterations_in(&ck), Vec::<usize>::new());
+        for p in &written {
+            let aside = ck.join(CORRUPT_DIR).join(p.file_name().expect("name"));
+            assert!(aside.exists(), "{} was not kept", aside.display());
+        }
+        // The fresh start writes iterations 0..=4; what it wrote is what is kept.
+        for i in 0..=4 {
+            s.iteration = i;
+            s.version = i as u64 + 1;
+            let p = save(dir.path(), &s, 3).expect("save");
+            assert!(p.exists(), "{} was pruned at once", p.display());
+        }
+        assert_eq!(iterations_in(&ck), vec![2, 3, 4]);
+        let (path, r) = latest_valid(dir.path(), &cfg)
+            .expect("scan")
+            .expect("the new checkpoint");
+        assert_eq!((r.iteration, r.version), (4, 5));
+        assert_eq!(path, checkpoint_path(dir.path(), 4));
+        // The corrupt files are still there, byte for byte as they were found.
+        assert_eq!(
+            std::fs::read_dir(ck.join(CORRUPT_DIR)).expect("ls").count(),
+            3
+        );
+    }
+
+    /// A fresh start in a run directory that holds an earlier run's (valid) checkpoints:
+    /// those are not this run's lineage; they are moved aside instead of outranking it.
+    #[test]
+    fn a_fresh_start_sets_an_earlier_runs_checkpoints_aside() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let ck = dir.path().join("checkpoints");
+        let (mut s, cfg) = state();
+        for i in 8..=10 {
+            s.iteration = i;
+            save(dir.path(), &s, 3).expect("save");
+        }
+        s.iteration = 0;
+        save(dir.path(), &s, 3).expect("save 0");
+        assert_eq!(iterations_in(&ck), vec![0]);
+        assert_eq!(iterations_in(&ck.join(SUPERSEDED_DIR)), vec![8, 9, 10]);
+        let (_, r) = latest_valid(dir.path(), &cfg).expect("scan").expect("one");
+        assert_eq!(r.iteration, 0);
+        // A name taken in superseded/ gets a suffix instead of replacing the file.
+        s.iteration = 9;
+        save(dir.path(), &s, 3).expect("save 9");
+        s.iteration = 1;
+        save(dir.path(), &s, 3).expect("save 1");
+        assert!(ck.join(SUPERSEDED_DIR).join("ckpt-000009.safetensors.1").exists());
+        assert_eq!(iterations_in(&ck), vec![0, 1]);
+    }
+
+    /// Pruning deletes only checkpoints that verify; a corrupt old one is moved aside.
+    #[test]
+    fn pruning_never_deletes_a_corrupt_file() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let ck = dir.path().join("checkpoints");
+        let (mut s, _) = state();
+        let mut first = None;
+        for i in 1..=3 {
+            s.iteration = i;
+            let p = save(dir.path(), &s, 3).expect("save");
+            first.get_or_insert(p);
+        }
+        corrupt_in_three_ways(&[first.expect("first")]);
+        s.iteration = 4;
+        save(dir.path(), &s, 3).expect("save 4");
+        assert_eq!(iterations_in(&ck), vec![2, 3, 4]);
+        assert!(ck.join(CORRUPT_DIR).join("ckpt-000001.safetensors").exists());
+    }
+
+    #[test]
+    fn service_counters_travel_with_the_checkpoint_and_plain_ones_have_none() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let (s, cfg) = state();
+        let counters = ServiceCounters {
+            accepted: 120,
+            stale: 4,
+            rejected: 9,
+            frames_accepted: 12_000,
+            snapshots_published: 6,
+            snapshot_bytes_sent: 1 << 20,
+            streams_broken: 1,
+            rejected_by_reason: [(1, 4), (6, 9)].into_iter().collect(),
+        };
+        save_with(dir.path(), &s, 3, Some(&counters)).expect("save");
+        assert_eq!(service_counters(dir.path(), s.iteration), Some(counters));
+        // The state itself decodes as before.
+        let bytes = std::fs::read(checkpoint_path(dir.path(), s.iteration)).expect("read");
+        assert_eq!(decode(&bytes, &cfg).expect("decode").iteration, s.iteration);
+        // Without counters (magail train) the extra has no `service` key at all.
+        save(dir.path(), &s, 3).expect("save");
+        assert_eq!(service_counters(dir.path(), s.iteration), None);
+        let snap = Snapshot::from_bytes(&encode(&s).expect("encode")).expect("snap");
+        assert!(!snap.extra.contains("service"), "{}", snap.extra);
+        // A missing checkpoint: none.
+        assert_eq!(service_counters(dir.path(), 99), None);
     }
 }

@@ -258,6 +258,7 @@ pub fn pretrain(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(Policy<f64>, BcReport), TrainError> {
     let (cfg, data) = (&setup.cfg, &setup.data);
+    start_metrics_log_afresh(run_dir)?;
     let mut policy = Policy::<f64>::new(&cfg.model);
     if let Some(t) = &setup.trunk {
         policy.set_trunk(t.clone());
@@ -311,6 +312,23 @@ pub fn finish(
         &serde_json::to_vec_pretty(&summary).unwrap_or_default(),
     )?;
     Ok(summary)
+}
+
+/// A run that starts afresh (from BC, continuing no checkpoint) begins a new
+/// `metrics.jsonl`: lines an earlier run left in the directory are moved to
+/// `RUN_DIR/superseded/`, not appended to.
+fn start_metrics_log_afresh(dir: &Path) -> Result<(), TrainError> {
+    let path = dir.join("metrics.jsonl");
+    if std::fs::metadata(&path).is_ok_and(|m| m.len() > 0) {
+        let to = crate::checkpoint::move_aside(&path, &dir.join("superseded"))
+            .map_err(io_err(&path))?;
+        tracing::warn!(
+            "starting afresh: the metrics.jsonl of an earlier run in {} is now {}",
+            dir.display(),
+            to.display()
+        );
+    }
+    Ok(())
 }
 
 /// Opens `RUN_DIR/metrics.jsonl` for appending.

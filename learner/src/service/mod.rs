@@ -96,6 +96,8 @@ pub struct ServiceOptions {
     pub metrics_addr: Option<SocketAddr>,
     /// Shared token required from every caller of `magail.v1.Learner`.
     pub auth_token: Option<String>,
+    /// Serve on a non-loopback address without a token (`--insecure`); refused otherwise.
+    pub insecure: bool,
     /// Serve TLS with this certificate chain and private key (both PEM); `None` serves
     /// plaintext HTTP/2.
     pub tls: Option<TlsIdentity>,
@@ -122,6 +124,7 @@ impl ServiceOptions {
             listen,
             metrics_addr: None,
             auth_token: None,
+            insecure: false,
             tls: None,
             max_actors: 256,
             eval_concurrency: 1,
@@ -216,9 +219,41 @@ impl CheckedOptions {
     }
 }
 
+/// Whether `ip` only reaches this machine (IPv4-mapped loopback included).
+fn is_loopback(ip: std::net::IpAddr) -> bool {
+    match ip {
+        std::net::IpAddr::V4(v4) => v4.is_loopback(),
+        std::net::IpAddr::V6(v6) => {
+            v6.is_loopback() || v6.to_ipv4_mapped().is_some_and(|v4| v4.is_loopback())
+        }
+    }
+}
+
+/// An address other machines can reach needs a token, unless the operator opted out.
+fn check_exposure(opts: &ServiceOptions) -> Result<(), ServiceError> {
+    if is_loopback(opts.listen.ip()) || opts.auth_token.is_some() {
+        return Ok(());
+    }
+    if !opts.insecure {
+        return Err(ServiceError::Options(format!(
+            "refusing to listen on {} without an auth token: anyone who can reach it could \
+             join, feed training episodes and read the policy; set MAGAIL_TOKEN (or \
+             --auth-token), listen on 127.0.0.1, or pass --insecure to allow it",
+            opts.listen
+        )));
+    }
+    tracing::warn!(
+        "listening on {} with no auth token (--insecure): anyone who can reach this address \
+         can join, feed training episodes and read the policy",
+        opts.listen
+    );
+    Ok(())
+}
+
 /// Everything [`bind`] checks before it binds a socket: a GAIL algorithm, a valid resolved
-/// configuration with the features observation, a token that can travel as gRPC metadata, and
-/// a track the simulator can build. `magail learner --check` runs exactly this.
+/// configuration with the features observation, a token that can travel as gRPC metadata, a
+/// token whenever the address is reachable from other machines (unless `insecure`), and a
+/// track the simulator can build. `magail learner --check` runs exactly this.
 pub fn check(cfg: &TrainConfig, opts: &ServiceOptions) -> Result<CheckedOptions, ServiceError> {
     let t = &opts.train;
     if !t.algo.is_gail() {
@@ -247,6 +282,7 @@ pub fn check(cfg: &TrainConfig, opts: &ServiceOptions) -> Result<CheckedOptions,
     }
     let auth = ServerAuth::new(opts.auth_token.as_deref())
         .map_err(|e| ServiceError::Options(format!("auth token: {e}")))?;
+    check_exposure(opts)?;
     let track = resolved
         .sim
         .build_track()
@@ -487,6 +523,11 @@ impl BoundLearner {
         while shared.connected_actors() > 0 && Instant::now() < deadline {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
+        // A health Watch stays open until its status is cleared, and the server's graceful
+        // stop waits for every open stream (5 s, then gives up): end the watches first.
+        let mut statuses = health_reporter.clone();
+        statuses.clear_service_status(SERVICE_NAME).await;
+        statuses.clear_service_status("").await;
         let _ = stop_server_tx.send(true);
         match tokio::time::timeout(Duration::from_secs(5), server).await {
             Ok(Ok(Ok(()))) => {}
@@ -591,14 +632,29 @@ async fn blocking_or_stop<T: Send + 'static>(
     }
 }
 
+/// Writes the checkpoint of `state` with the service's counters as they are now (so the
+/// resumed learner continues them).
+fn checkpoint_counted(
+    shared: &Shared,
+    dir: &std::path::Path,
+    state: &GailState,
+    keep: usize,
+) -> Result<PathBuf, TrainError> {
+    let counters = shared.counters.snapshot();
+    crate::checkpoint::save_with(dir, state, keep, Some(&counters))
+        .map_err(|e| TrainError::Checkpoint(e.to_string()))
+}
+
 /// Writes the checkpoint of `state` on a blocking thread (for a shutdown).
 async fn checkpoint_now(
+    shared: &Arc<Shared>,
     state: GailState,
     dir: PathBuf,
     keep: usize,
 ) -> Result<GailState, ServiceError> {
+    let sh = Arc::clone(shared);
     let (state, path) = blocking(move || {
-        let r = checkpoint(&dir, &state, keep);
+        let r = checkpoint_counted(&sh, &dir, &state, keep);
         (state, r)
     })
     .await?;
@@ -656,6 +712,17 @@ async fn training(
         return Ok(ServiceOutcome::Interrupted { iterations: 0 });
     };
     let (setup, mut state, bc) = started?;
+    if topts.resume
+        && let Some(c) = crate::checkpoint::service_counters(&topts.run_dir, state.iteration)
+    {
+        shared.counters.continue_from(&c);
+        tracing::info!(
+            "continuing the counters of the checkpoint: {} episodes accepted, {} stale, {} rejected",
+            c.accepted,
+            c.stale,
+            c.rejected
+        );
+    }
     let setup = Arc::new(setup);
     let gcfg = setup.cfg.gail.clone();
     let keep = setup.cfg.keep_checkpoints;
@@ -692,7 +759,7 @@ async fn training(
                     it + 1,
                     state.version
                 );
-                checkpoint_now(state, topts.run_dir.clone(), keep).await?;
+                checkpoint_now(&shared, state, topts.run_dir.clone(), keep).await?;
                 return Ok(ServiceOutcome::Interrupted { iterations });
             }
             if last_note.elapsed() > Duration::from_secs(15) {
@@ -720,17 +787,17 @@ async fn training(
         let (s, d, dir) = (Arc::clone(&setup), topts.run_dir.clone(), it + 1);
         let inner = span.clone();
         let pool = Arc::clone(&shared.train_pool);
-        let (st, stats, checkpointed) = blocking(move || {
+        let sh = Arc::clone(&shared);
+        let (st, stats) = blocking(move || {
             pool.install(|| {
                 let _entered = inner.enter();
                 let mut state = state;
                 let mut stats = gail_update(&mut state, &s.data, &s.cfg, &trajs);
                 stats.rollout_seconds = collect_seconds;
-                let due = checkpoint_due(&s.cfg, dir);
-                if due {
-                    checkpoint(&d, &state, s.cfg.keep_checkpoints)?;
+                if checkpoint_due(&s.cfg, dir) {
+                    checkpoint_counted(&sh, &d, &state, s.cfg.keep_checkpoints)?;
                 }
-                Ok::<_, TrainError>((state, stats, due))
+                Ok::<_, TrainError>((state, stats))
             })
         })
         .await??;
@@ -763,14 +830,8 @@ async fn training(
         shared.iteration.store(iterations as u64, Ordering::Relaxed);
         if *stop.borrow() {
             tracing::info!("stopping after finishing iteration {iterations}");
-            if checkpointed {
-                tracing::info!(
-                    "the checkpoint of iteration {iterations} (policy version {}) is on disk; `magail learner --resume` continues from it",
-                    state.version
-                );
-            } else {
-                checkpoint_now(state, topts.run_dir.clone(), keep).await?;
-            }
+            // Written again even when one was due: the counters have moved since.
+            checkpoint_now(&shared, state, topts.run_dir.clone(), keep).await?;
             return Ok(ServiceOutcome::Interrupted { iterations });
         }
         if iterations < gcfg.iterations {
@@ -842,4 +903,42 @@ pub fn run_files(run_dir: &std::path::Path) -> Vec<PathBuf> {
     .iter()
     .map(|f| run_dir.join(f))
     .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn opts(listen: &str, token: Option<&str>, insecure: bool) -> ServiceOptions {
+        let train = TrainOptions {
+            algo: crate::config::Algo::MaGail,
+            run_dir: PathBuf::from("unused"),
+            demos: None,
+            no_reward_aug: false,
+            no_local_memory: false,
+            no_global_memory: false,
+            resume: false,
+        };
+        let mut o = ServiceOptions::new(train, listen.parse().expect("address"));
+        o.auth_token = token.map(str::to_string);
+        o.insecure = insecure;
+        o
+    }
+
+    #[test]
+    fn a_reachable_address_without_a_token_needs_the_explicit_opt_out() {
+        for open in ["0.0.0.0:50051", "[::]:50051", "192.168.1.7:50051"] {
+            let e = check_exposure(&opts(open, None, false)).expect_err(open);
+            let m = e.to_string();
+            assert!(
+                m.contains(open) && m.contains("MAGAIL_TOKEN") && m.contains("--insecure"),
+                "{m}"
+            );
+            check_exposure(&opts(open, Some("t"), false)).expect("with a token");
+            check_exposure(&opts(open, None, true)).expect("with --insecure");
+        }
+        for local in ["127.0.0.1:0", "[::1]:50051", "[::ffff:127.0.0.1]:9"] {
+            check_exposure(&opts(local, None, false)).expect(local);
+        }
+    }
 }

@@ -18,6 +18,7 @@ use magail_proto::{
 use magail_sim::Track;
 use tokio::sync::{Notify, watch};
 
+use crate::checkpoint::ServiceCounters;
 use crate::config::TrainConfig;
 use crate::gail::IterationStats;
 
@@ -134,6 +135,40 @@ pub(crate) struct Counters {
     /// them): whatever they were in the middle of sending was dropped, never held.
     pub streams_broken: AtomicU64,
     pub by_reason: Mutex<BTreeMap<i32, u64>>,
+}
+
+impl Counters {
+    /// The cumulative counters, for a checkpoint.
+    pub fn snapshot(&self) -> ServiceCounters {
+        let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        ServiceCounters {
+            accepted: l(&self.accepted),
+            stale: l(&self.stale),
+            rejected: l(&self.rejected),
+            frames_accepted: l(&self.frames_accepted),
+            snapshots_published: l(&self.snapshots_published),
+            snapshot_bytes_sent: l(&self.snapshot_bytes_sent),
+            streams_broken: l(&self.streams_broken),
+            rejected_by_reason: lock(&self.by_reason).clone(),
+        }
+    }
+
+    /// Continues the counters of a checkpoint (`--resume`): added to what this process has
+    /// counted so far, which is anything that arrived during setup.
+    pub fn continue_from(&self, c: &ServiceCounters) {
+        let add = |a: &AtomicU64, v: u64| a.fetch_add(v, Ordering::Relaxed);
+        add(&self.accepted, c.accepted);
+        add(&self.stale, c.stale);
+        add(&self.rejected, c.rejected);
+        add(&self.frames_accepted, c.frames_accepted);
+        add(&self.snapshots_published, c.snapshots_published);
+        add(&self.snapshot_bytes_sent, c.snapshot_bytes_sent);
+        add(&self.streams_broken, c.streams_broken);
+        let mut by = lock(&self.by_reason);
+        for (r, n) in &c.rejected_by_reason {
+            *by.entry(*r).or_default() += n;
+        }
+    }
 }
 
 /// The learner's state shared by the RPC handlers and the training task.
@@ -605,5 +640,31 @@ mod tests {
         let t1 = t0 + LogBudget::WINDOW;
         assert_eq!(b.admit(t1), (true, 100 - u64::from(LogBudget::PER_WINDOW)));
         assert_eq!(b.admit(t1), (true, 0));
+    }
+
+    #[test]
+    fn counters_are_continued_from_a_checkpoint_on_top_of_what_came_since() {
+        let c = Counters::default();
+        c.accepted.store(3, Ordering::Relaxed);
+        c.streams_broken.store(1, Ordering::Relaxed);
+        lock(&c.by_reason).insert(RejectReason::QueueFull as i32, 2);
+        let saved = c.snapshot();
+        assert_eq!((saved.accepted, saved.streams_broken), (3, 1));
+        // A resumed process that already counted one stale episode during setup.
+        let resumed = Counters::default();
+        resumed.stale.store(1, Ordering::Relaxed);
+        lock(&resumed.by_reason).insert(RejectReason::StaleVersion as i32, 1);
+        resumed.continue_from(&saved);
+        let now = resumed.snapshot();
+        assert_eq!((now.accepted, now.stale, now.streams_broken), (3, 1, 1));
+        assert_eq!(
+            now.rejected_by_reason,
+            [
+                (RejectReason::StaleVersion as i32, 1),
+                (RejectReason::QueueFull as i32, 2)
+            ]
+            .into_iter()
+            .collect()
+        );
     }
 }
