@@ -10,7 +10,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use common::*;
-use magail_proto::v1::Phase;
+use magail_proto::v1::{self, Phase};
 
 /// Episodes per batch in these tests: enough that an iteration lasts a few tenths of a
 /// second with the tiny model, so a kill lands mid-iteration.
@@ -110,9 +110,20 @@ async fn an_actor_killed_mid_stream_is_survived_and_a_restarted_one_rejoins() {
     assert!(a1.running() && a2.running());
     a1.kill9();
     let killed_at = s.policy_version;
-    // The learner notices the broken stream; a message cut off mid-way never becomes an
-    // episode (only whole, validated messages are acknowledged or held).
-    learner.wait_text("broke off", Duration::from_secs(10));
+    // The learner notices the stream's end: broken off if a message was cut mid-way (which
+    // never becomes an episode: only whole, validated messages are acknowledged or held), or
+    // between episodes, when nothing was lost.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while !(learner.text().contains("broke off")
+        || learner.text().contains("ended between episodes"))
+    {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the learner did not notice the killed actor:\n{}",
+            learner.text()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let s = wait_status(
         &mut c,
         Duration::from_secs(40),
@@ -777,6 +788,58 @@ async fn an_episode_cut_off_mid_message_is_dropped_and_never_accepted() {
     assert!(acks[0].accepted, "{acks:?}");
     let counters = status(&mut c).await.counters.unwrap();
     assert_eq!(counters.accepted, 1, "{counters:?}");
+
+    // Issue #22 item 4: a connection lost *between* episodes (here: right after the ack of a
+    // whole one, as an actor killed while simulating) drops nothing and is no broken stream.
+    let ep2 = episode(join.actor_id, 2, s.policy_version, frames);
+    let bytes = prost::Message::encode_to_vec(&ep2);
+    let tcp = tokio::net::TcpStream::connect(&addr).await.unwrap();
+    let (mut h2c, conn) = h2::client::handshake(tcp).await.unwrap();
+    let conn = tokio::spawn(conn);
+    let req = http::Request::builder()
+        .method("POST")
+        .uri(format!(
+            "http://{addr}/magail.v1.Learner/StreamTrajectories"
+        ))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .header("authorization", format!("Bearer {TOKEN}"))
+        .body(())
+        .unwrap();
+    let (response, mut send) = h2c.send_request(req, false).unwrap();
+    let mut frame = vec![0u8];
+    frame.extend_from_slice(&(bytes.len() as u32).to_be_bytes());
+    frame.extend_from_slice(&bytes);
+    send.send_data(bytes::Bytes::from(frame), false).unwrap();
+    let mut body = tokio::time::timeout(Duration::from_secs(10), response)
+        .await
+        .unwrap()
+        .unwrap()
+        .into_body();
+    let ack = tokio::time::timeout(Duration::from_secs(10), body.data())
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    let ack: v1::TrajectoryAck = prost::Message::decode(&ack[5..]).unwrap();
+    assert!(ack.accepted, "{ack:?}");
+    drop((send, body, h2c));
+    conn.abort();
+    let _ = conn.await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let m = scrape(&metrics);
+    assert_eq!(
+        sample(&m, "magail_trajectory_streams_broken_total"),
+        1.0,
+        "a stream lost between episodes was counted as broken:\n{m}"
+    );
+    assert_eq!(sample(&m, "magail_trajectories_accepted_total"), 2.0, "{m}");
+    assert_eq!(
+        learner.text().matches("broke off").count(),
+        1,
+        "{}",
+        learner.text()
+    );
     drop(c);
     learner.terminate();
     let st = learner.wait_exit(Duration::from_secs(20));

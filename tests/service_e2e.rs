@@ -251,6 +251,17 @@ async fn learner_and_two_actors_train_refuse_bad_input_and_answer_every_rpc() {
         // The actor's metrics endpoint went away with it.
         assert!(std::net::TcpStream::connect(mu.as_str()).is_err());
     }
+    // Issue #22 item 4: actors leaving after the goodbye are a normal end, not broken
+    // streams that dropped an episode.
+    std::thread::sleep(Duration::from_millis(300));
+    let m = scrape(&metrics);
+    assert_eq!(
+        sample(&m, "magail_trajectory_streams_broken_total"),
+        0.0,
+        "{m}\n{}",
+        learner.text()
+    );
+    assert!(!learner.text().contains("broke off"), "{}", learner.text());
     let run = dir.path().join("run");
     for f in [
         "eval.json",

@@ -616,6 +616,7 @@ async fn joined_session(
         Arc::clone(metrics),
     ));
 
+    let mut asked_to_stop = false;
     let result = {
         let produced = produce(
             opts,
@@ -650,15 +651,26 @@ async fn joined_session(
                 other => other.map(|()| ActorExit::Stopped),
             },
             _ = shutdown.changed() => {
-                let leave = client.leave(v1::LeaveRequest {
-                    actor_id: shape.actor_id,
-                    reason: "the actor was asked to stop".into(),
-                });
-                let _ = tokio::time::timeout(Duration::from_secs(2), leave).await;
+                asked_to_stop = true;
                 Ok(ActorExit::Stopped)
             }
         }
     };
+    // A normal end: `produced`, the trajectory stream's only sender, is gone, so the stream
+    // ends (END_STREAM) once what was handed to it is sent, and the learner ends the
+    // acknowledgements once it answered them. Waiting (briefly) for that closes the stream
+    // between episodes instead of cutting the connection under the learner, which would
+    // count it as broken. (An `Ok` never comes from the ack reader: it has not finished.)
+    if result.is_ok() {
+        let _ = tokio::time::timeout(Duration::from_secs(2), &mut ack_reader).await;
+    }
+    if asked_to_stop {
+        let leave = client.leave(v1::LeaveRequest {
+            actor_id: shape.actor_id,
+            reason: "the actor was asked to stop".into(),
+        });
+        let _ = tokio::time::timeout(Duration::from_secs(2), leave).await;
+    }
     watcher.abort();
     ack_reader.abort();
     life.policy = policy_rx.borrow().clone();

@@ -21,6 +21,7 @@ use tokio_stream::StreamExt as _;
 use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument as _;
 
+use super::framing::{BodyEnd, FrameWatch};
 use super::state::{ActorEntry, Shared, StreamGuard, lock};
 use crate::eval::{evaluate_counted, score};
 
@@ -163,6 +164,7 @@ impl Learner for LearnerService {
                     shared.max_streams
                 ))
             })?;
+        let framing = req.extensions().get::<FrameWatch>().cloned();
         let mut inbound = req.into_inner();
         let (tx, rx) = mpsc::channel(ACK_BUFFER);
         let span = tracing::info_span!("rpc", method = "StreamTrajectories");
@@ -173,28 +175,16 @@ impl Learner for LearnerService {
                 let _slot = slot;
                 let mut guard: Option<StreamGuard> = None;
                 let mut actor = None;
-                while let Some(item) = inbound.next().await {
-                    let msg = match item {
-                        Ok(msg) => msg,
-                        Err(status) => {
-                            // E.g. OUT_OF_RANGE for a message over the decoding limit, or the
-                            // actor vanished mid-message: its partial episode is simply gone.
-                            match actor {
-                                Some(id) => tracing::info!(
-                                    actor = id,
-                                    "the trajectory stream of actor {id} broke off ({}); an episode it was in the middle of sending is dropped",
-                                    status.message()
-                                ),
-                                None => tracing::info!(
-                                    "a trajectory stream broke off before its first episode ({})",
-                                    status.message()
-                                ),
-                            }
-                            shared
-                                .counters
-                                .streams_broken
-                                .fetch_add(1, Ordering::Relaxed);
+                loop {
+                    let msg = match inbound.next().await {
+                        Some(Ok(msg)) => msg,
+                        Some(Err(status)) => {
+                            stream_ended(&shared, actor, framing.as_ref(), Some(&status));
                             let _ = tx.send(Err(status)).await;
+                            break;
+                        }
+                        None => {
+                            stream_ended(&shared, actor, framing.as_ref(), None);
                             break;
                         }
                     };
@@ -418,6 +408,50 @@ impl LearnerService {
         }
         result.map(Response::new)
     }
+}
+
+/// Logs and counts how a trajectory stream ended. Broken — counted in
+/// `magail_trajectory_streams_broken_total` and said to drop an episode — only when a message
+/// was cut off or tonic gave up on one (over the size limit, undecodable); a stream that ends
+/// or loses its connection between episodes (an actor leaving, the learner's goodbye) is a
+/// normal end.
+fn stream_ended(
+    shared: &Shared,
+    actor: Option<u64>,
+    framing: Option<&FrameWatch>,
+    status: Option<&Status>,
+) {
+    let end = framing.map_or(BodyEnd::MidMessage, FrameWatch::end);
+    let why = status.map_or_else(
+        || "it ended inside a message".to_string(),
+        |s| s.message().to_string(),
+    );
+    match (status, end) {
+        (None, BodyEnd::BetweenMessages | BodyEnd::Open) | (Some(_), BodyEnd::BetweenMessages) => {
+            match actor {
+                Some(id) => tracing::info!(
+                    actor = id,
+                    "the trajectory stream of actor {id} ended between episodes; nothing was lost"
+                ),
+                None => tracing::debug!("a trajectory stream ended before its first episode"),
+            }
+            return;
+        }
+        _ => {}
+    }
+    // E.g. OUT_OF_RANGE for a message over the decoding limit, or the actor vanished
+    // mid-message: its partial episode is simply gone.
+    match actor {
+        Some(id) => tracing::info!(
+            actor = id,
+            "the trajectory stream of actor {id} broke off ({why}); the episode it was in the middle of sending is dropped"
+        ),
+        None => tracing::info!("a trajectory stream broke off before its first episode ({why})"),
+    }
+    shared
+        .counters
+        .streams_broken
+        .fetch_add(1, Ordering::Relaxed);
 }
 
 /// Loads a checkpoint under the run directory (path already checked to stay inside it).

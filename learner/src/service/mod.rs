@@ -32,6 +32,7 @@
 //! - Every episode is acknowledged with its reason; a slow watcher gets the newest snapshot
 //!   and skips the ones it was too slow for.
 
+mod framing;
 mod grpc;
 mod state;
 mod threads;
@@ -432,7 +433,9 @@ impl BoundLearner {
             shared: Arc::clone(&shared),
         })
         .max_decoding_message_size(shared.max_message_bytes);
-        let svc = tonic::service::interceptor::InterceptedService::new(svc, auth);
+        let svc = framing::TrackFraming::new(
+            tonic::service::interceptor::InterceptedService::new(svc, auth),
+        );
         let (stop_server_tx, mut stop_server_rx) = watch::channel(false);
         let builder = server_builder(opts.tls.as_ref())?;
         let server = tokio::spawn(
