@@ -245,6 +245,7 @@ pub fn pretrain(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(Policy<f64>, BcReport), TrainError> {
     let (cfg, data) = (&setup.cfg, &setup.data);
+    start_metrics_log_afresh(run_dir)?;
     let mut policy = Policy::<f64>::new(&cfg.model);
     if let Some(t) = &setup.trunk {
         policy.set_trunk(t.clone());
@@ -311,6 +312,23 @@ pub fn finish(
     Ok(summary)
 }
 
+/// A run that starts afresh (from BC, continuing no checkpoint) begins a new
+/// `metrics.jsonl`: lines an earlier run left in the directory are moved to
+/// `RUN_DIR/superseded/`, not appended to.
+fn start_metrics_log_afresh(dir: &Path) -> Result<(), TrainError> {
+    let path = dir.join("metrics.jsonl");
+    if std::fs::metadata(&path).is_ok_and(|m| m.len() > 0) {
+        let to =
+            crate::checkpoint::move_aside(&path, &dir.join("superseded")).map_err(io_err(&path))?;
+        tracing::warn!(
+            "starting afresh: the metrics.jsonl of an earlier run in {} is now {}",
+            dir.display(),
+            to.display()
+        );
+    }
+    Ok(())
+}
+
 /// Opens `RUN_DIR/metrics.jsonl` for appending.
 pub fn open_metrics_log(dir: &Path) -> Result<std::fs::File, TrainError> {
     std::fs::OpenOptions::new()
@@ -354,6 +372,11 @@ pub trait RolloutSource {
     fn stop_requested(&self) -> bool;
     /// Training is over after `iterations` iterations; no more episodes are wanted.
     fn finished(&mut self, iterations: usize);
+    /// The counters every checkpoint carries so that `--resume` continues them (the
+    /// service's episode accounting); none by default.
+    fn counters(&self) -> Option<crate::checkpoint::ServiceCounters> {
+        None
+    }
 }
 
 /// Rollouts on this process's rayon pool, one seeded batch of episodes per iteration.
@@ -581,7 +604,7 @@ fn iterate(
         let _entered = span.enter();
         let started = Instant::now();
         let Some(trajs) = source.collect(&state, setup)? else {
-            checkpoint_on_stop(dir, &state, cfg)?;
+            checkpoint_on_stop(dir, &state, cfg, &*source)?;
             return Ok(Iterated::Stopped {
                 iterations: state.iteration,
             });
@@ -590,9 +613,8 @@ fn iterate(
         let mut stats = gail_update(&mut state, &setup.data, cfg, &trajs);
         stats.rollout_seconds = rollout_seconds;
         log_iteration(&mut log, dir, &stats)?;
-        let due = checkpoint_due(cfg, state.iteration);
-        if due {
-            checkpoint(dir, &state, cfg.keep_checkpoints)?;
+        if checkpoint_due(cfg, state.iteration) {
+            checkpoint_with(dir, &state, cfg.keep_checkpoints, &*source)?;
         }
         progress(Progress::Iteration {
             stats: Box::new(stats),
@@ -600,14 +622,8 @@ fn iterate(
         });
         if source.stop_requested() {
             tracing::info!("stopping after finishing iteration {n}");
-            if due {
-                tracing::info!(
-                    "the checkpoint of iteration {n} (policy version {}) is on disk; `--resume` continues from it",
-                    state.version
-                );
-            } else {
-                checkpoint_on_stop(dir, &state, cfg)?;
-            }
+            // Written again even when one was due: the source's counters have moved since.
+            checkpoint_on_stop(dir, &state, cfg, &*source)?;
             return Ok(Iterated::Stopped {
                 iterations: state.iteration,
             });
@@ -619,8 +635,13 @@ fn iterate(
 }
 
 /// The checkpoint a stopped run leaves behind (every completed iteration is in it).
-fn checkpoint_on_stop(dir: &Path, state: &GailState, cfg: &TrainConfig) -> Result<(), TrainError> {
-    let path = checkpoint(dir, state, cfg.keep_checkpoints)?;
+fn checkpoint_on_stop(
+    dir: &Path,
+    state: &GailState,
+    cfg: &TrainConfig,
+    source: &dyn RolloutSource,
+) -> Result<(), TrainError> {
+    let path = checkpoint_with(dir, state, cfg.keep_checkpoints, source)?;
     tracing::info!(
         "wrote checkpoint {} ({} iterations done, policy version {}); `--resume` continues from it",
         path.display(),
@@ -658,6 +679,17 @@ pub fn describe_iteration(stats: &IterationStats, of: usize) -> String {
 /// Writes a checkpoint of the whole learner state and keeps the newest `keep`.
 pub fn checkpoint(dir: &Path, state: &GailState, keep: usize) -> Result<PathBuf, TrainError> {
     crate::checkpoint::save(dir, state, keep).map_err(|e| TrainError::Checkpoint(e.to_string()))
+}
+
+/// [`checkpoint`], carrying the rollout source's counters.
+fn checkpoint_with(
+    dir: &Path,
+    state: &GailState,
+    keep: usize,
+    source: &dyn RolloutSource,
+) -> Result<PathBuf, TrainError> {
+    crate::checkpoint::save_with(dir, state, keep, source.counters().as_ref())
+        .map_err(|e| TrainError::Checkpoint(e.to_string()))
 }
 
 /// For `--resume`: the newest valid checkpoint's state and the BC report of the run, with

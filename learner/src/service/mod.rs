@@ -32,6 +32,7 @@
 //! - Every episode is acknowledged with its reason; a slow watcher gets the newest snapshot
 //!   and skips the ones it was too slow for.
 
+mod framing;
 mod grpc;
 mod state;
 mod threads;
@@ -94,6 +95,8 @@ pub struct ServiceOptions {
     pub metrics_addr: Option<SocketAddr>,
     /// Shared token required from every caller of `magail.v1.Learner`.
     pub auth_token: Option<String>,
+    /// Serve on a non-loopback address without a token (`--insecure`); refused otherwise.
+    pub insecure: bool,
     /// Serve TLS with this certificate chain and private key (both PEM); `None` serves
     /// plaintext HTTP/2.
     pub tls: Option<TlsIdentity>,
@@ -120,6 +123,7 @@ impl ServiceOptions {
             listen,
             metrics_addr: None,
             auth_token: None,
+            insecure: false,
             tls: None,
             max_actors: 256,
             eval_concurrency: 1,
@@ -214,9 +218,41 @@ impl CheckedOptions {
     }
 }
 
+/// Whether `ip` only reaches this machine (IPv4-mapped loopback included).
+fn is_loopback(ip: std::net::IpAddr) -> bool {
+    match ip {
+        std::net::IpAddr::V4(v4) => v4.is_loopback(),
+        std::net::IpAddr::V6(v6) => {
+            v6.is_loopback() || v6.to_ipv4_mapped().is_some_and(|v4| v4.is_loopback())
+        }
+    }
+}
+
+/// An address other machines can reach needs a token, unless the operator opted out.
+fn check_exposure(opts: &ServiceOptions) -> Result<(), ServiceError> {
+    if is_loopback(opts.listen.ip()) || opts.auth_token.is_some() {
+        return Ok(());
+    }
+    if !opts.insecure {
+        return Err(ServiceError::Options(format!(
+            "refusing to listen on {} without an auth token: anyone who can reach it could \
+             join, feed training episodes and read the policy; set MAGAIL_TOKEN (or \
+             --auth-token), listen on 127.0.0.1, or pass --insecure to allow it",
+            opts.listen
+        )));
+    }
+    tracing::warn!(
+        "listening on {} with no auth token (--insecure): anyone who can reach this address \
+         can join, feed training episodes and read the policy",
+        opts.listen
+    );
+    Ok(())
+}
+
 /// Everything [`bind`] checks before it binds a socket: a GAIL algorithm, a valid resolved
-/// configuration with the features observation, a token that can travel as gRPC metadata, and
-/// a track the simulator can build. `magail learner --check` runs exactly this.
+/// configuration with the features observation, a token that can travel as gRPC metadata, a
+/// token whenever the address is reachable from other machines (unless `insecure`), and a
+/// track the simulator can build. `magail learner --check` runs exactly this.
 pub fn check(cfg: &TrainConfig, opts: &ServiceOptions) -> Result<CheckedOptions, ServiceError> {
     let t = &opts.train;
     if !t.algo.is_gail() {
@@ -245,6 +281,7 @@ pub fn check(cfg: &TrainConfig, opts: &ServiceOptions) -> Result<CheckedOptions,
     }
     let auth = ServerAuth::new(opts.auth_token.as_deref())
         .map_err(|e| ServiceError::Options(format!("auth token: {e}")))?;
+    check_exposure(opts)?;
     let track = resolved
         .sim
         .build_track()
@@ -395,7 +432,9 @@ impl BoundLearner {
             shared: Arc::clone(&shared),
         })
         .max_decoding_message_size(shared.max_message_bytes);
-        let svc = tonic::service::interceptor::InterceptedService::new(svc, auth);
+        let svc = framing::TrackFraming::new(tonic::service::interceptor::InterceptedService::new(
+            svc, auth,
+        ));
         let (stop_server_tx, mut stop_server_rx) = watch::channel(false);
         let builder = server_builder(opts.tls.as_ref())?;
         let server = tokio::spawn(
@@ -486,6 +525,11 @@ impl BoundLearner {
         while shared.connected_actors() > 0 && Instant::now() < deadline {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
+        // A health Watch stays open until its status is cleared, and the server's graceful
+        // stop waits for every open stream (5 s, then gives up): end the watches first.
+        let mut statuses = health_reporter.clone();
+        statuses.clear_service_status(SERVICE_NAME).await;
+        statuses.clear_service_status("").await;
         let _ = stop_server_tx.send(true);
         match tokio::time::timeout(Duration::from_secs(5), server).await {
             Ok(Ok(Ok(()))) => {}
@@ -563,6 +607,7 @@ async fn training(
         stop: stop.clone(),
         health,
         serving: false,
+        resume: topts.resume,
     };
     let pool = Arc::clone(&shared.train_pool);
     let sink = Arc::clone(&shared);
@@ -612,6 +657,8 @@ struct RemoteActors {
     health: tonic_health::server::HealthReporter,
     /// Whether health already says SERVING (from the first published policy on).
     serving: bool,
+    /// `--resume`: the counters continue from the checkpoint the loop resumed from.
+    resume: bool,
 }
 
 impl RolloutSource for RemoteActors {
@@ -662,6 +709,18 @@ impl RolloutSource for RemoteActors {
                 "published policy version {version} ({:.1} KiB) to {} connected actor(s)",
                 len as f64 / 1024.0,
                 shared.connected_actors()
+            );
+        }
+        if !self.serving
+            && self.resume
+            && let Some(c) = crate::checkpoint::service_counters(&shared.run_dir, state.iteration)
+        {
+            shared.counters.continue_from(&c);
+            tracing::info!(
+                "continuing the counters of the checkpoint: {} episodes accepted, {} stale, {} rejected",
+                c.accepted,
+                c.stale,
+                c.rejected
             );
         }
         if !self.serving {
@@ -732,6 +791,10 @@ impl RolloutSource for RemoteActors {
         *self.stop.borrow()
     }
 
+    fn counters(&self) -> Option<crate::checkpoint::ServiceCounters> {
+        Some(self.shared.counters.snapshot())
+    }
+
     /// Says goodbye to the actors first, so the final evaluation has the cores to itself.
     fn finished(&mut self, iterations: usize) {
         let shared = &self.shared;
@@ -775,4 +838,42 @@ pub fn run_files(run_dir: &std::path::Path) -> Vec<PathBuf> {
     .iter()
     .map(|f| run_dir.join(f))
     .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn opts(listen: &str, token: Option<&str>, insecure: bool) -> ServiceOptions {
+        let train = TrainOptions {
+            algo: crate::config::Algo::MaGail,
+            run_dir: PathBuf::from("unused"),
+            demos: None,
+            no_reward_aug: false,
+            no_local_memory: false,
+            no_global_memory: false,
+            resume: false,
+        };
+        let mut o = ServiceOptions::new(train, listen.parse().expect("address"));
+        o.auth_token = token.map(str::to_string);
+        o.insecure = insecure;
+        o
+    }
+
+    #[test]
+    fn a_reachable_address_without_a_token_needs_the_explicit_opt_out() {
+        for open in ["0.0.0.0:50051", "[::]:50051", "192.168.1.7:50051"] {
+            let e = check_exposure(&opts(open, None, false)).expect_err(open);
+            let m = e.to_string();
+            assert!(
+                m.contains(open) && m.contains("MAGAIL_TOKEN") && m.contains("--insecure"),
+                "{m}"
+            );
+            check_exposure(&opts(open, Some("t"), false)).expect("with a token");
+            check_exposure(&opts(open, None, true)).expect("with --insecure");
+        }
+        for local in ["127.0.0.1:0", "[::1]:50051", "[::ffff:127.0.0.1]:9"] {
+            check_exposure(&opts(local, None, false)).expect(local);
+        }
+    }
 }
