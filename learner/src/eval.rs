@@ -3,9 +3,8 @@
 
 use magail_actor::{Agent, RolloutError, RolloutOptions, rollout_parallel};
 use magail_model::Real;
-use magail_sim::demo::{eval_seed, record_episode};
-use magail_sim::metrics::{Emergent, Quantity, Series, emergent_kl};
-use magail_sim::{FrameInfo, SimConfig, Style, Track};
+use magail_sim::metrics::Emergent;
+use magail_sim::{FrameInfo, SimConfig, Track};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -21,25 +20,9 @@ pub struct EvalReport {
     pub emergent: Emergent,
 }
 
-/// The experts' own trajectories on the evaluation seeds (all three styles on every seed).
-pub fn expert_frames(
-    sim: &SimConfig,
-    track: &Arc<Track>,
-    seeds: &[u64],
-) -> Result<Vec<Vec<FrameInfo>>, magail_sim::SimError> {
-    let mut out = Vec::with_capacity(seeds.len() * 3);
-    for &seed in seeds {
-        for style in Style::ALL {
-            out.push(record_episode(sim, track, style, seed)?.info);
-        }
-    }
-    Ok(out)
-}
-
-/// Evaluation seeds: disjoint from every demo seed by construction.
-pub fn eval_seeds(base: u64, n: usize) -> Vec<u64> {
-    (0..n).map(|i| eval_seed(base, i)).collect()
-}
+// The evaluation protocol itself lives in the simulator crate, so the Python package scores
+// by the same code without the learner's dependencies.
+pub use magail_sim::demo::{eval_seeds, expert_frames};
 
 /// Scores trajectories against the expert reference.
 pub fn score<F: AsRef<[FrameInfo]>>(
@@ -47,28 +30,12 @@ pub fn score<F: AsRef<[FrameInfo]>>(
     frames: &[F],
     expert: &[Vec<FrameInfo>],
 ) -> EvalReport {
-    let model_series: Vec<Series> = frames.iter().map(|f| Series::of(f.as_ref())).collect();
-    let expert_series: Vec<Series> = expert.iter().map(|f| Series::of(f)).collect();
-    let kl = Quantity::ALL
-        .iter()
-        .map(|q| {
-            (
-                q.name().to_string(),
-                emergent_kl(*q, &expert_series, &model_series).unwrap_or(f64::NAN),
-            )
-        })
-        .collect();
-    let emergent = Emergent::mean(
-        &frames
-            .iter()
-            .map(|f| Emergent::of(f.as_ref()))
-            .collect::<Vec<_>>(),
-    );
+    let s = magail_sim::metrics::score(frames, expert);
     EvalReport {
         agent: agent.to_string(),
         episodes: frames.len(),
-        kl,
-        emergent,
+        kl: s.kl,
+        emergent: s.emergent,
     }
 }
 

@@ -20,5 +20,6 @@ pub mod gail;
 pub mod gemm32;
 pub mod mlp32;
 pub mod service;
+pub mod tensorboard;
 pub mod train;
 pub mod trpo;

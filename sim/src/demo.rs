@@ -117,6 +117,27 @@ pub fn eval_seed(base: u64, i: usize) -> u64 {
     mix(base.wrapping_add(0x5EED) ^ mix(i as u64)) | (1 << 63)
 }
 
+/// The held-out evaluation seeds `eval_seed(base, 0..n)`.
+pub fn eval_seeds(base: u64, n: usize) -> Vec<u64> {
+    (0..n).map(|i| eval_seed(base, i)).collect()
+}
+
+/// The experts' reference trajectories on `seeds` (what every evaluation scores against): all
+/// three styles on every seed, recorded as [`record_episode`] drives them, seed-major.
+pub fn expert_frames(
+    sim: &SimConfig,
+    track: &Arc<Track>,
+    seeds: &[u64],
+) -> Result<Vec<Vec<FrameInfo>>, SimError> {
+    let mut out = Vec::with_capacity(seeds.len() * Style::ALL.len());
+    for &seed in seeds {
+        for style in Style::ALL {
+            out.push(record_episode(sim, track, style, seed)?.info);
+        }
+    }
+    Ok(out)
+}
+
 /// Drives one episode with a scripted expert and records it.
 pub fn record_episode(
     cfg: &SimConfig,

@@ -4,6 +4,7 @@
 use crate::env::{FRAME_DT, FrameInfo};
 use crate::track::wrap_angle;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// Per-frame quantity whose emergent distribution is compared.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -228,6 +229,39 @@ pub fn emergent_kl(q: Quantity, expert: &[Series], model: &[Series]) -> Option<f
         m.extend(s.get(q));
     }
     kl_divergence(&p, &m)
+}
+
+/// The §7 scores of a set of trajectories against a reference set (the experts driving the
+/// same seeds). This is the one scoring function behind `magail eval`, a run's final
+/// evaluation, the learner's Evaluate RPC and the Python package's `magail.metrics`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scores {
+    /// KL(reference ‖ frames) per [`Quantity::name`]; NaN where undefined (no frames).
+    pub kl: BTreeMap<String, f64>,
+    /// Emergent metrics of `frames`, averaged per trajectory.
+    pub emergent: Emergent,
+}
+
+/// Scores trajectories against a reference: pooled-frame KL per quantity and mean emergent
+/// metrics.
+pub fn score<F: AsRef<[FrameInfo]>, R: AsRef<[FrameInfo]>>(
+    frames: &[F],
+    reference: &[R],
+) -> Scores {
+    let model: Vec<Series> = frames.iter().map(|f| Series::of(f.as_ref())).collect();
+    let expert: Vec<Series> = reference.iter().map(|f| Series::of(f.as_ref())).collect();
+    let kl = Quantity::ALL
+        .iter()
+        .map(|q| {
+            let v = emergent_kl(*q, &expert, &model).unwrap_or(f64::NAN);
+            (q.name().to_string(), v)
+        })
+        .collect();
+    let per_trajectory: Vec<Emergent> = frames.iter().map(|f| Emergent::of(f.as_ref())).collect();
+    Scores {
+        kl,
+        emergent: Emergent::mean(&per_trajectory),
+    }
 }
 
 #[cfg(test)]
