@@ -55,7 +55,10 @@ def _to_dict(msg) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in msg.DESCRIPTOR.fields:
         v = getattr(msg, f.name)
-        repeated = f.label == FieldDescriptor.LABEL_REPEATED
+        # protobuf >= 7 has `is_repeated`; `label` is gone there.
+        repeated = (
+            f.is_repeated if hasattr(f, "is_repeated") else f.label == FieldDescriptor.LABEL_REPEATED
+        )
         if f.has_presence and not repeated and not msg.HasField(f.name):
             out[f.name] = None
         elif f.type == FieldDescriptor.TYPE_MESSAGE:

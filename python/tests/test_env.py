@@ -39,6 +39,7 @@ def test_check_env_passes(obs):
         assert env.observation_space.shape == (magail.N_FEATURES,)
 
 
+@pytest.mark.filterwarnings("ignore:.*Box observation space m")
 def test_check_env_passes_through_gym_make():
     gym.register("magail/Driving-v0", entry_point="magail:DrivingEnv")
     env = gym.make("magail/Driving-v0", traffic_cars=5)

@@ -68,22 +68,22 @@ def test_event_file_of_a_real_run(tiny_run, tb_example, tmp_path):
     assert len(recs) == 1 + len(lines)
     assert b"brain.Event:2" in recs[0]
 
-    # TensorBoard's own reader (its TensorFlow stub decodes the records and protobufs).
-    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    # TensorBoard's own reader: the accumulator behind its scalar dashboard.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    events = list(EventFileLoader(str(files[0])).Load())
-    assert events[0].file_version == "brain.Event:2"
-    for ev, line in zip(events[1:], lines):
-        assert ev.step == line["iteration"]
-        got = {v.tag: v.simple_value for v in ev.summary.value}
-        assert got["critic_loss"] == pytest.approx(line["critic_loss"], rel=1e-6, abs=1e-30)
-        assert got["trpo/kl"] == pytest.approx(line["trpo"]["kl"], rel=1e-6, abs=1e-30)
-        assert got["trpo/accepted"] == float(line["trpo"]["accepted"])
-        # Every numeric figure of the line is there.
-        n_numeric = sum(
-            isinstance(v, (int, float)) for k, v in line.items() if k not in ("iteration", "trpo")
-        ) + sum(isinstance(v, (int, float)) for v in line["trpo"].values())
-        assert len(got) == n_numeric
+    ea = EventAccumulator(str(run_dir))
+    ea.Reload()
+    tags = set(ea.Tags()["scalars"])
+    want = {k for k, v in lines[0].items() if k not in ("iteration", "trpo")}
+    want |= {f"trpo/{k}" for k in lines[0]["trpo"]}
+    assert tags == want
+    for tag in tags:
+        series = ea.Scalars(tag)
+        assert [e.step for e in series] == [line["iteration"] for line in lines]
+        for e, line in zip(series, lines):
+            v = line["trpo"][tag[5:]] if tag.startswith("trpo/") else line[tag]
+            # Stored as float32, TensorBoard's simple_value.
+            assert e.value == pytest.approx(float(v), rel=1e-6, abs=1e-30), (tag, e.step)
 
 
 def test_corrupt_event_file_is_detected(tiny_run, tb_example, tmp_path):
