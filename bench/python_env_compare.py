@@ -15,7 +15,7 @@ frames/s on one core (threads=1).
 The script makes its own venv (default bench/.venv) with highway-env and maturin, builds the
 magail wheel from this checkout (python/) into it, and re-executes itself there.
 
-Usage: python3 bench/python_env_compare.py [--frames 20000] [--num-envs 64] [--repeats 3]
+Usage: python3 bench/python_env_compare.py [--frames 20000] [--num-envs 8 64] [--repeats 3]
        [--rebuild] [--skip-highway] [--json out.json]
 """
 
@@ -45,7 +45,9 @@ def parse_args():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", type=int, default=20000, help="frames per repeat (magail)")
     p.add_argument("--highway-frames", type=int, default=1000, help="frames per repeat (highway-env)")
-    p.add_argument("--num-envs", type=int, default=64)
+    p.add_argument("--num-envs", type=int, nargs="+", default=[8, 64])
+    p.add_argument("--magail", default=str(REPO / "target" / "release" / "magail"),
+                   help="the CLI, for `magail bench sim` as the same-moment Rust-only reference")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--venv", default=str(DEFAULT_VENV))
     p.add_argument("--rebuild", action="store_true", help="rebuild the magail wheel first")
@@ -150,18 +152,25 @@ def main():
             "resets": hw["resets_on_crash"],
             "version": hw["highway_env"],
         }
-    n = args.num_envs
     results["magail DrivingEnv, features"] = time_single("features", args.frames, args.repeats)
-    results[f"magail VecDrivingEnv({n}), features, threads=1"] = time_vector(
-        "features", n, args.frames, args.repeats, 1
-    )
-    results[f"magail VecDrivingEnv({n}), features, threads=2"] = time_vector(
-        "features", n, args.frames, args.repeats, 2
-    )
+    for n in args.num_envs:
+        for threads in (1, 2):
+            results[f"magail VecDrivingEnv({n}), features, threads={threads}"] = time_vector(
+                "features", n, args.frames, args.repeats, threads
+            )
     results["magail DrivingEnv, camera"] = time_single("camera", args.frames // 4, args.repeats)
-    results[f"magail VecDrivingEnv({n}), camera, threads=1"] = time_vector(
-        "camera", n, args.frames // 4, args.repeats, 1
-    )
+    for n in args.num_envs:
+        results[f"magail VecDrivingEnv({n}), camera, threads=1"] = time_vector(
+            "camera", n, args.frames // 4, args.repeats, 1
+        )
+    if Path(args.magail).exists():
+        from highway_env_compare import run_magail
+
+        ours = run_magail(args.magail, 4, args.repeats)
+        fig = next(f for f in ours["figures"] if f["name"].startswith("features observation"))
+        results["Rust only: magail bench sim, features + step (expert actions)"] = {
+            k: fig[k] for k in ("median", "min", "max")
+        }
     load_after = os.getloadavg()
 
     cpu = "unknown"
@@ -179,13 +188,15 @@ def main():
     for name, r in results.items():
         ratio = f"  ({r['median'] / hw_rate:,.0f}x highway-env)" if hw_rate and "magail" in name else ""
         print(f"  {name}: {r['median']:,.0f} frames/s (min {r['min']:,.0f}, max {r['max']:,.0f}){ratio}")
-    vec = results[f"magail VecDrivingEnv({n}), features, threads=1"]["median"]
+    vec = max(
+        results[f"magail VecDrivingEnv({n}), features, threads=1"]["median"] for n in args.num_envs
+    )
     print(f"  target: vectorised >= 100,000 frames/s on one core: {'met' if vec >= 1e5 else 'NOT met'}")
     if args.json:
         Path(args.json).write_text(
             json.dumps(
                 {"results": results, "loadavg_before": load_before, "loadavg_after": load_after,
-                 "cpu": cpu, "num_envs": n},
+                 "cpu": cpu, "num_envs": args.num_envs},
                 indent=2,
             )
         )

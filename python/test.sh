@@ -6,7 +6,8 @@
 # Works on a fresh Debian machine with python3: installs python3-venv / python3-dev with apt
 # when missing (as root), makes or reuses the venv, installs python/requirements-test.txt
 # (no torch), builds the wheel with maturin and installs it, builds the `magail` binary and
-# the event-file example the tests start, then runs pytest. Exits non-zero on any failure.
+# the event-file example the tests start (unless MAGAIL_BIN and MAGAIL_TB_EXAMPLE name
+# built ones), then runs pytest. Exits non-zero on any failure.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 REPO=$(pwd)
@@ -41,11 +42,18 @@ trap 'rm -rf "$WHEELS"' EXIT
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check --force-reinstall --no-deps "$WHEELS"/magail-*.whl
 
 # The tests start a real learner, a real `magail train`/`eval`, and the example that writes
-# TensorBoard events; `-p magail` keeps the feature set (and the build) of the CLI's.
-echo "== cargo build --release -p magail (binary + tensorboard_from_metrics example)"
-"${NICE[@]}" cargo build --release --locked -q -p magail --bin magail --example tensorboard_from_metrics
-export MAGAIL_BIN="$REPO/target/release/magail"
-export MAGAIL_TB_EXAMPLE="$REPO/target/release/examples/tensorboard_from_metrics"
+# TensorBoard events. Given both (e.g. the debug builds `cargo test --workspace` leaves in
+# target/debug), they are used as they are; otherwise they are built here, with `-p magail`
+# so the feature set (and the build) is the CLI's.
+if [ -n "${MAGAIL_BIN:-}" ] && [ -x "${MAGAIL_BIN}" ] \
+   && [ -n "${MAGAIL_TB_EXAMPLE:-}" ] && [ -x "${MAGAIL_TB_EXAMPLE}" ]; then
+  echo "== using MAGAIL_BIN=$MAGAIL_BIN MAGAIL_TB_EXAMPLE=$MAGAIL_TB_EXAMPLE"
+else
+  echo "== cargo build --release -p magail (binary + tensorboard_from_metrics example)"
+  "${NICE[@]}" cargo build --release --locked -q -p magail --bin magail --example tensorboard_from_metrics
+  export MAGAIL_BIN="$REPO/target/release/magail"
+  export MAGAIL_TB_EXAMPLE="$REPO/target/release/examples/tensorboard_from_metrics"
+fi
 
 echo "== pytest python/tests"
 # Run from outside the source tree, so `import magail` is the installed wheel.
