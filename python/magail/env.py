@@ -22,8 +22,16 @@ from typing import Any, Sequence
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.utils import seeding
+from gymnasium.vector import VectorEnv
 from gymnasium.vector.utils import batch_space
+
+try:  # gymnasium >= 1.1 names the autoreset modes; 0.29 (what imitation 1.0 pins) does not
+    from gymnasium.vector import AutoresetMode
+
+    _SAME_STEP: Any = AutoresetMode.SAME_STEP
+except ImportError:  # pragma: no cover - exercised only with gymnasium 0.29
+    _SAME_STEP = "same-step"
 
 from . import _magail
 
@@ -227,7 +235,7 @@ class VecDrivingEnv(VectorEnv):
     episode seeds of a world follow from `s` deterministically.
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+    metadata = {"autoreset_mode": _SAME_STEP}
 
     def __init__(
         self,
@@ -259,6 +267,10 @@ class VecDrivingEnv(VectorEnv):
         self._shape = (self.num_envs, *self.single_observation_space.shape)
         self._single_shape = self.single_observation_space.shape
         self._needs_reset = True
+        # Seeded by reset; the seeds of unseeded resets come from it.
+        self._rng: np.random.Generator | None = None
+        self.render_mode = None
+        self.closed = False
 
     def reset(
         self,
@@ -271,16 +283,17 @@ class VecDrivingEnv(VectorEnv):
             seed = self._initial_seed
         self._initial_seed = None
         if seed is None:
-            super().reset()
-            seed = int(self.np_random.integers(0, 2**63, dtype=np.uint64))
+            if self._rng is None:
+                self._rng, _ = seeding.np_random()
+            seed = int(self._rng.integers(0, 2**63, dtype=np.uint64))
         if isinstance(seed, (list, tuple, np.ndarray)):
             seeds = [_check_seed(s) for s in seed]
             if len(seeds) != self.num_envs:
                 raise ValueError(f"{len(seeds)} seeds for {self.num_envs} worlds")
-            super().reset(seed=seeds[0])
+            self._rng, _ = seeding.np_random(seeds[0])
         else:
             base = _check_seed(seed)
-            super().reset(seed=base)
+            self._rng, _ = seeding.np_random(base)
             seeds = [(base + i) % 2**64 for i in range(self.num_envs)]
         obs = np.frombuffer(self._sim.reset(seeds), _F32).reshape(self._shape)
         self._needs_reset = False
