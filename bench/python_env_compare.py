@@ -70,10 +70,11 @@ def ensure_magail(rebuild: bool):
         print("+", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True)
         wheel = next(Path(out).glob("magail-*.whl"))
-        subprocess.run(
-            [sys.executable, "-m", "pip", "install", "-q", "--force-reinstall", str(wheel)],
-            check=True,
-        )
+        # The wheel itself afresh, its dependencies only where missing (a forced reinstall
+        # of those would upgrade what another package pins, e.g. imitation's gymnasium).
+        pip = [sys.executable, "-m", "pip", "install", "-q"]
+        subprocess.run([*pip, "--force-reinstall", "--no-deps", str(wheel)], check=True)
+        subprocess.run([*pip, str(wheel)], check=True)
 
 
 def median_rate(run_once, repeats):

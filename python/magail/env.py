@@ -271,6 +271,7 @@ class VecDrivingEnv(VectorEnv):
         self._rng: np.random.Generator | None = None
         self.render_mode = None
         self.closed = False
+        self.viewer = None  # gymnasium 0.29's close() looks for it
 
     def reset(
         self,
