@@ -23,6 +23,7 @@ pub mod gemm32;
 pub mod mlp32;
 pub mod rewards;
 pub mod service;
+pub mod tensorboard;
 pub mod train;
 pub mod trpo;
 pub mod update;
