@@ -25,5 +25,8 @@ cargo test --workspace --locked "$@"
 
 if [[ -f python/test.sh ]]; then
   echo "== python/test.sh"
-  bash python/test.sh
+  # The Python tests start the binary and the event-file example `cargo test` just built.
+  MAGAIL_BIN=${MAGAIL_BIN:-$PWD/target/debug/magail} \
+    MAGAIL_TB_EXAMPLE=${MAGAIL_TB_EXAMPLE:-$PWD/target/debug/examples/tensorboard_from_metrics} \
+    bash python/test.sh
 fi

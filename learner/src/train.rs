@@ -597,6 +597,8 @@ fn iterate(
     let (cfg, dir) = (&setup.cfg, &opts.run_dir);
     let total = cfg.gail.iterations;
     let mut log = open_metrics_log(dir)?;
+    // The same figures as TensorBoard scalars (`tensorboard --logdir runs/`).
+    let mut events = crate::tensorboard::TbWriter::create(dir)?;
     source.publish(&state, state.iteration >= total)?;
     while state.iteration < total {
         let n = state.iteration + 1;
@@ -613,6 +615,7 @@ fn iterate(
         let mut stats = gail_update(&mut state, &setup.data, cfg, &trajs);
         stats.rollout_seconds = rollout_seconds;
         log_iteration(&mut log, dir, &stats)?;
+        events.write_iteration(&stats)?;
         if checkpoint_due(cfg, state.iteration) {
             checkpoint_with(dir, &state, cfg.keep_checkpoints, &*source)?;
         }
@@ -810,6 +813,26 @@ mod tests {
                 let log =
                     std::fs::read_to_string(o.run_dir.join("metrics.jsonl")).expect("metrics");
                 assert_eq!(log.lines().count(), 2);
+                // The same iterations as TensorBoard events: the version record + 2 events.
+                let events = std::fs::read_dir(&o.run_dir)
+                    .expect("run dir")
+                    .filter_map(|e| e.ok())
+                    .find(|e| {
+                        e.file_name()
+                            .to_string_lossy()
+                            .starts_with("events.out.tfevents.")
+                    })
+                    .expect("a TensorBoard event file in the run directory");
+                let bytes = std::fs::read(events.path()).expect("events");
+                let mut records = 0;
+                let mut at = 0;
+                while at + 12 <= bytes.len() {
+                    let mut len = [0u8; 8];
+                    len.copy_from_slice(&bytes[at..at + 8]);
+                    at += 12 + u64::from_le_bytes(len) as usize + 4;
+                    records += 1;
+                }
+                assert_eq!((records, at), (3, bytes.len()), "TFRecord framing");
                 for line in log.lines() {
                     let v: serde_json::Value = serde_json::from_str(line).expect("json line");
                     assert!(
