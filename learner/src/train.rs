@@ -377,6 +377,10 @@ pub trait RolloutSource {
     fn counters(&self) -> Option<crate::checkpoint::ServiceCounters> {
         None
     }
+    /// The command that continues a stopped run (named in the log when it stops).
+    fn resume_command(&self) -> &'static str {
+        "magail train --resume"
+    }
 }
 
 /// Rollouts on this process's rayon pool, one seeded batch of episodes per iteration.
@@ -646,10 +650,11 @@ fn checkpoint_on_stop(
 ) -> Result<(), TrainError> {
     let path = checkpoint_with(dir, state, cfg.keep_checkpoints, source)?;
     tracing::info!(
-        "wrote checkpoint {} ({} iterations done, policy version {}); `--resume` continues from it",
+        "wrote checkpoint {} ({} iterations done, policy version {}); `{}` continues from it",
         path.display(),
         state.iteration,
-        state.version
+        state.version,
+        source.resume_command()
     );
     Ok(())
 }

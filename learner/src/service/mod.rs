@@ -795,6 +795,10 @@ impl RolloutSource for RemoteActors {
         Some(self.shared.counters.snapshot())
     }
 
+    fn resume_command(&self) -> &'static str {
+        "magail learner --resume"
+    }
+
     /// Says goodbye to the actors first, so the final evaluation has the cores to itself.
     fn finished(&mut self, iterations: usize) {
         let shared = &self.shared;
