@@ -233,6 +233,9 @@ class VecDrivingEnv(VectorEnv):
     (`collision`, `collisions`, `offroad`, `lane`, `distance`, `speed`, `damage`) always
     describe the frame just simulated, and `infos["seed"]` the episode it belongs to; the next
     episode seeds of a world follow from `s` deterministically.
+
+    Frames/s per thread are best with about 8 worlds per thread: a world is ~16 KB of state,
+    and with many more the simulator's working set leaves the cache (BENCHMARKS.md).
     """
 
     metadata = {"autoreset_mode": _SAME_STEP}
