@@ -136,15 +136,16 @@ def _actions(actions: Any, shape: tuple[int, ...]) -> bytes:
 
 def info_dict(rec: np.ndarray) -> dict[str, Any]:
     """The per-frame events of one `FrameInfo` record (`INFO_NAMES` order)."""
+    v = rec.tolist()  # one conversion instead of one numpy scalar per field
     return {
         "frame_info": rec,
-        "collision": bool(rec[_I["collisions"]] > 0),
-        "collisions": int(rec[_I["collisions"]]),
-        "offroad": bool(rec[_I["offroad"]] > 0.5),
-        "lane": int(rec[_I["lane"]]),
-        "distance": float(rec[_I["distance"]]),
-        "speed": float(rec[_I["speed"]]),
-        "damage": float(rec[_I["damage"]]),
+        "collision": v[_I["collisions"]] > 0,
+        "collisions": int(v[_I["collisions"]]),
+        "offroad": v[_I["offroad"]] > 0.5,
+        "lane": int(v[_I["lane"]]),
+        "distance": v[_I["distance"]],
+        "speed": v[_I["speed"]],
+        "damage": v[_I["damage"]],
     }
 
 
