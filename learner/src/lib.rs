@@ -5,7 +5,8 @@
 //! parameter vectors through closures, [`gae`] on reward and value sequences. [`bc`] and
 //! [`gail`] drive the model crate's policies; [`train`] runs a whole algorithm into a run
 //! directory; [`eval`] scores any agent against the experts on held-out seeds; [`service`] is
-//! the gRPC learner that trains with remote actors.
+//! the gRPC learner that trains with remote actors; [`tensorboard`] writes the per-iteration
+//! figures as TensorBoard event files.
 
 pub mod bc;
 pub mod bench;
