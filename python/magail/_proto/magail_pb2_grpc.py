@@ -111,7 +111,7 @@ class LearnerServicer:
 
     def Evaluate(self, request, context):
         """Runs evaluation episodes of a policy on a pool separate from training and returns the
-        KL divergences of emergent distributions and the emergent behaviour metrics (DESIGN.md §7).
+        KL divergences of emergent distributions and the emergent behaviour metrics (docs/design.md §7.2–§7.3).
         Errors: INVALID_ARGUMENT (episodes out of range, unknown scenario), NOT_FOUND (version or
         checkpoint not available), RESOURCE_EXHAUSTED (too many concurrent evaluations).
         """
