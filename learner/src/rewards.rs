@@ -39,9 +39,9 @@ pub fn critic_score(
 /// episodes (column `t · batch + b`). A zero read has cosine 1 with anything (no penalty).
 pub fn memory_smoothness(local_reads: &DMatrix<f64>, batch: usize, lambda_ra: f64) -> Vec<f64> {
     let mut out = vec![0.0; local_reads.ncols()];
-    for col in batch..local_reads.ncols() {
+    for (col, r) in out.iter_mut().enumerate().skip(batch) {
         let c = cosine(local_reads.column(col), local_reads.column(col - batch));
-        out[col] = -lambda_ra * (1.0 - c);
+        *r = -lambda_ra * (1.0 - c);
     }
     out
 }

@@ -511,7 +511,7 @@ pub fn run(
         _ => {
             let (state, bc) = start_gail(&setup, opts, progress)?;
             let state = match iterate(&setup, opts, state, source, progress)? {
-                Iterated::Done(state) => state,
+                Iterated::Done(state) => *state,
                 Iterated::Stopped { iterations } => {
                     return Ok(Outcome::Interrupted { iterations });
                 }
@@ -582,7 +582,7 @@ fn start_gail(
 
 /// How the GAIL iterations ended.
 enum Iterated {
-    Done(GailState),
+    Done(Box<GailState>),
     /// The source asked to stop; a checkpoint of the `iterations` completed is on disk.
     Stopped {
         iterations: usize,
@@ -638,7 +638,7 @@ fn iterate(
         source.publish(&state, state.iteration >= total)?;
     }
     source.finished(state.iteration);
-    Ok(Iterated::Done(state))
+    Ok(Iterated::Done(Box::new(state)))
 }
 
 /// The checkpoint a stopped run leaves behind (every completed iteration is in it).
