@@ -345,6 +345,114 @@ async fn learner_and_two_actors_train_refuse_bad_input_and_answer_every_rpc() {
     assert!(st.success(), "learner:\n{}", learner.text());
 }
 
+/// Issue #22 item 3: standalone actors (default lockstep) used to keep simulating once the
+/// learner's batch was full, and the learner answered QUEUE_FULL more often than it accepted.
+/// Now each actor reserves room before a lockstep batch and idles when none is left: over a
+/// run, QUEUE_FULL and stale episodes stay within 5 % of those accepted, and the actors spend
+/// time idle instead.
+#[tokio::test(flavor = "current_thread")]
+async fn standalone_actors_roll_out_only_what_the_learner_still_needs() {
+    const BATCH: u64 = 24;
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("batch.toml"),
+        format!("[gail]\nbatch_episodes = {BATCH}\n"),
+    )
+    .unwrap();
+    let iterations = 6u64;
+    let it = iterations.to_string();
+    let mut learner = Proc::spawn(
+        "learner",
+        &[
+            "learner",
+            "--preset",
+            "tiny",
+            "--config",
+            "batch.toml",
+            "--iterations",
+            &it,
+            "--run-dir",
+            "run",
+            "--listen",
+            "127.0.0.1:0",
+            "--metrics-addr",
+            "127.0.0.1:0",
+            "--serve-after-training",
+            "60",
+        ],
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = learner.wait_line("listening on ", Duration::from_secs(30));
+    let metrics = learner.wait_line("metrics on http://", Duration::from_secs(5));
+    let metrics = metrics.trim_end_matches("/metrics").to_string();
+    let url = format!("http://{addr}");
+    let mut actors: Vec<Proc> = ["actor-1", "actor-2", "actor-3"]
+        .iter()
+        .map(|&name| {
+            Proc::spawn(
+                name,
+                &[
+                    "actor",
+                    "--learner",
+                    &url,
+                    "--name",
+                    name,
+                    "--metrics-addr",
+                    "127.0.0.1:0",
+                    "--give-up-after",
+                    "20",
+                ],
+                dir.path(),
+                Some(TOKEN),
+            )
+        })
+        .collect();
+    let actor_metrics: Vec<String> = actors
+        .iter_mut()
+        .map(|a| a.wait_line("metrics on http://", Duration::from_secs(10)))
+        .map(|m| m.trim_end_matches("/metrics").to_string())
+        .collect();
+    let mut c = client(&addr, Some(TOKEN)).await;
+    // Read the actors' counters just before training ends (their endpoints go with them).
+    wait_status(&mut c, Duration::from_secs(60), "the last iteration", |s| {
+        s.iteration + 1 >= iterations
+    })
+    .await;
+    let mut idle = 0.0;
+    let mut reserved = 0.0;
+    for m in &actor_metrics {
+        let text = scrape(m);
+        idle += sample(&text, "magail_actor_idle_seconds_total");
+        reserved += sample(&text, "magail_actor_episodes_reserved_total");
+    }
+    let done = wait_status(&mut c, Duration::from_secs(60), "training finished", |s| {
+        s.phase() == Phase::Finished
+    })
+    .await;
+    let m = scrape(&metrics);
+    let accepted = sample(&m, "magail_trajectories_accepted_total");
+    let full = sample(&m, "magail_trajectories_rejected_total{reason=\"QUEUE_FULL\"}");
+    let stale = sample(&m, "magail_trajectories_rejected_total{reason=\"STALE_VERSION\"}");
+    assert_eq!(accepted, (iterations * BATCH) as f64, "{m}");
+    assert!(
+        full + stale <= 0.05 * accepted,
+        "{full} QUEUE_FULL and {stale} stale episodes against {accepted} accepted:\n{m}"
+    );
+    assert!(reserved >= (iterations - 1) as f64 * BATCH as f64, "{reserved} reserved");
+    assert!(idle > 0.0, "the actors never waited for the next snapshot");
+    assert_eq!(done.batch_episodes_reserved, 0, "{done:?}");
+    assert!(m.contains("magail_rpc_seconds_count{method=\"ReserveEpisodes\"}"), "{m}");
+    for a in &mut actors {
+        let st = a.wait_exit(Duration::from_secs(20));
+        assert!(st.success(), "{} failed:\n{}", a.name, a.text());
+    }
+    drop(c);
+    learner.terminate();
+    let st = learner.wait_exit(Duration::from_secs(15));
+    assert!(st.success(), "learner:\n{}", learner.text());
+}
+
 #[test]
 fn launch_tiny_with_two_actors_completes() {
     let _ = launch_tiny(&[]);
@@ -389,6 +497,8 @@ fn launch_tiny(extra: &[&str]) -> (tempfile::TempDir, std::path::PathBuf) {
     ] {
         assert!(t.contains(needle), "missing {needle:?}:\n{t}");
     }
+    // A normal end of training is no broken stream (issue #22 item 4).
+    assert!(!t.contains("broke off"), "{t}");
     let run = dir.path().join("run");
     for f in ["eval.json", "metrics.jsonl", "demos.bin"] {
         assert!(run.join(f).exists(), "missing {f}:\n{t}");

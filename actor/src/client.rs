@@ -43,10 +43,13 @@ use tonic::transport::{Channel, Endpoint};
 use tracing::Instrument as _;
 
 use crate::metrics_http::Exposition;
-use crate::rollout::{Agent, RolloutError, RolloutOptions, Trajectory, rollout};
+use crate::rollout::{Agent, RolloutError, RolloutOptions, Trajectory, rollout_parallel};
 
 /// Longest pause after a QUEUE_FULL before trying again without a new snapshot.
 const FULL_PAUSE: Duration = Duration::from_secs(5);
+/// With nothing granted, how long to wait for the next snapshot before asking again (a
+/// lapsed or released reservation frees room in the same version).
+const IDLE_RECHECK: Duration = Duration::from_secs(1);
 
 type Client = LearnerClient<InterceptedService<Channel, ClientAuth>>;
 
@@ -118,6 +121,8 @@ pub struct ActorOptions {
     pub auth_token: Option<String>,
     /// Episodes stepped in lockstep per batch (>= 1).
     pub lockstep: usize,
+    /// Threads a batch is rolled out on (its episodes split evenly over them).
+    pub threads: usize,
     /// First reconnect delay; doubles up to `max_backoff`, jittered ±25%.
     pub min_backoff: Duration,
     pub max_backoff: Duration,
@@ -137,6 +142,7 @@ impl Default for ActorOptions {
             name: "actor".into(),
             auth_token: None,
             lockstep: 2,
+            threads: default_threads(),
             min_backoff: Duration::from_millis(200),
             max_backoff: Duration::from_secs(10),
             give_up_after: Some(Duration::from_secs(300)),
@@ -144,6 +150,11 @@ impl Default for ActorOptions {
             tls_ca: None,
         }
     }
+}
+
+/// Rollout threads by default: one per core.
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
 }
 
 /// The endpoint of `url`, with TLS trusting `tls_ca` (PEM) when given. Shared by the actor
@@ -179,6 +190,10 @@ pub struct ActorMetrics {
     pub episodes_sent: AtomicU64,
     pub episodes_accepted: AtomicU64,
     pub episodes_dropped_stale: AtomicU64,
+    /// Episodes the learner reserved for this actor (ReserveEpisodes).
+    pub episodes_reserved: AtomicU64,
+    /// Microseconds spent waiting because the learner wanted no episodes of the current version.
+    pub idle_micros: AtomicU64,
     pub env_frames: AtomicU64,
     /// f64 bits of the last batch's environment frames per second.
     env_steps_per_second_bits: AtomicU64,
@@ -260,6 +275,16 @@ impl ActorMetrics {
             l(&self.episodes_dropped_stale),
         )
         .counter(
+            "magail_actor_episodes_reserved_total",
+            "Episodes the learner reserved for this actor before it rolled them out.",
+            l(&self.episodes_reserved),
+        )
+        .counter(
+            "magail_actor_idle_seconds_total",
+            "Seconds spent idle because the learner needed no more episodes of the current version.",
+            l(&self.idle_micros) / 1e6,
+        )
+        .counter(
             "magail_actor_env_frames_total",
             "Environment frames simulated.",
             l(&self.env_frames),
@@ -293,6 +318,8 @@ struct Loaded {
 /// What outlives one connection.
 #[derive(Debug)]
 struct Life {
+    /// Where lockstep batches are rolled out.
+    pool: Arc<rayon::ThreadPool>,
     instance: u64,
     actor_id: u64,
     learner_instance: String,
@@ -336,6 +363,9 @@ pub fn check_options(opts: &ActorOptions) -> Result<(), ActorError> {
     if opts.lockstep == 0 {
         return Err(ActorError::Options("lockstep must be at least 1".into()));
     }
+    if opts.threads == 0 {
+        return Err(ActorError::Options("threads must be at least 1".into()));
+    }
     ClientAuth::new(opts.auth_token.as_deref()).map_err(|e| ActorError::Options(e.to_string()))?;
     let uri: tonic::codegen::http::Uri = opts
         .learner
@@ -368,7 +398,13 @@ pub async fn run(
         .keep_alive_timeout(Duration::from_secs(20));
     let instance = mix(opts.seed ^ u64::from(std::process::id()) ^ now_nanos());
     let mut rng = Rng::new(instance);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.threads)
+        .thread_name(|i| format!("magail-rollout-{i}"))
+        .build()
+        .map_err(|e| ActorError::Options(format!("rollout threads: {e}")))?;
     let mut life = Life {
+        pool: Arc::new(pool),
         instance,
         actor_id: 0,
         learner_instance: String::new(),
@@ -473,7 +509,7 @@ async fn session(
         observation_kinds: vec![OBS_FEATURES.into(), OBS_CAMERA_TRUNK.into()],
         max_episode_frames: 0,
         build: env!("CARGO_PKG_VERSION").into(),
-        threads: 1,
+        threads: u32::try_from(opts.threads).unwrap_or(u32::MAX),
     };
     let join = client
         .join(v1::JoinRequest {
@@ -620,6 +656,7 @@ async fn joined_session(
     let result = {
         let produced = produce(
             opts,
+            client.clone(),
             &shape,
             life,
             policy_rx.clone(),
@@ -793,12 +830,16 @@ async fn read_acks(
 }
 
 /// Rolls out and sends lockstep batches forever (until an error or the channel closes).
-/// Pauses while the learner's batch for the current version is full (it is training), so the
-/// actor does not compete with the update for CPU; it resumes on the next snapshot (or after
+/// Before each batch it reserves room in the learner's batch (`ReserveEpisodes`) and rolls
+/// out only what was granted; with nothing granted — the batch is full or others will fill it,
+/// and the learner trains next — it idles until the next snapshot, so it neither competes
+/// with the update for CPU nor simulates episodes that would be refused. Against a learner
+/// without reservations it pauses after a QUEUE_FULL instead, until the next snapshot (or
 /// [`FULL_PAUSE`], in case the queue was full for another reason).
 #[allow(clippy::too_many_arguments)]
 async fn produce(
     opts: &ActorOptions,
+    mut client: Client,
     shape: &RunShape,
     life: &mut Life,
     mut policy_rx: watch::Receiver<Option<Arc<Loaded>>>,
@@ -808,6 +849,8 @@ async fn produce(
     metrics: &Arc<ActorMetrics>,
 ) -> Result<(), SessionError> {
     let mut waiting_logged = false;
+    let mut reservations = true;
+    let mut idle_logged = 0u64;
     loop {
         let current = policy_rx.borrow_and_update().clone();
         let Some(loaded) = current else {
@@ -831,28 +874,77 @@ async fn produce(
             full.store(0, Ordering::Relaxed);
             continue;
         }
-        let seeds: Vec<u64> = (0..opts.lockstep)
+        let n = if reservations {
+            let asked = client
+                .reserve_episodes(v1::ReserveRequest {
+                    actor_id: shape.actor_id,
+                    policy_version: loaded.version,
+                    episodes: u32::try_from(opts.lockstep).unwrap_or(u32::MAX),
+                })
+                .await;
+            match asked {
+                Ok(r) => (r.into_inner().granted as usize).min(opts.lockstep),
+                Err(s) if s.code() == tonic::Code::Unimplemented => {
+                    tracing::info!(
+                        "the learner does not reserve episodes (an older build); rolling out without reservations"
+                    );
+                    reservations = false;
+                    opts.lockstep
+                }
+                Err(s) => return Err(rpc("ReserveEpisodes")(s)),
+            }
+        } else {
+            opts.lockstep
+        };
+        if n == 0 {
+            if idle_logged != loaded.version {
+                tracing::debug!(
+                    "the learner needs no more episodes of version {} from this actor; idle until the next snapshot",
+                    loaded.version
+                );
+                idle_logged = loaded.version;
+            }
+            let t = Instant::now();
+            let changed = tokio::time::timeout(IDLE_RECHECK, policy_rx.changed()).await;
+            metrics
+                .idle_micros
+                .fetch_add(t.elapsed().as_micros() as u64, Ordering::Relaxed);
+            if let Ok(Err(_)) = changed {
+                return Err(SessionError::WatchEnded);
+            }
+            continue;
+        }
+        if reservations {
+            metrics
+                .episodes_reserved
+                .fetch_add(n as u64, Ordering::Relaxed);
+        }
+        let seeds: Vec<u64> = (0..n)
             .map(|_| {
                 let s = shape.seed_base.wrapping_add(life.episodes) & !(1u64 << 63);
                 life.episodes += 1;
                 s
             })
             .collect();
+        // The batch split evenly over the rollout threads (an episode does not depend on the
+        // split: each has its own noise stream).
+        let threads = life.pool.current_num_threads().max(1);
         let ro = RolloutOptions {
-            lockstep: opts.lockstep,
+            lockstep: n.div_ceil(threads),
             stochastic: true,
             noise_seed: mix(life.instance ^ life.episodes.rotate_left(32)),
             version: loaded.version,
             codes: loaded.policy.config().code_dim,
         };
-        let (sim, track, p) = (
+        let (sim, track, p, pool) = (
             shape.sim.clone(),
             Arc::clone(&shape.track),
             Arc::clone(&loaded),
+            Arc::clone(&life.pool),
         );
         let started = Instant::now();
         let trajs = tokio::task::spawn_blocking(move || {
-            rollout(Agent::Policy(&p.policy), &sim, &track, &seeds, &ro)
+            pool.install(|| rollout_parallel(Agent::Policy(&p.policy), &sim, &track, &seeds, &ro))
         })
         .await
         .map_err(|e| SessionError::Task(e.to_string()))??;

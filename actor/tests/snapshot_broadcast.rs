@@ -99,6 +99,15 @@ impl Learner for StandIn {
     ) -> Result<Response<v1::StatusResponse>, Status> {
         Ok(Response::new(v1::StatusResponse::default()))
     }
+
+    /// Like a learner from before ReserveEpisodes: the actors fall back to rolling out without
+    /// reservations.
+    async fn reserve_episodes(
+        &self,
+        _: Request<v1::ReserveRequest>,
+    ) -> Result<Response<v1::ReserveResponse>, Status> {
+        Err(Status::unimplemented("stand-in"))
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

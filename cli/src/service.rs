@@ -149,6 +149,9 @@ pub struct ActorArgs {
     /// Episodes stepped in lockstep per batch (a new snapshot drops at most one batch).
     #[arg(long, default_value_t = 2)]
     pub lockstep: usize,
+    /// Threads a batch's episodes are rolled out on (default: one per core).
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// Name shown in the learner's logs and Status.
     #[arg(long)]
     pub name: Option<String>,
@@ -375,6 +378,9 @@ pub fn actor(args: ActorArgs) -> Result<()> {
     if args.lockstep == 0 {
         bail!("--lockstep must be at least 1");
     }
+    if args.threads == Some(0) {
+        bail!("--threads must be at least 1");
+    }
     let name = args
         .name
         .clone()
@@ -384,6 +390,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
         name,
         auth_token: token(args.auth_token),
         lockstep: args.lockstep,
+        threads: args.threads.unwrap_or_else(client::default_threads),
         give_up_after: (args.give_up_after > 0).then(|| Duration::from_secs(args.give_up_after)),
         seed: args.seed,
         tls_ca: match &args.tls_ca {
@@ -402,9 +409,10 @@ pub fn actor(args: ActorArgs) -> Result<()> {
             None => "no metrics endpoint".to_string(),
         };
         say(&format!(
-            "check: actor OK: learner {}, {} episode(s) in lockstep, {metrics}, auth token {}",
+            "check: actor OK: learner {}, {} episode(s) in lockstep on {} thread(s), {metrics}, auth token {}",
             opts.learner,
             opts.lockstep,
+            opts.threads,
             if opts.auth_token.is_some() {
                 "sent"
             } else {
@@ -667,6 +675,9 @@ async fn launch_async(
             format!("actor-{k}"),
             "--lockstep".into(),
             lockstep.to_string(),
+            // The actors share this machine's cores.
+            "--threads".into(),
+            (client::default_threads() / args.actors.max(1)).max(1).to_string(),
             "--give-up-after".into(),
             "60".into(),
             "--seed".into(),

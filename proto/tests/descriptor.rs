@@ -28,6 +28,7 @@ fn descriptor_set_lists_the_learner_service_and_its_methods() {
             ("WatchSnapshots", false, true),
             ("Evaluate", false, false),
             ("Status", false, false),
+            ("ReserveEpisodes", false, false),
         ]
     );
     // Every message and enum of the file is documented (comments survive in source info).
@@ -101,6 +102,12 @@ impl v1::learner_server::Learner for NeverLearner {
         &self,
         _: tonic::Request<v1::StatusRequest>,
     ) -> Result<tonic::Response<v1::StatusResponse>, tonic::Status> {
+        Err(tonic::Status::unimplemented("test"))
+    }
+    async fn reserve_episodes(
+        &self,
+        _: tonic::Request<v1::ReserveRequest>,
+    ) -> Result<tonic::Response<v1::ReserveResponse>, tonic::Status> {
         Err(tonic::Status::unimplemented("test"))
     }
 }

@@ -172,6 +172,13 @@ impl Learner for ToyLearner {
             ..Default::default()
         }))
     }
+
+    async fn reserve_episodes(
+        &self,
+        _: Request<v1::ReserveRequest>,
+    ) -> Result<Response<v1::ReserveResponse>, Status> {
+        Err(Status::unimplemented("toy learner"))
+    }
 }
 
 fn episode(actor_id: u64, sequence: u64, frames: usize) -> v1::Trajectory {

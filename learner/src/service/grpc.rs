@@ -136,6 +136,7 @@ impl Learner for LearnerService {
         let t0 = Instant::now();
         let _span = tracing::info_span!("rpc", method = "Leave").entered();
         let req = req.into_inner();
+        self.shared.release_reservations(req.actor_id);
         if let Some(a) = lock(&self.shared.actors).get_mut(&req.actor_id) {
             a.left = true;
             tracing::info!(
@@ -289,6 +290,28 @@ impl Learner for LearnerService {
         let _span = tracing::debug_span!("rpc", method = "Status").entered();
         let r = self.shared.status();
         self.shared.observe_rpc("Status", t0.elapsed());
+        Ok(Response::new(r))
+    }
+
+    async fn reserve_episodes(
+        &self,
+        req: Request<v1::ReserveRequest>,
+    ) -> Result<Response<v1::ReserveResponse>, Status> {
+        let t0 = Instant::now();
+        let req = req.into_inner();
+        let _span =
+            tracing::debug_span!("rpc", method = "ReserveEpisodes", actor = req.actor_id).entered();
+        let r = self
+            .shared
+            .reserve(req.actor_id, req.policy_version, req.episodes);
+        tracing::debug!(
+            "reserved {} of {} episode(s) of version {} ({} unreserved left)",
+            r.granted,
+            req.episodes,
+            req.policy_version,
+            r.unreserved
+        );
+        self.shared.observe_rpc("ReserveEpisodes", t0.elapsed());
         Ok(Response::new(r))
     }
 }

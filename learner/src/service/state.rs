@@ -94,6 +94,17 @@ impl LogBudget {
     }
 }
 
+/// How long a reservation holds if its episodes do not arrive (an actor that hangs without
+/// its connection dropping; a dropped one releases its reservations at once).
+pub(crate) const RESERVATION_LEASE: Duration = Duration::from_secs(30);
+
+/// Room in the batch promised to one actor (`ReserveEpisodes`).
+#[derive(Debug)]
+pub(crate) struct Reservation {
+    pub episodes: usize,
+    pub since: Instant,
+}
+
 /// The episodes of one version held for the next update.
 #[derive(Debug, Default)]
 pub(crate) struct Batch {
@@ -102,6 +113,70 @@ pub(crate) struct Batch {
     pub open: bool,
     pub needed: usize,
     pub held: Vec<ValidTrajectory>,
+    /// Reserved room by actor id, for episodes of `version` not arrived yet.
+    pub reserved: HashMap<u64, Reservation>,
+}
+
+impl Batch {
+    /// Drops reservations older than the lease.
+    fn expire(&mut self, now: Instant) {
+        self.reserved
+            .retain(|_, r| now.duration_since(r.since) < RESERVATION_LEASE && r.episodes > 0);
+    }
+
+    fn reserved_total(&self) -> usize {
+        self.reserved.values().map(|r| r.episodes).sum()
+    }
+
+    /// Room nobody has a claim on.
+    fn unreserved(&self) -> usize {
+        self.needed
+            .saturating_sub(self.held.len() + self.reserved_total())
+    }
+
+    /// Reserves up to `want` episodes of `version` for `actor` at `now`: at most the room
+    /// nobody has a claim on, and nothing unless the batch of `version` is open. Returns the
+    /// episodes granted.
+    fn grant(&mut self, actor: u64, version: u64, want: usize, now: Instant) -> usize {
+        self.expire(now);
+        if !self.open || self.version != version {
+            return 0;
+        }
+        // Asking again says the actor is alive: what it holds keeps its lease.
+        if let Some(r) = self.reserved.get_mut(&actor) {
+            r.since = now;
+        }
+        let g = want.min(self.unreserved());
+        if g > 0 {
+            let r = self.reserved.entry(actor).or_insert(Reservation {
+                episodes: 0,
+                since: now,
+            });
+            r.episodes += g;
+            r.since = now;
+        }
+        g
+    }
+
+    /// Whether an arriving episode of `actor` (of this batch's version) may be held: it uses
+    /// the actor's reservation if it has one, or else room nobody reserved.
+    fn take_room(&mut self, actor: u64) -> bool {
+        self.open && (self.use_reservation(actor) || self.unreserved() > 0)
+    }
+
+    /// Takes one episode of `actor`'s reservation, if it has one; whether it had.
+    fn use_reservation(&mut self, actor: u64) -> bool {
+        match self.reserved.get_mut(&actor) {
+            Some(r) if r.episodes > 0 => {
+                r.episodes -= 1;
+                if r.episodes == 0 {
+                    self.reserved.remove(&actor);
+                }
+                true
+            }
+            _ => false,
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -249,6 +324,7 @@ impl Shared {
         b.open = true;
         b.needed = needed;
         b.held.clear();
+        b.reserved.clear();
         self.version.store(version, Ordering::Release);
     }
 
@@ -256,12 +332,43 @@ impl Shared {
     pub fn take_batch(&self) -> Vec<ValidTrajectory> {
         let mut b = lock(&self.batch);
         b.open = false;
+        b.reserved.clear();
         std::mem::take(&mut b.held)
     }
 
     pub fn batch_len(&self) -> (usize, usize) {
         let b = lock(&self.batch);
         (b.held.len(), b.needed)
+    }
+
+    /// Reserves up to `want` episodes of `version` for `actor_id` (`ReserveEpisodes`): no
+    /// more than the batch lacks after what it holds and what others reserved, and nothing
+    /// for a version that is not the open batch's or for an actor it does not know.
+    pub fn reserve(&self, actor_id: u64, version: u64, want: u32) -> v1::ReserveResponse {
+        let known = self.actor_known(actor_id);
+        let mut b = lock(&self.batch);
+        let granted = match known {
+            true => b.grant(actor_id, version, want as usize, Instant::now()),
+            false => 0,
+        };
+        v1::ReserveResponse {
+            granted: granted as u32,
+            current_version: b.version,
+            unreserved: b.unreserved() as u32,
+            lease_seconds: RESERVATION_LEASE.as_secs_f64(),
+        }
+    }
+
+    /// Gives back what `actor_id` reserved (it left, or its streams closed).
+    pub fn release_reservations(&self, actor_id: u64) {
+        lock(&self.batch).reserved.remove(&actor_id);
+    }
+
+    /// Episodes reserved and not arrived yet.
+    pub fn batch_reserved(&self) -> usize {
+        let mut b = lock(&self.batch);
+        b.expire(Instant::now());
+        b.reserved_total()
     }
 
     fn count_rejection(&self, r: &Rejection, actor_id: u64) {
@@ -282,7 +389,7 @@ impl Shared {
     /// Validates one incoming episode and, when it is of the current version and the batch
     /// has room, holds it. Always returns the acknowledgement to send.
     pub fn receive(&self, msg: v1::Trajectory) -> v1::TrajectoryAck {
-        let (sequence, actor_id) = (msg.sequence, msg.actor_id);
+        let (sequence, actor_id, claimed) = (msg.sequence, msg.actor_id, msg.policy_version);
         let current = self.version.load(Ordering::Acquire);
         let known = ActorPredicate(|id: u64| self.actor_known(id));
         let exp = Expectations {
@@ -295,6 +402,14 @@ impl Shared {
         };
         let reject = |r: Rejection| {
             self.count_rejection(&r, actor_id);
+            // An episode that was announced but will not be held frees its reserved room
+            // (QUEUE_FULL only comes without one, so nothing is freed twice).
+            if r.reason() != RejectReason::QueueFull {
+                let mut b = lock(&self.batch);
+                if b.version == claimed {
+                    b.use_reservation(actor_id);
+                }
+            }
             if r.is_malformed() || r.reason() == RejectReason::UnknownActor {
                 let (write, suppressed) = lock(&self.rejection_log).admit(Instant::now());
                 if suppressed > 0 {
@@ -354,13 +469,21 @@ impl Shared {
                     ),
                 ));
             }
-            if !b.open || b.held.len() >= b.needed {
-                let (n, v) = (b.needed, b.version);
+            // Room reserved for this actor, or room nobody reserved.
+            if !b.take_room(actor_id) {
+                let (n, v, held) = (b.needed, b.version, b.held.len());
                 drop(b);
-                return reject(Rejection::queue_full(format!(
-                    "the batch of version {v} already holds its {n} episodes; the next \
-                     version is being trained"
-                )));
+                return reject(Rejection::queue_full(if held >= n {
+                    format!(
+                        "the batch of version {v} already holds its {n} episodes; the next \
+                         version is being trained"
+                    )
+                } else {
+                    format!(
+                        "the rest of the batch of version {v} is reserved by other actors \
+                         (ReserveEpisodes)"
+                    )
+                }));
             }
             b.held.push(valid);
             if b.held.len() >= b.needed {
@@ -415,6 +538,7 @@ impl Shared {
             connected_actors: actors.iter().filter(|a| a.connected).count() as u32,
             batch_episodes_held: held as u32,
             batch_episodes_needed: needed as u32,
+            batch_episodes_reserved: self.batch_reserved() as u32,
             counters: Some(v1::TrajectoryCounters {
                 accepted: c.accepted.load(Ordering::Relaxed),
                 stale: c.stale.load(Ordering::Relaxed),
@@ -454,6 +578,11 @@ impl Shared {
             "magail_connected_actors",
             "Actors with an open snapshot or trajectory stream.",
             self.connected_actors() as f64,
+        )
+        .gauge(
+            "magail_batch_episodes_reserved",
+            "Episodes of the current version reserved by actors (ReserveEpisodes), not arrived yet.",
+            self.batch_reserved() as f64,
         )
         .gauge(
             "magail_trajectory_streams",
@@ -620,8 +749,16 @@ impl StreamGuard {
 
 impl Drop for StreamGuard {
     fn drop(&mut self) {
-        if let Some(a) = lock(&self.shared.actors).get_mut(&self.actor_id) {
-            a.open_streams = a.open_streams.saturating_sub(1);
+        let gone = match lock(&self.shared.actors).get_mut(&self.actor_id) {
+            Some(a) => {
+                a.open_streams = a.open_streams.saturating_sub(1);
+                a.open_streams == 0
+            }
+            None => false,
+        };
+        // With no stream open its reserved episodes cannot arrive: free the room for others.
+        if gone {
+            self.shared.release_reservations(self.actor_id);
         }
     }
 }
@@ -640,6 +777,88 @@ mod tests {
         let t1 = t0 + LogBudget::WINDOW;
         assert_eq!(b.admit(t1), (true, 100 - u64::from(LogBudget::PER_WINDOW)));
         assert_eq!(b.admit(t1), (true, 0));
+    }
+
+    /// A well-formed one-frame episode of `version`, as `receive` would hold it.
+    fn held_episode(version: u64) -> ValidTrajectory {
+        let header = magail_proto::TrajectoryHeader {
+            actor_id: 1,
+            sequence: 1,
+            policy_version: version,
+            episode_seed: 5,
+            obs_dim: 2,
+            action_dim: ACTION_DIM,
+            latent_code: None,
+        };
+        let mut b = magail_proto::TrajectoryBuilder::new(header, 1).expect("builder");
+        b.push_frame(&[0.0, 1.0], &[0.0, 0.5, 0.0], -1.0, &magail_sim::FrameInfo::default())
+            .expect("frame");
+        let msg = b.finish(magail_proto::Ending::TimeLimit, 0.01);
+        let known = ActorPredicate(|_| true);
+        validate_trajectory(
+            msg,
+            &Expectations {
+                obs_dim: 2,
+                action_dim: ACTION_DIM,
+                max_frames: 1,
+                current_version: version,
+                latent_codes: 0,
+                known_actors: &known,
+            },
+        )
+        .expect("valid")
+    }
+
+    fn batch(version: u64, needed: usize) -> Batch {
+        Batch {
+            version,
+            open: true,
+            needed,
+            ..Batch::default()
+        }
+    }
+
+    #[test]
+    fn reservations_never_promise_more_than_the_batch_lacks() {
+        let t0 = Instant::now();
+        let mut b = batch(3, 8);
+        // Three actors with lockstep 3 ask in turn: 3 + 3 + 2, then nothing is left.
+        assert_eq!(b.grant(1, 3, 3, t0), 3);
+        assert_eq!(b.grant(2, 3, 3, t0), 3);
+        assert_eq!(b.grant(3, 3, 3, t0), 2);
+        assert_eq!(b.grant(1, 3, 3, t0), 0);
+        assert_eq!((b.reserved_total(), b.unreserved()), (8, 0));
+        // Another version, or a closed batch, grants nothing.
+        assert_eq!(b.grant(4, 2, 1, t0), 0);
+        // A client without a reservation finds no room; a reserving actor does.
+        assert!(!b.take_room(9));
+        for _ in 0..2 {
+            assert!(b.take_room(3));
+            b.held.push(held_episode(3));
+        }
+        assert!(!b.take_room(3), "its two were used");
+        assert_eq!((b.reserved_total(), b.unreserved()), (6, 0));
+        // Actor 2 goes away: its room is free again, for anyone.
+        b.reserved.remove(&2);
+        assert_eq!(b.unreserved(), 3);
+        assert!(b.take_room(9));
+        b.held.push(held_episode(3));
+        assert_eq!(b.grant(1, 3, 5, t0), 2);
+        b.open = false;
+        assert_eq!(b.grant(1, 3, 1, t0), 0);
+    }
+
+    #[test]
+    fn a_reservation_lapses_after_its_lease() {
+        let t0 = Instant::now();
+        let mut b = batch(1, 4);
+        assert_eq!(b.grant(1, 1, 4, t0), 4);
+        assert_eq!(b.grant(2, 1, 2, t0 + RESERVATION_LEASE / 2), 0);
+        // Asking again renews the lease of what is held.
+        assert_eq!(b.grant(1, 1, 1, t0 + RESERVATION_LEASE / 2), 0);
+        assert_eq!(b.grant(2, 1, 2, t0 + RESERVATION_LEASE), 0);
+        assert_eq!(b.grant(2, 1, 2, t0 + RESERVATION_LEASE * 2), 2);
+        assert_eq!(b.reserved.get(&1).map(|r| r.episodes), None);
     }
 
     #[test]
