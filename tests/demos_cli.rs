@@ -189,17 +189,18 @@ fn train_tiny_writes_the_run_directory_and_reports() {
     );
     assert!(o.status.success(), "{}", text(&o));
     let ckpts = |run: &str| {
-        let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir.path().join(run).join("checkpoints"))
-            .expect("checkpoints")
-            .filter_map(|e| e.ok())
-            .filter(|e| e.path().is_file())
-            .map(|e| {
-                (
-                    e.file_name().to_string_lossy().into_owned(),
-                    std::fs::read(e.path()).expect("read"),
-                )
-            })
-            .collect();
+        let mut v: Vec<(String, Vec<u8>)> =
+            std::fs::read_dir(dir.path().join(run).join("checkpoints"))
+                .expect("checkpoints")
+                .filter_map(|e| e.ok())
+                .filter(|e| e.path().is_file())
+                .map(|e| {
+                    (
+                        e.file_name().to_string_lossy().into_owned(),
+                        std::fs::read(e.path()).expect("read"),
+                    )
+                })
+                .collect();
         v.sort();
         v
     };

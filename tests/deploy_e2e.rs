@@ -438,7 +438,9 @@ fn the_check_refuses_what_the_containers_would_refuse() {
         None,
     );
     assert!(
-        !ok && stderr.contains(&format!("refusing to listen on {listen} without an auth token")),
+        !ok && stderr.contains(&format!(
+            "refusing to listen on {listen} without an auth token"
+        )),
         "{stderr}"
     );
 

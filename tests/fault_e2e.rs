@@ -380,7 +380,11 @@ async fn a_resume_over_corrupt_checkpoints_sets_them_aside_and_the_next_resume_c
         .current_dir(dir.path())
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert_eq!(metrics_log(&run).len(), 10);
     let ckpts = run.join("checkpoints");
     let names: Vec<String> = (8..=10)
@@ -438,7 +442,10 @@ async fn a_resume_over_corrupt_checkpoints_sets_them_aside_and_the_next_resume_c
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("no `stopped after N iterations` line:\n{t}"));
     assert!(n >= 4, "{t}");
-    assert!(t.contains("`magail learner --resume` continues from it"), "{t}");
+    assert!(
+        t.contains("`magail learner --resume` continues from it"),
+        "{t}"
+    );
     let claimed = ckpts.join(format!("ckpt-{n:06}.safetensors"));
     assert!(
         claimed.exists(),
@@ -464,7 +471,11 @@ async fn a_resume_over_corrupt_checkpoints_sets_them_aside_and_the_next_resume_c
     let it = total.to_string();
     let mut l2 = Proc::spawn(
         "learner-resumed",
-        &learner_args(&it, "127.0.0.1:0", &["--resume", "--serve-after-training", "60"]),
+        &learner_args(
+            &it,
+            "127.0.0.1:0",
+            &["--resume", "--serve-after-training", "60"],
+        ),
         dir.path(),
         Some(TOKEN),
     );
@@ -484,7 +495,10 @@ async fn a_resume_over_corrupt_checkpoints_sets_them_aside_and_the_next_resume_c
     let (b, r) = (counters_of(&before), counters_of(&resumed));
     for (name, v) in &b {
         let now = r.iter().find(|(k, _)| k == name).map_or(0, |(_, v)| *v);
-        assert!(now >= *v, "{name} went back from {v} to {now}: {b:?} -> {r:?}");
+        assert!(
+            now >= *v,
+            "{name} went back from {v} to {now}: {b:?} -> {r:?}"
+        );
     }
     assert!(
         resumed.counters.as_ref().unwrap().accepted >= n * BATCH,
@@ -953,7 +967,8 @@ fn an_actor_gives_up_when_its_budget_ends_not_a_backoff_step_later() {
         .output()
         .unwrap();
     let took = t0.elapsed();
-    let t = String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    let t =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{t}");
     assert!(t.contains("giving up"), "{t}");
     assert!(

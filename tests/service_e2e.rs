@@ -432,17 +432,29 @@ async fn standalone_actors_roll_out_only_what_the_learner_still_needs() {
     .await;
     let m = scrape(&metrics);
     let accepted = sample(&m, "magail_trajectories_accepted_total");
-    let full = sample(&m, "magail_trajectories_rejected_total{reason=\"QUEUE_FULL\"}");
-    let stale = sample(&m, "magail_trajectories_rejected_total{reason=\"STALE_VERSION\"}");
+    let full = sample(
+        &m,
+        "magail_trajectories_rejected_total{reason=\"QUEUE_FULL\"}",
+    );
+    let stale = sample(
+        &m,
+        "magail_trajectories_rejected_total{reason=\"STALE_VERSION\"}",
+    );
     assert_eq!(accepted, (iterations * BATCH) as f64, "{m}");
     assert!(
         full + stale <= 0.05 * accepted,
         "{full} QUEUE_FULL and {stale} stale episodes against {accepted} accepted:\n{m}"
     );
-    assert!(reserved >= (iterations - 1) as f64 * BATCH as f64, "{reserved} reserved");
+    assert!(
+        reserved >= (iterations - 1) as f64 * BATCH as f64,
+        "{reserved} reserved"
+    );
     assert!(idle > 0.0, "the actors never waited for the next snapshot");
     assert_eq!(done.batch_episodes_reserved, 0, "{done:?}");
-    assert!(m.contains("magail_rpc_seconds_count{method=\"ReserveEpisodes\"}"), "{m}");
+    assert!(
+        m.contains("magail_rpc_seconds_count{method=\"ReserveEpisodes\"}"),
+        "{m}"
+    );
     for a in &mut actors {
         let st = a.wait_exit(Duration::from_secs(20));
         assert!(st.success(), "{} failed:\n{}", a.name, a.text());

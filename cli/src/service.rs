@@ -677,7 +677,9 @@ async fn launch_async(
             lockstep.to_string(),
             // The actors share this machine's cores.
             "--threads".into(),
-            (client::default_threads() / args.actors.max(1)).max(1).to_string(),
+            (client::default_threads() / args.actors.max(1))
+                .max(1)
+                .to_string(),
             "--give-up-after".into(),
             "60".into(),
             "--seed".into(),

@@ -353,7 +353,10 @@ fn verifies(path: &Path) -> Result<(), String> {
     let extra: Extra = serde_json::from_str(&snap.extra)
         .map_err(|e| format!("not a learner checkpoint: its `extra` does not parse ({e})"))?;
     if extra.kind != CHECKPOINT_KIND {
-        return Err(format!("not a learner checkpoint: its kind is `{}`", extra.kind));
+        return Err(format!(
+            "not a learner checkpoint: its kind is `{}`",
+            extra.kind
+        ));
     }
     Ok(())
 }
@@ -430,7 +433,11 @@ pub fn latest_valid(
         let bytes = match std::fs::read(&path) {
             Ok(b) => b,
             Err(e) => {
-                set_aside(&path, CORRUPT_DIR, &format!("skipped, cannot read it ({e})"))?;
+                set_aside(
+                    &path,
+                    CORRUPT_DIR,
+                    &format!("skipped, cannot read it ({e})"),
+                )?;
                 continue;
             }
         };
@@ -711,7 +718,11 @@ mod tests {
         save(dir.path(), &s, 3).expect("save 9");
         s.iteration = 1;
         save(dir.path(), &s, 3).expect("save 1");
-        assert!(ck.join(SUPERSEDED_DIR).join("ckpt-000009.safetensors.1").exists());
+        assert!(
+            ck.join(SUPERSEDED_DIR)
+                .join("ckpt-000009.safetensors.1")
+                .exists()
+        );
         assert_eq!(iterations_in(&ck), vec![0, 1]);
     }
 
@@ -731,7 +742,11 @@ mod tests {
         s.iteration = 4;
         save(dir.path(), &s, 3).expect("save 4");
         assert_eq!(iterations_in(&ck), vec![2, 3, 4]);
-        assert!(ck.join(CORRUPT_DIR).join("ckpt-000001.safetensors").exists());
+        assert!(
+            ck.join(CORRUPT_DIR)
+                .join("ckpt-000001.safetensors")
+                .exists()
+        );
     }
 
     #[test]

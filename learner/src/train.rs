@@ -320,8 +320,8 @@ pub fn finish(
 fn start_metrics_log_afresh(dir: &Path) -> Result<(), TrainError> {
     let path = dir.join("metrics.jsonl");
     if std::fs::metadata(&path).is_ok_and(|m| m.len() > 0) {
-        let to = crate::checkpoint::move_aside(&path, &dir.join("superseded"))
-            .map_err(io_err(&path))?;
+        let to =
+            crate::checkpoint::move_aside(&path, &dir.join("superseded")).map_err(io_err(&path))?;
         tracing::warn!(
             "starting afresh: the metrics.jsonl of an earlier run in {} is now {}",
             dir.display(),

@@ -821,7 +821,16 @@ mod tests {
             header.starts_with("{\"__metadata__\":{\"config\":"),
             "{header}"
         );
-        let keys = ["config", "crc32", "dtype", "extra", "format", "format_version", "kind", "version"];
+        let keys = [
+            "config",
+            "crc32",
+            "dtype",
+            "extra",
+            "format",
+            "format_version",
+            "kind",
+            "version",
+        ];
         let at: Vec<usize> = keys
             .iter()
             .map(|k| header.find(&format!("\"{k}\":")).expect("key"))

@@ -45,7 +45,12 @@ impl Framing {
             self.have += k;
             data = &data[k..];
             if self.have == 5 {
-                let len = [self.header[1], self.header[2], self.header[3], self.header[4]];
+                let len = [
+                    self.header[1],
+                    self.header[2],
+                    self.header[3],
+                    self.header[4],
+                ];
                 self.remaining = u64::from(u32::from_be_bytes(len));
                 self.have = 0;
             }

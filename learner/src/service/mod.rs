@@ -433,9 +433,9 @@ impl BoundLearner {
             shared: Arc::clone(&shared),
         })
         .max_decoding_message_size(shared.max_message_bytes);
-        let svc = framing::TrackFraming::new(
-            tonic::service::interceptor::InterceptedService::new(svc, auth),
-        );
+        let svc = framing::TrackFraming::new(tonic::service::interceptor::InterceptedService::new(
+            svc, auth,
+        ));
         let (stop_server_tx, mut stop_server_rx) = watch::channel(false);
         let builder = server_builder(opts.tls.as_ref())?;
         let server = tokio::spawn(

@@ -791,8 +791,13 @@ mod tests {
             latent_code: None,
         };
         let mut b = magail_proto::TrajectoryBuilder::new(header, 1).expect("builder");
-        b.push_frame(&[0.0, 1.0], &[0.0, 0.5, 0.0], -1.0, &magail_sim::FrameInfo::default())
-            .expect("frame");
+        b.push_frame(
+            &[0.0, 1.0],
+            &[0.0, 0.5, 0.0],
+            -1.0,
+            &magail_sim::FrameInfo::default(),
+        )
+        .expect("frame");
         let msg = b.finish(magail_proto::Ending::TimeLimit, 0.01);
         let known = ActorPredicate(|_| true);
         validate_trajectory(
