@@ -66,6 +66,11 @@ class LearnerStub:
                 request_serializer=magail_dot___proto_dot_magail__pb2.StatusRequest.SerializeToString,
                 response_deserializer=magail_dot___proto_dot_magail__pb2.StatusResponse.FromString,
                 _registered_method=True)
+        self.ReserveEpisodes = channel.unary_unary(
+                '/magail.v1.Learner/ReserveEpisodes',
+                request_serializer=magail_dot___proto_dot_magail__pb2.ReserveRequest.SerializeToString,
+                response_deserializer=magail_dot___proto_dot_magail__pb2.ReserveResponse.FromString,
+                _registered_method=True)
 
 
 class LearnerServicer:
@@ -126,6 +131,19 @@ class LearnerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ReserveEpisodes(self, request, context):
+        """Reserves room in the current batch for episodes the caller is about to roll out. The
+        learner grants at most what its batch still lacks after the episodes held and those
+        reserved by other actors, so N actors together never roll out more than one batch per
+        version. A granted episode is held for the caller until it arrives, the caller's streams
+        close or `lease_seconds` pass. Episodes sent without a reservation are still taken while
+        unreserved room is left (older actors, test clients). Added after the first release: a
+        learner without it answers UNIMPLEMENTED, and the actor then rolls out as before.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_LearnerServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -158,6 +176,11 @@ def add_LearnerServicer_to_server(servicer, server):
                     servicer.Status,
                     request_deserializer=magail_dot___proto_dot_magail__pb2.StatusRequest.FromString,
                     response_serializer=magail_dot___proto_dot_magail__pb2.StatusResponse.SerializeToString,
+            ),
+            'ReserveEpisodes': grpc.unary_unary_rpc_method_handler(
+                    servicer.ReserveEpisodes,
+                    request_deserializer=magail_dot___proto_dot_magail__pb2.ReserveRequest.FromString,
+                    response_serializer=magail_dot___proto_dot_magail__pb2.ReserveResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -324,6 +347,33 @@ class Learner:
             '/magail.v1.Learner/Status',
             magail_dot___proto_dot_magail__pb2.StatusRequest.SerializeToString,
             magail_dot___proto_dot_magail__pb2.StatusResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ReserveEpisodes(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/magail.v1.Learner/ReserveEpisodes',
+            magail_dot___proto_dot_magail__pb2.ReserveRequest.SerializeToString,
+            magail_dot___proto_dot_magail__pb2.ReserveResponse.FromString,
             options,
             channel_credentials,
             insecure,
