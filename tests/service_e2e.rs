@@ -414,22 +414,31 @@ async fn standalone_actors_roll_out_only_what_the_learner_still_needs() {
         .map(|m| m.trim_end_matches("/metrics").to_string())
         .collect();
     let mut c = client(&addr, Some(TOKEN)).await;
-    // Read the actors' counters just before training ends (their endpoints go with them).
-    wait_status(&mut c, Duration::from_secs(60), "the last iteration", |s| {
-        s.iteration + 1 >= iterations
-    })
-    .await;
-    let mut idle = 0.0;
-    let mut reserved = 0.0;
-    for m in &actor_metrics {
-        let text = scrape(m);
-        idle += sample(&text, "magail_actor_idle_seconds_total");
-        reserved += sample(&text, "magail_actor_episodes_reserved_total");
-    }
-    let done = wait_status(&mut c, Duration::from_secs(60), "training finished", |s| {
-        s.phase() == Phase::Finished
-    })
-    .await;
+    // The actors' counters, read as late as they can be: an actor's endpoint goes with it once
+    // the learner says goodbye, so keep each actor's last reading until training has finished.
+    let mut last: Vec<Option<(f64, f64)>> = vec![None; actor_metrics.len()];
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    let done = loop {
+        for (m, slot) in actor_metrics.iter().zip(&mut last) {
+            if let Some(text) = try_scrape(m) {
+                *slot = Some((
+                    sample(&text, "magail_actor_idle_seconds_total"),
+                    sample(&text, "magail_actor_episodes_reserved_total"),
+                ));
+            }
+        }
+        let s = status(&mut c).await;
+        if s.phase() == Phase::Finished {
+            break s;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "training finished within 60 s: {s:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    let idle: f64 = last.iter().flatten().map(|v| v.0).sum();
+    let reserved: f64 = last.iter().flatten().map(|v| v.1).sum();
     let m = scrape(&metrics);
     let accepted = sample(&m, "magail_trajectories_accepted_total");
     let full = sample(

@@ -173,6 +173,18 @@ impl Drop for Proc {
     }
 }
 
+/// One `/metrics` page, or `None` when nothing answers (the process is gone) or the answer is
+/// not a whole 200 response.
+pub fn try_scrape(addr: &str) -> Option<String> {
+    let mut s = std::net::TcpStream::connect(addr).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: test\r\n\r\n")
+        .ok()?;
+    let mut out = String::new();
+    s.read_to_string(&mut out).ok()?;
+    out.starts_with("HTTP/1.1 200 OK").then_some(out)
+}
+
 pub fn scrape(addr: &str) -> String {
     let mut s = std::net::TcpStream::connect(addr).expect("connect to /metrics");
     s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
