@@ -1,7 +1,7 @@
 //! `magail eval`: the evaluation protocol of docs/design.md §7 on a checkpoint or run directory.
 
 use anyhow::{Context, Result, anyhow, bail};
-use magail_learner::config::TrainConfig;
+use magail_learner::config::{EvalActions, TrainConfig};
 use magail_learner::eval::{
     LoadedAgent, SCENARIOS, eval_seeds, evaluate, expert_frames, scenario, score,
 };
@@ -26,6 +26,10 @@ pub struct EvalArgs {
     /// Scenario: default, oval, technical, dense, fast-traffic.
     #[arg(long, default_value = "default")]
     pub scenario: String,
+    /// How the policy acts: sampled or mean (default: the run's `eval_actions`, which the
+    /// training run's own evaluation used; sampled for --checkpoint).
+    #[arg(long, value_parser = parse_actions)]
+    pub actions: Option<EvalActions>,
     /// Write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -144,16 +148,19 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if let Some(url) = &args.remote {
         return run_remote(&args, url);
     }
-    let (ckpt, base) = match (&args.run, &args.checkpoint) {
+    let (ckpt, base, run_actions) = match (&args.run, &args.checkpoint) {
         (Some(dir), _) => {
             let cfg_path = dir.join("config.json");
             let text = std::fs::read_to_string(&cfg_path)
                 .with_context(|| format!("cannot read {}", cfg_path.display()))?;
             let cfg: TrainConfig = serde_json::from_str(&text)
                 .with_context(|| format!("{} is not a training config", cfg_path.display()))?;
-            (newest_checkpoint(dir)?, cfg.sim)
+            (newest_checkpoint(dir)?, cfg.sim, cfg.eval_actions)
         }
-        (None, Some(path)) => (path.clone(), TrainConfig::default().sim),
+        (None, Some(path)) => {
+            let cfg = TrainConfig::default();
+            (path.clone(), cfg.sim, cfg.eval_actions)
+        }
         (None, None) => bail!("give --run DIR, --checkpoint FILE or --remote URL"),
     };
     let sim = scenario(&base, &args.scenario).map_err(|e| anyhow!(e))?;
@@ -167,16 +174,26 @@ pub fn run(args: EvalArgs) -> Result<()> {
     tracing::info!(checkpoint = %ckpt.display(), scenario = %args.scenario, episodes = args.episodes, "evaluating {} version {}", snap.kind, snap.version);
     let reference = expert_frames(&sim, &track, &seeds)?;
     let name = format!("v{}", snap.version);
-    let report = evaluate(&name, model.agent(), &sim, &track, &seeds, &reference)?;
+    let actions = args.actions.unwrap_or(run_actions);
+    let report = evaluate(
+        &name,
+        model.agent(),
+        actions,
+        &sim,
+        &track,
+        &seeds,
+        &reference,
+    )?;
     let experts = score("experts", &reference, &reference);
     println!(
-        "scenario {} ({}), {} episodes, checkpoint {}",
+        "scenario {} ({}), {} episodes, {} actions, checkpoint {}",
         args.scenario,
         SCENARIOS
             .iter()
             .find(|s| s.0 == args.scenario)
             .map_or("", |s| s.1),
         args.episodes,
+        actions.name(),
         ckpt.display()
     );
     println!(
@@ -196,9 +213,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
         );
     }
     if let Some(path) = args.json {
-        let v = serde_json::json!({ "scenario": args.scenario, "checkpoint": ckpt, "policy": report, "experts": experts });
+        let v = serde_json::json!({ "scenario": args.scenario, "actions": actions.name(), "checkpoint": ckpt, "policy": report, "experts": experts });
         std::fs::write(&path, serde_json::to_string_pretty(&v)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())
+}
+
+fn parse_actions(s: &str) -> Result<EvalActions, String> {
+    EvalActions::parse(s)
 }

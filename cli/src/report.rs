@@ -20,7 +20,7 @@ use magail_learner::config::{Algo, TrainConfig};
 use magail_learner::eval::{EvalEpisode, eval_seeds, read_frames_csv};
 use magail_learner::train::{TrainSummary, run_name, train};
 use magail_sim::Style;
-use magail_sim::demo::{DemoSet, generate, record_episode};
+use magail_sim::demo::{DemoSet, generate, reference_episode};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -108,7 +108,7 @@ pub fn run(args: ReportArgs) -> Result<()> {
     let mut expert_episodes = Vec::with_capacity(seeds.len() * 3);
     for &seed in &seeds {
         for style in Style::ALL {
-            let ep = record_episode(&cfg.sim, &track, style, seed)?;
+            let ep = reference_episode(&cfg.sim, &track, style, seed)?;
             expert_episodes.push((
                 style,
                 EvalEpisode {

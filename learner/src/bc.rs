@@ -200,7 +200,11 @@ pub fn behavioural_cloning(
     let mut rng = Rng::new(seed ^ 0xBC);
     let mut opt = Adam::new(policy.num_params(), cfg.lr);
     let mut report = BcReport::default();
+    // The best epoch's parameters and the global memory its validation loss was measured
+    // with: M^G is built by the encoder and write controller of θ but is not part of θ, so a
+    // restore of θ alone would pair the best encoder with the last epoch's memory.
     let mut best = (f64::INFINITY, policy.flat_params(), 0);
+    let mut best_global = policy.global_memory().cloned();
     let mut order = train.clone();
     let global = policy.config().use_global
         && policy.config().kind == magail_model::config::PolicyKind::Magail;
@@ -279,12 +283,16 @@ pub fn behavioural_cloning(
         });
         if val_nll < best.0 {
             best = (val_nll, policy.flat_params(), epoch);
+            best_global = policy.global_memory().cloned();
         } else if epoch >= best.2 + cfg.patience {
             break;
         }
     }
     if best.0.is_finite() {
         let _ = policy.set_flat_params(&best.1);
+        if let (Some(saved), Some(mem)) = (best_global, policy.global_memory_mut()) {
+            *mem = saved;
+        }
     }
     report.best_epoch = best.2;
     report.seconds = started.elapsed().as_secs_f64();
@@ -306,6 +314,56 @@ mod tests {
     use crate::data::ExpertEpisode;
     use magail_model::config::{ModelConfig, PolicyKind};
     use magail_model::normalizer::Normalizer;
+
+    /// MA-GAIL's global memory is not part of θ: after early stopping restores the best
+    /// epoch's θ, the policy must also carry the memory that epoch was validated with, so it
+    /// reproduces the best validation loss exactly (not the loss of the best encoder paired
+    /// with the last epoch's memory).
+    #[test]
+    fn the_best_epoch_is_restored_with_its_own_global_memory() {
+        let cfg = ModelConfig::tiny();
+        assert!(cfg.kind == PolicyKind::Magail && cfg.use_global);
+        let mut rng = Rng::new(11);
+        let dim = cfg.obs.dim();
+        let episodes: Vec<ExpertEpisode> = (0..30)
+            .map(|_| {
+                let obs = DMatrix::from_fn(dim, 12, |_, _| rng.normal());
+                let actions = DMatrix::from_fn(3, 12, |i, t| 0.3 * obs[(i, t)] + 0.1 * rng.normal());
+                ExpertEpisode {
+                    obs,
+                    actions,
+                    style: 0,
+                }
+            })
+            .collect();
+        let data = ExpertData { episodes };
+        let mut policy = Policy::<f64>::new(&cfg);
+        policy.set_normalizer(Normalizer::identity(dim));
+        // A step size large enough that the validation loss does not fall every epoch.
+        let bc = BcConfig {
+            epochs: 10,
+            lr: 0.05,
+            batch_episodes: 6,
+            frame_batch: 64,
+            val_fraction: 0.3,
+            patience: 10,
+            grad_clip: 5.0,
+            refit_log_std: false,
+        };
+        let report = behavioural_cloning(&mut policy, &data, &bc, 5, |_| {});
+        assert!(
+            report.best_epoch + 1 < report.epochs,
+            "the test needs a best epoch before the last: {:?}",
+            report.val_nll
+        );
+        let (_, val) = data.split(bc.val_fraction, 5);
+        let again = mean_nll(&mut policy, &data, &val, bc.batch_episodes, 0, &mut Rng::new(0));
+        assert_eq!(
+            again, report.val_nll[report.best_epoch],
+            "validation losses by epoch: {:?}",
+            report.val_nll
+        );
+    }
 
     /// Actions = the policy's own means + Gaussian noise of known σ per dimension: the refit
     /// recovers each σ, and the refitted log σ is the exact maximiser of the likelihood (any

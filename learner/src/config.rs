@@ -330,6 +330,39 @@ impl LearnerConfig {
     }
 }
 
+/// How the agents act in an evaluation: every method in the same mode.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EvalActions {
+    /// Sampled from the policy's action distribution (neural policies: μ + σ·z; SG and MR:
+    /// draws of their generative models), with a fixed noise seed: the policies as trained
+    /// (TRPO optimises the stochastic policy) and as noisy as the experts, whose commands
+    /// carry their style's own noise.
+    #[default]
+    Sampled,
+    /// The distribution's mean (neural policies: μ; MR: E[a | s]; SG: its constant mean).
+    Mean,
+}
+
+impl EvalActions {
+    pub fn parse(s: &str) -> Result<EvalActions, String> {
+        match s {
+            "sampled" => Ok(EvalActions::Sampled),
+            "mean" => Ok(EvalActions::Mean),
+            other => Err(format!(
+                "unknown action mode '{other}' (expected sampled or mean)"
+            )),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            EvalActions::Sampled => "sampled",
+            EvalActions::Mean => "mean",
+        }
+    }
+}
+
 /// Everything one training run is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -348,6 +381,9 @@ pub struct TrainConfig {
     pub learner: LearnerConfig,
     /// Held-out evaluation episodes at the end of training.
     pub eval_episodes: usize,
+    /// How every method acts in the held-out evaluation (the same for all, so the comparison
+    /// is like for like).
+    pub eval_actions: EvalActions,
     /// Write a checkpoint every this many GAIL iterations (and at the end).
     pub checkpoint_every: usize,
     /// Checkpoints kept on disk.
@@ -378,6 +414,7 @@ impl TrainConfig {
             trpo: TrpoConfig::default(),
             learner: LearnerConfig::default(),
             eval_episodes: 20,
+            eval_actions: EvalActions::default(),
             checkpoint_every: 5,
             keep_checkpoints: 3,
             seed: 0,

@@ -5,6 +5,7 @@ use magail_actor::{Agent, RolloutError, RolloutOptions, rollout_parallel};
 use magail_model::Real;
 use magail_sim::metrics::Emergent;
 use magail_sim::{FrameInfo, SimConfig, Track};
+pub use crate::config::EvalActions;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -69,30 +70,31 @@ pub fn score<F: AsRef<[FrameInfo]>>(
     }
 }
 
-/// Rolls `agent` out on `seeds` and scores it. Neural policies act with their mean action (the
-/// learned behaviour, without the exploration noise TRPO needs); the SG and MR baselines are
-/// generative models of the action and are sampled, with a fixed noise seed.
+/// Rolls `agent` out on `seeds`, acting as `actions` says (the same mode for every kind of
+/// agent), and scores it.
 pub fn evaluate<T: Real>(
     name: &str,
     agent: Agent<'_, T>,
+    actions: EvalActions,
     sim: &SimConfig,
     track: &Arc<Track>,
     seeds: &[u64],
     expert: &[Vec<FrameInfo>],
 ) -> Result<EvalReport, RolloutError> {
-    evaluate_counted(name, agent, sim, track, seeds, expert).map(|(r, _)| r)
+    evaluate_counted(name, agent, actions, sim, track, seeds, expert).map(|(r, _)| r)
 }
 
 /// [`evaluate`], also returning the number of frames simulated.
 pub fn evaluate_counted<T: Real>(
     name: &str,
     agent: Agent<'_, T>,
+    actions: EvalActions,
     sim: &SimConfig,
     track: &Arc<Track>,
     seeds: &[u64],
     expert: &[Vec<FrameInfo>],
 ) -> Result<(EvalReport, u64), RolloutError> {
-    let (report, episodes) = evaluate_episodes(name, agent, sim, track, seeds, expert)?;
+    let (report, episodes) = evaluate_episodes(name, agent, actions, sim, track, seeds, expert)?;
     let n = episodes.iter().map(|e| e.info.len() as u64).sum();
     Ok((report, n))
 }
@@ -102,17 +104,15 @@ pub fn evaluate_counted<T: Real>(
 pub fn evaluate_episodes<T: Real>(
     name: &str,
     agent: Agent<'_, T>,
+    actions: EvalActions,
     sim: &SimConfig,
     track: &Arc<Track>,
     seeds: &[u64],
     expert: &[Vec<FrameInfo>],
 ) -> Result<(EvalReport, Vec<EvalEpisode>), RolloutError> {
-    // Neural policies act with their mean action (the learned behaviour without TRPO's
-    // exploration noise); SG and MR are generative models of the action and are sampled.
-    let stochastic = !matches!(agent, Agent::Policy(_));
     let opts = RolloutOptions {
         lockstep: 4,
-        stochastic,
+        stochastic: actions == EvalActions::Sampled,
         noise_seed: 0xE7A1,
         version: 0,
         codes: 0,
@@ -294,6 +294,38 @@ mod tests {
                 .contains("line 4")
         );
         assert!(read_frames_csv("a,b\n").is_err());
+    }
+
+    /// One action mode for every kind of agent: with `Mean` the static Gaussian drives its
+    /// constant mean action and a neural policy its μ; with `Sampled` both vary around them.
+    #[test]
+    fn every_agent_acts_in_the_one_action_mode() {
+        use magail_model::baselines::StaticGaussian;
+        use magail_model::config::ModelConfig;
+        use magail_model::nets::Policy;
+        use nalgebra::DMatrix;
+        let sim = SimConfig {
+            episode_frames: 40,
+            ..SimConfig::default()
+        };
+        let track = Arc::new(sim.build_track().expect("track"));
+        let seeds = eval_seeds(1, 2);
+        let reference = expert_frames(&sim, &track, &seeds).expect("reference");
+        let actions_of = |agent: Agent<'_, f64>, mode: EvalActions| {
+            let (_, eps) = evaluate_episodes("a", agent, mode, &sim, &track, &seeds, &reference)
+                .expect("evaluate");
+            eps.into_iter().flat_map(|e| e.actions).collect::<Vec<[f32; 3]>>()
+        };
+        let acts = DMatrix::from_fn(3, 50, |i, j| 0.1 * ((i * 7 + j * 3) % 11) as f64);
+        let sg = StaticGaussian::fit(&acts, 1e-6).expect("fit");
+        let policy = Policy::<f64>::new(&ModelConfig::tiny());
+        let varies = |a: &[[f32; 3]]| a.iter().any(|x| x != &a[0]);
+        let sg_mean = actions_of(Agent::StaticGaussian(&sg), EvalActions::Mean);
+        assert!(!varies(&sg_mean), "SG's mean action is one constant action");
+        assert!(varies(&actions_of(Agent::StaticGaussian(&sg), EvalActions::Sampled)));
+        let mean = actions_of(Agent::Policy(&policy), EvalActions::Mean);
+        let sampled = actions_of(Agent::Policy(&policy), EvalActions::Sampled);
+        assert_ne!(mean, sampled, "a sampled policy does not drive its means");
     }
 
     #[test]

@@ -6,7 +6,7 @@
 
 use crate::batch::{PolicyBatch, critic_states};
 use crate::bc::select_columns;
-use crate::config::{CriticActions, TrainConfig};
+use crate::config::{CriticActions, GailConfig, TrainConfig};
 use crate::data::{ExpertData, shuffle};
 use crate::rewards;
 use crate::trpo::TrpoStats;
@@ -18,6 +18,7 @@ use magail_model::nets::{Critic, Policy, Posterior, ValueNet};
 use magail_model::optim::{Adam, RmsProp, clip_weights};
 use magail_model::params::ModuleExt;
 use magail_model::policy::GaussianPolicy;
+use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -178,30 +179,20 @@ pub fn gail_update(
     };
 
     // 3. WGAN critic.
-    let mut last_loss = 0.0;
     let warmup = if state.iteration == 0 {
         g.critic_warmup
     } else {
         0
     };
-    for _ in 0..g.n_critic + warmup {
-        let pi: Vec<usize> = (0..g.critic_batch)
-            .map(|_| state.rng.below(policy_states.ncols()))
-            .collect();
-        let ei: Vec<usize> = (0..g.critic_batch)
-            .map(|_| state.rng.below(expert_states.ncols()))
-            .collect();
-        last_loss = state.critic.wgan_loss_grad(
-            &select_columns(policy_states, &pi),
-            &select_columns(policy_actions, &pi),
-            &select_columns(&expert_states, &ei),
-            &select_columns(&eact, &ei),
-        );
-        state.critic_opt.step_module(&mut state.critic);
-        if g.weight_clip > 0.0 {
-            clip_weights(&mut state.critic, g.weight_clip);
-        }
-    }
+    let last_loss = train_critic(
+        &mut state.critic,
+        &mut state.critic_opt,
+        &mut state.rng,
+        (policy_states, policy_actions),
+        (&expert_states, &eact),
+        g.n_critic + warmup,
+        g,
+    );
     stats.critic_loss = last_loss;
     stats.expert_score = state.critic.score(&expert_states, &eact).0.mean();
     stats.critic_seconds = t1.elapsed().as_secs_f64();
@@ -289,11 +280,57 @@ pub fn gail_update(
     stats
 }
 
+/// `steps` RMSprop steps of the WGAN critic on random minibatches of policy and expert
+/// (state, action) columns; returns the last minibatch's loss. With `grad_penalty` λ > 0 each
+/// step adds WGAN-GP's `λ · mean (‖∇D‖ − 1)²` at random interpolates of the minibatch's
+/// policy and expert pairs (Gulrajani et al. 2017); `weight_clip` > 0 clips after each step.
+pub fn train_critic(
+    critic: &mut Critic<f64>,
+    opt: &mut RmsProp,
+    rng: &mut Rng,
+    (policy_states, policy_actions): (&DMatrix<f64>, &DMatrix<f64>),
+    (expert_states, expert_actions): (&DMatrix<f64>, &DMatrix<f64>),
+    steps: usize,
+    g: &GailConfig,
+) -> f64 {
+    let mut last_loss = 0.0;
+    for _ in 0..steps {
+        let pi: Vec<usize> = (0..g.critic_batch)
+            .map(|_| rng.below(policy_states.ncols()))
+            .collect();
+        let ei: Vec<usize> = (0..g.critic_batch)
+            .map(|_| rng.below(expert_states.ncols()))
+            .collect();
+        let (ps, pa) = (
+            select_columns(policy_states, &pi),
+            select_columns(policy_actions, &pi),
+        );
+        let (es, ea) = (
+            select_columns(expert_states, &ei),
+            select_columns(expert_actions, &ei),
+        );
+        last_loss = critic.wgan_loss_grad(&ps, &pa, &es, &ea);
+        if g.grad_penalty > 0.0 {
+            let eps: Vec<f64> = (0..g.critic_batch).map(|_| rng.uniform()).collect();
+            let mix = |p: &DMatrix<f64>, e: &DMatrix<f64>| {
+                DMatrix::from_fn(p.nrows(), p.ncols(), |i, j| {
+                    eps[j] * e[(i, j)] + (1.0 - eps[j]) * p[(i, j)]
+                })
+            };
+            last_loss += critic.gradient_penalty_grad(&mix(&ps, &es), &mix(&pa, &ea), g.grad_penalty);
+        }
+        opt.step_module(critic);
+        if g.weight_clip > 0.0 {
+            clip_weights(critic, g.weight_clip);
+        }
+    }
+    last_loss
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use magail_model::layers::Act;
-    use nalgebra::DMatrix;
 
     /// The WGAN critic, trained with RMSprop and weight clipping, scores samples of the
     /// "expert" distribution above those of a shifted "policy" distribution.
@@ -324,6 +361,45 @@ mod tests {
         assert!(de > dp, "expert {de} vs policy {dp}");
         // Clipping held: every weight within ±0.05.
         assert!(critic.flat_params().iter().all(|w| w.abs() <= 0.05 + 1e-15));
+    }
+
+    /// WGAN-GP: with the penalty on (and no clipping) the critic's gradient norm at
+    /// interpolates of the two distributions is pulled to 1; without it, it drifts far away.
+    /// The penalty is measured by the model's own double-backward (λ = 1, gradients cleared).
+    #[test]
+    fn the_gradient_penalty_option_holds_the_critics_gradient_norm_near_one() {
+        let sample = |shift: f64, rng: &mut Rng| {
+            (
+                DMatrix::from_fn(4, 2_000, |_, _| rng.normal() + shift),
+                DMatrix::from_fn(3, 2_000, |_, _| rng.normal() * 0.5 + shift),
+            )
+        };
+        let mut data_rng = Rng::new(3);
+        let (ps, pa) = sample(0.0, &mut data_rng);
+        let (es, ea) = sample(2.0, &mut data_rng);
+        let penalty_after = |grad_penalty: f64| {
+            let g = GailConfig {
+                grad_penalty,
+                weight_clip: 0.0,
+                critic_batch: 256,
+                critic_lr: 5e-3,
+                ..GailConfig::default()
+            };
+            let mut critic = Critic::<f64>::new(4, 3, &[32, 32], Act::Tanh, 7);
+            let mut opt = RmsProp::new(critic.num_params(), g.critic_lr);
+            let mut rng = Rng::new(9);
+            train_critic(&mut critic, &mut opt, &mut rng, (&ps, &pa), (&es, &ea), 400, &g);
+            let mid = |p: &DMatrix<f64>, e: &DMatrix<f64>| (p + e) * 0.5;
+            critic.zero_grad();
+            let penalty = critic.gradient_penalty_grad(&mid(&ps, &es), &mid(&pa, &ea), 1.0);
+            let (dp, de) = (critic.score(&ps, &pa).0.mean(), critic.score(&es, &ea).0.mean());
+            (penalty, de - dp)
+        };
+        let (with_gp, gap_gp) = penalty_after(10.0);
+        let (without, _) = penalty_after(0.0);
+        assert!(with_gp < 0.05, "mean (‖∇D‖ − 1)² with the penalty: {with_gp}");
+        assert!(without > 10.0 * with_gp, "without the penalty: {without} (with: {with_gp})");
+        assert!(gap_gp > 0.5, "the penalised critic still separates them: {gap_gp}");
     }
 
     #[test]

@@ -551,6 +551,7 @@ fn evaluate_on_held_out(
     Ok(evaluate_episodes(
         name,
         agent,
+        setup.cfg.eval_actions,
         &setup.cfg.sim,
         &setup.track,
         &setup.seeds,

@@ -123,7 +123,8 @@ pub fn eval_seeds(base: u64, n: usize) -> Vec<u64> {
 }
 
 /// The experts' reference trajectories on `seeds` (what every evaluation scores against): all
-/// three styles on every seed, recorded as [`record_episode`] drives them, seed-major.
+/// three styles on every seed, driven as [`reference_episode`] drives them (without the
+/// demonstrations' recovery perturbations), seed-major.
 pub fn expert_frames(
     sim: &SimConfig,
     track: &Arc<Track>,
@@ -132,21 +133,48 @@ pub fn expert_frames(
     let mut out = Vec::with_capacity(seeds.len() * Style::ALL.len());
     for &seed in seeds {
         for style in Style::ALL {
-            out.push(record_episode(sim, track, style, seed)?.info);
+            out.push(reference_episode(sim, track, style, seed)?.info);
         }
     }
     Ok(out)
 }
 
-/// Drives one episode with a scripted expert and records it.
+/// Drives one demonstration episode with a scripted expert (with its recovery perturbations)
+/// and records it.
 pub fn record_episode(
     cfg: &SimConfig,
     track: &Arc<Track>,
     style: Style,
     seed: u64,
 ) -> Result<Episode, SimError> {
+    drive_expert(cfg, track, style, seed, true)
+}
+
+/// Drives one episode with a scripted expert as it drives unperturbed: the experts' reference
+/// behaviour, against which every method is scored.
+pub fn reference_episode(
+    cfg: &SimConfig,
+    track: &Arc<Track>,
+    style: Style,
+    seed: u64,
+) -> Result<Episode, SimError> {
+    drive_expert(cfg, track, style, seed, false)
+}
+
+fn drive_expert(
+    cfg: &SimConfig,
+    track: &Arc<Track>,
+    style: Style,
+    seed: u64,
+    recovery: bool,
+) -> Result<Episode, SimError> {
     let mut env = Env::with_track(cfg.clone(), Arc::clone(track), seed)?;
-    let mut expert = Expert::new(style, &env, seed);
+    let expert = Expert::new(style, &env, seed);
+    let mut expert = if recovery {
+        expert
+    } else {
+        expert.without_recovery()
+    };
     let n = cfg.episode_frames;
     let mut ep = Episode {
         style,
@@ -582,6 +610,37 @@ mod tests {
             ..SimConfig::default()
         };
         generate(&cfg, &Style::ALL, 2, seed, |_| {}).expect("generate")
+    }
+
+    /// The experts' reference runs execute exactly what they command (no recovery
+    /// perturbation): replaying their recorded commands open-loop gives the same frames. A
+    /// demonstration does not replay so (it executed perturbed actions), and `expert_frames`
+    /// is the reference drive.
+    #[test]
+    fn the_reference_experts_drive_without_the_recovery_perturbations() {
+        let cfg = SimConfig {
+            episode_frames: 120,
+            ..SimConfig::default()
+        };
+        let track = Arc::new(cfg.build_track().expect("track"));
+        let replay = |ep: &Episode| -> Vec<FrameInfo> {
+            let mut env = Env::with_track(cfg.clone(), Arc::clone(&track), ep.seed).expect("env");
+            ep.actions
+                .chunks_exact(ACTION_DIM)
+                .map(|a| *env.step(Action::clamped(a).expect("finite")).expect("step"))
+                .collect()
+        };
+        for style in Style::ALL {
+            let reference = reference_episode(&cfg, &track, style, 21).expect("reference");
+            assert_eq!(replay(&reference), reference.info, "{style:?}");
+            let demo = record_episode(&cfg, &track, style, 21).expect("demo");
+            assert_ne!(replay(&demo), demo.info, "{style:?}: a demo carries its perturbations");
+        }
+        let frames = expert_frames(&cfg, &track, &[21]).expect("frames");
+        for (k, style) in Style::ALL.into_iter().enumerate() {
+            let reference = reference_episode(&cfg, &track, style, 21).expect("reference");
+            assert_eq!(frames[k], reference.info);
+        }
     }
 
     #[test]

@@ -233,6 +233,17 @@ impl Expert {
         }
     }
 
+    /// The same expert without the recovery perturbations (DART): it executes its own
+    /// command. The experts' reference runs, which every evaluation scores against, drive this
+    /// way; the perturbations exist only to put recoveries into the demonstrations. The noise
+    /// streams are drawn as before, so the command noise (the style's own variability) is the
+    /// same as in a perturbed run of the seed.
+    pub fn without_recovery(mut self) -> Expert {
+        self.params.recovery_steer = 0.0;
+        self.params.recovery_accel = 0.0;
+        self
+    }
+
     pub fn style(&self) -> Style {
         self.style
     }

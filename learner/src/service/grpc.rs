@@ -14,7 +14,7 @@ use magail_model::snapshot::Snapshot;
 use magail_proto::v1::learner_server::Learner;
 use magail_proto::v1::{self, KlDivergences};
 use magail_proto::{EvalLimits, MAX_SNAPSHOT_BYTES, PolicyRef, check_join, validate_evaluate};
-use magail_sim::demo::record_episode;
+use magail_sim::demo::reference_episode;
 use magail_sim::{FrameInfo, Style};
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt as _;
@@ -389,7 +389,7 @@ impl LearnerService {
                 let mut reference = Vec::with_capacity(seeds.len() * styles.len());
                 for &seed in &seeds {
                     for &style in &styles {
-                        let ep = record_episode(&sim, &track, style, seed)
+                        let ep = reference_episode(&sim, &track, style, seed)
                             .map_err(|e| Status::internal(format!("expert episode: {e}")))?;
                         reference.push(ep.info);
                     }
@@ -397,6 +397,7 @@ impl LearnerService {
                 let (report, frames) = evaluate_counted(
                     &format!("v{version}"),
                     Agent::Policy(policy.as_ref()),
+                    shared.cfg.eval_actions,
                     &sim,
                     &track,
                     &seeds,
