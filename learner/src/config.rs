@@ -129,8 +129,13 @@ pub struct GailConfig {
     pub critic_batch: usize,
     /// WGAN weight clipping (±c).
     pub weight_clip: f64,
-    /// Gradient-penalty weight; 0 = weight clipping only.
+    /// WGAN-GP weight λ of `λ · mean (‖∇D‖ − 1)²` at random interpolates of policy and expert
+    /// pairs (`gail::train_critic`); 0 = off. Usually paired with `weight_clip = 0`.
     pub grad_penalty: f64,
+    /// The critic term's form: `standardised` (zero mean, unit variance over the batch) or
+    /// `positive` (the same, shifted so the batch's lowest frame scores 0: every frame on the
+    /// road then earns a reward, so ending an episode early never raises the return).
+    pub reward_form: RewardForm,
     /// λ0: weight of the memory-smoothness reward (0 = the /RA ablation).
     pub lambda_ra: f64,
     /// λ1: weight of the InfoGAIL log Q(c|s,a) reward.
@@ -174,6 +179,7 @@ impl Default for GailConfig {
             critic_batch: 512,
             weight_clip: 0.01,
             grad_penalty: 0.0,
+            reward_form: RewardForm::Standardised,
             lambda_ra: 0.1,
             lambda_info: 0.1,
             gamma: 0.99,
@@ -190,6 +196,15 @@ impl Default for GailConfig {
             fvp_fraction: 0.5,
         }
     }
+}
+
+/// How the critic's scores become the per-frame reward (`rewards::critic_score`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RewardForm {
+    #[default]
+    Standardised,
+    Positive,
 }
 
 /// The policy actions the WGAN critic sees.

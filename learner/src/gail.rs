@@ -201,7 +201,7 @@ pub fn gail_update(
     // term, added frame by frame in batch order.
     let t2 = Instant::now();
     let (mut rewards, policy_score) =
-        rewards::critic_score(&state.critic, policy_states, policy_actions);
+        rewards::critic_score(&state.critic, policy_states, policy_actions, g.reward_form);
     stats.policy_score = policy_score;
     let (mut ra_total, mut info_total) = (0.0, 0.0);
     let mut offset = 0;

@@ -1,7 +1,7 @@
 //! The reward of a GAIL iteration, one named function per term (docs/design.md §5.4):
 //!
 //! ```text
-//! r_t = standardise(D_w(s̀_t, a_t))                         critic_score        (WGAN critic)
+//! r_t = standardise(D_w(s̀_t, a_t)) [− min, if positive]   critic_score        (WGAN critic)
 //!     − λ0 · (1 − cos(m^L_t, m^L_{t−1}))     (t > 0)       memory_smoothness   (MA-GAIL)
 //!     + λ1 · log Q(c | s_t, a_t)                            information_term    (InfoGAIL)
 //! V(lost car) = r_min / (1 − γ)   (absorbing = true)        absorbing_value     (DAC)
@@ -12,7 +12,7 @@
 //! order as ever (same bits). The InfoGAIL posterior's own training step is here too
 //! ([`fit_posterior`]): it is the other half of the information term.
 
-use crate::config::GailConfig;
+use crate::config::{GailConfig, RewardForm};
 use crate::gae::standardise;
 use magail_model::nets::{Critic, Posterior};
 use magail_model::normalizer::Normalizer;
@@ -20,16 +20,24 @@ use magail_model::optim::Adam;
 use nalgebra::{DMatrix, DVectorView};
 
 /// The critic-score term: `D_w(s̀, a)` of every policy frame, standardised over the batch
-/// (zero mean, unit variance), and the raw mean score before standardising (the
-/// "policy score" of the metrics log).
+/// (zero mean, unit variance) — and with [`RewardForm::Positive`] shifted so the batch's
+/// lowest frame scores 0 — and the raw mean score before standardising (the "policy score"
+/// of the metrics log).
 pub fn critic_score(
     critic: &Critic<f64>,
     states: &DMatrix<f64>,
     actions: &DMatrix<f64>,
+    form: RewardForm,
 ) -> (Vec<f64>, f64) {
     let mut r: Vec<f64> = critic.score(states, actions).0.iter().copied().collect();
     let raw_mean = r.iter().sum::<f64>() / r.len().max(1) as f64;
     standardise(&mut r);
+    if form == RewardForm::Positive {
+        let lowest = r.iter().copied().fold(f64::INFINITY, f64::min);
+        if lowest.is_finite() {
+            r.iter_mut().for_each(|x| *x -= lowest);
+        }
+    }
     (r, raw_mean)
 }
 
@@ -174,13 +182,20 @@ mod tests {
         let critic = Critic::<f64>::new(4, 3, &[8], Act::Tanh, 5);
         let s = DMatrix::from_fn(4, 7, |r, c| (r as f64 - c as f64 * 0.3).sin());
         let a = DMatrix::from_fn(3, 7, |r, c| ((r + 2 * c) as f64).cos() * 0.5);
-        let (r, raw) = critic_score(&critic, &s, &a);
+        let (r, raw) = critic_score(&critic, &s, &a, RewardForm::Standardised);
         let d: Vec<f64> = critic.score(&s, &a).0.iter().copied().collect();
         let mean = d.iter().sum::<f64>() / 7.0;
         assert!((raw - mean).abs() < 1e-15);
         let sd = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 7.0).sqrt();
         for (ri, di) in r.iter().zip(&d) {
             assert!((ri - (di - mean) / sd).abs() < 1e-6, "{ri} vs {di}");
+        }
+        // The positive form: the same, shifted so the lowest frame scores exactly 0.
+        let (p, _) = critic_score(&critic, &s, &a, RewardForm::Positive);
+        let dmin = d.iter().copied().fold(f64::INFINITY, f64::min);
+        for (pi, di) in p.iter().zip(&d) {
+            assert!(*pi >= 0.0);
+            assert!((pi - (di - dmin) / sd).abs() < 1e-6, "{pi} vs {di}");
         }
     }
 
