@@ -313,3 +313,52 @@ fn eval_loads_the_baselines_from_their_run_directories() {
         assert_eq!(v["policy"]["episodes"], 2, "{algo}: {v}");
     }
 }
+
+/// `magail eval` drives any world — a scenario with --layout, --traffic-cars and
+/// --speed-limit on top, and the action mode asked for — and its output describes the world
+/// actually driven (not the training world's name).
+#[test]
+fn eval_drives_the_world_it_names_and_says_which() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let out = magail(
+        &["train", "--algo", "sg", "--preset", "tiny", "--run-dir", "sg"],
+        dir.path(),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let out = magail(
+        &[
+            "eval",
+            "--run",
+            "sg",
+            "--episodes",
+            "2",
+            "--scenario",
+            "dense",
+            "--layout",
+            "generated:11",
+            "--traffic-cars",
+            "7",
+            "--actions",
+            "mean",
+            "--json",
+            "e.json",
+        ],
+        dir.path(),
+    );
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    assert!(
+        t.contains("generated:11 layout, 7 traffic cars") && t.contains("mean actions"),
+        "{t}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("e.json")).expect("json"))
+            .expect("eval json");
+    assert_eq!(v["actions"], "mean", "{v}");
+    let out = magail(
+        &["eval", "--run", "sg", "--layout", "atlantis", "--episodes", "1"],
+        dir.path(),
+    );
+    let t = text(&out);
+    assert!(!out.status.success() && t.contains("unknown track layout"), "{t}");
+}

@@ -175,6 +175,41 @@ async fn learner_and_two_actors_train_refuse_bad_input_and_answer_every_rpc() {
         .into_inner();
     assert_eq!((ev.policy_version, ev.episodes), (1, 2));
     assert!(ev.frames > 0 && ev.kl.unwrap().speed.is_some());
+    // The CLI's scenario names work on the wire, overrides on top, and the response names
+    // the world actually driven.
+    let ev = c
+        .evaluate(v1::EvaluateRequest {
+            episodes: 1,
+            seed: 9,
+            scenario: "dense".into(),
+            layout: "generated:5".into(),
+            speed_limit: Some(20.0),
+            frames: 30,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(
+        ev.world.starts_with("generated:5 layout, 40 traffic cars")
+            && ev.world.contains("20.0 m/s limit, 30 frames"),
+        "{}",
+        ev.world
+    );
+    assert_eq!(ev.frames, 30);
+    let e = c
+        .evaluate(v1::EvaluateRequest {
+            episodes: 1,
+            scenario: "generated:5".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert!(
+        e.message().contains("unknown scenario") && e.message().contains("layout"),
+        "{}",
+        e.message()
+    );
     let e = c
         .evaluate(v1::EvaluateRequest {
             episodes: 0,

@@ -3,7 +3,7 @@
 use anyhow::{Context, Result, anyhow, bail};
 use magail_learner::config::{EvalActions, TrainConfig};
 use magail_learner::eval::{
-    LoadedAgent, SCENARIOS, eval_seeds, evaluate, expert_frames, scenario, score,
+    LoadedAgent, World, describe_world, eval_seeds, evaluate, expert_frames, score,
 };
 use magail_model::snapshot::Snapshot;
 use std::path::{Path, PathBuf};
@@ -23,9 +23,20 @@ pub struct EvalArgs {
     /// Base seed of the evaluation seeds (never a demo or training seed).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Scenario: default, oval, technical, dense, fast-traffic.
+    /// Scenario: default (the training world), oval, technical, dense, fast-traffic; then
+    /// --layout, --traffic-cars and --speed-limit override what it sets. The same names
+    /// locally and with --remote.
     #[arg(long, default_value = "default")]
     pub scenario: String,
+    /// Track layout: circuit, oval, technical or generated:SEED (any seed: a new track).
+    #[arg(long)]
+    pub layout: Option<String>,
+    /// Number of traffic cars (0..=200).
+    #[arg(long)]
+    pub traffic_cars: Option<usize>,
+    /// Speed limit, m/s (5..=80).
+    #[arg(long)]
+    pub speed_limit: Option<f64>,
     /// How the policy acts: sampled or mean (default: the run's `eval_actions`, which the
     /// training run's own evaluation used; sampled for --checkpoint).
     #[arg(long, value_parser = parse_actions)]
@@ -71,6 +82,13 @@ fn run_remote(args: &EvalArgs, url: &str) -> Result<()> {
         },
         frames: 0,
         expert: String::new(),
+        layout: args.layout.clone().unwrap_or_default(),
+        traffic_cars: args
+            .traffic_cars
+            .map(u32::try_from)
+            .transpose()
+            .map_err(|_| anyhow!("--traffic-cars is too large"))?,
+        speed_limit: args.speed_limit,
     };
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -110,6 +128,7 @@ fn run_remote(args: &EvalArgs, url: &str) -> Result<()> {
         "learner {url}: policy version {}, {} episodes, {} frames, {:.1}s",
         response.policy_version, response.episodes, response.frames, response.seconds
     );
+    println!("  world: {}", response.world);
     println!(
         "  KL(expert ‖ policy): speed {}, accel {}, turn_rate {}, jerk {}, ittc {}",
         fmt(kl.speed),
@@ -163,7 +182,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         }
         (None, None) => bail!("give --run DIR, --checkpoint FILE or --remote URL"),
     };
-    let sim = scenario(&base, &args.scenario).map_err(|e| anyhow!(e))?;
+    let sim = world(&args).apply(&base).map_err(|e| anyhow!(e))?;
     let bytes = std::fs::read(&ckpt).with_context(|| format!("cannot read {}", ckpt.display()))?;
     let snap = Snapshot::from_bytes(&bytes)
         .with_context(|| format!("{} is not a valid checkpoint", ckpt.display()))?;
@@ -186,12 +205,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     )?;
     let experts = score("experts", &reference, &reference);
     println!(
-        "scenario {} ({}), {} episodes, {} actions, checkpoint {}",
+        "scenario {}: {}; {} episodes, {} actions, checkpoint {}",
         args.scenario,
-        SCENARIOS
-            .iter()
-            .find(|s| s.0 == args.scenario)
-            .map_or("", |s| s.1),
+        describe_world(&sim),
         args.episodes,
         actions.name(),
         ckpt.display()
@@ -213,7 +229,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         );
     }
     if let Some(path) = args.json {
-        let v = serde_json::json!({ "scenario": args.scenario, "actions": actions.name(), "checkpoint": ckpt, "policy": report, "experts": experts });
+        let v = serde_json::json!({ "scenario": args.scenario, "world": describe_world(&sim), "actions": actions.name(), "checkpoint": ckpt, "policy": report, "experts": experts });
         std::fs::write(&path, serde_json::to_string_pretty(&v)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
@@ -222,4 +238,15 @@ pub fn run(args: EvalArgs) -> Result<()> {
 
 fn parse_actions(s: &str) -> Result<EvalActions, String> {
     EvalActions::parse(s)
+}
+
+/// The world `--scenario` and its overrides name.
+fn world(args: &EvalArgs) -> World {
+    World {
+        scenario: Some(args.scenario.clone()),
+        layout: args.layout.clone(),
+        traffic_cars: args.traffic_cars,
+        speed_limit: args.speed_limit,
+        frames: None,
+    }
 }

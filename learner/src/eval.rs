@@ -221,41 +221,7 @@ pub fn read_frames_csv(text: &str) -> Result<Vec<EvalEpisode>, String> {
 
 /// Named evaluation scenarios: the default world and held-out variants, so generalisation
 /// can be measured with the same seeds.
-pub const SCENARIOS: [(&str, &str); 5] = [
-    (
-        "default",
-        "the training world: circuit layout, 20 traffic cars",
-    ),
-    ("oval", "another layout (oval), same traffic"),
-    ("technical", "another layout with tighter corners"),
-    ("dense", "the circuit with 40 traffic cars"),
-    (
-        "fast-traffic",
-        "the circuit with traffic at 80-100% of the limit",
-    ),
-];
-
-/// The simulator config of scenario `name`, derived from the training world `base`.
-pub fn scenario(base: &SimConfig, name: &str) -> Result<SimConfig, String> {
-    let mut s = base.clone();
-    match name {
-        "default" => {}
-        "oval" | "technical" => s.layout = name.to_string(),
-        "dense" => s.traffic_cars = 40,
-        "fast-traffic" => {
-            s.traffic_speed_min = 0.8;
-            s.traffic_speed_max = 1.0;
-        }
-        _ => {
-            return Err(format!(
-                "unknown scenario {name:?}; known scenarios: {}",
-                SCENARIOS.map(|s| s.0).join(", ")
-            ));
-        }
-    }
-    s.validate().map_err(|e| e.to_string())?;
-    Ok(s)
-}
+pub use magail_sim::scenario::{SCENARIOS, World, describe as describe_world, scenario};
 
 #[cfg(test)]
 mod tests {
@@ -326,16 +292,6 @@ mod tests {
         let mean = actions_of(Agent::Policy(&policy), EvalActions::Mean);
         let sampled = actions_of(Agent::Policy(&policy), EvalActions::Sampled);
         assert_ne!(mean, sampled, "a sampled policy does not drive its means");
-    }
-
-    #[test]
-    fn scenarios_change_only_what_they_name() {
-        let base = SimConfig::default();
-        assert_eq!(scenario(&base, "default").expect("default"), base);
-        assert_eq!(scenario(&base, "dense").expect("dense").traffic_cars, 40);
-        assert_eq!(scenario(&base, "oval").expect("oval").layout, "oval");
-        let e = scenario(&base, "mars").expect_err("unknown");
-        assert!(e.contains("mars") && e.contains("dense"), "{e}");
     }
 
     #[test]

@@ -116,17 +116,17 @@ pub struct EvalLimits {
 }
 
 /// A checked evaluation request.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct EvalSpec {
     pub policy: PolicyRef,
     /// In `1..=max_episodes`.
     pub episodes: u32,
     /// Seed of the first episode; episode i uses `seed + i` (wrapping).
     pub seed: u64,
-    /// Track layout; `None` means the training scenario.
-    pub scenario: Option<String>,
-    /// Episode length; `None` means the training length. In `1..=max_frames` when set.
-    pub frames: Option<u32>,
+    /// The world to drive, derived from the training world: a scenario name checked against
+    /// `magail_sim::scenario::SCENARIOS`, a layout checked by name, the rest by the learner
+    /// (`World::apply`). `world.frames`, when set, is in `1..=max_frames`.
+    pub world: magail_sim::scenario::World,
     /// Reference expert style; `None` means all experts pooled.
     pub expert: Option<magail_sim::Style>,
 }
@@ -170,6 +170,34 @@ pub fn validate_evaluate(
             PolicyRef::Checkpoint(path)
         }
     };
+    let scenario = (!req.scenario.is_empty()).then(|| req.scenario.clone());
+    if let Some(name) = &scenario {
+        magail_sim::scenario::scenario(&magail_sim::SimConfig::default(), name)
+            .map_err(|e| invalid(format!("scenario: {e}")))?;
+    }
+    let layout = (!req.layout.is_empty()).then(|| req.layout.clone());
+    if let Some(name) = &layout {
+        magail_sim::Track::check_layout(name).map_err(|e| invalid(format!("layout: {e}")))?;
+    }
+    if let Some(v) = req.speed_limit
+        && !(v.is_finite() && (5.0..=80.0).contains(&v))
+    {
+        return Err(invalid(format!(
+            "speed_limit is {v}, must be between 5 and 80 m/s"
+        )));
+    }
+    if let Some(n) = req.traffic_cars
+        && n > 200
+    {
+        return Err(invalid(format!("traffic_cars is {n}, at most 200")));
+    }
+    let world = magail_sim::scenario::World {
+        scenario,
+        layout,
+        traffic_cars: req.traffic_cars.map(|n| n as usize),
+        speed_limit: req.speed_limit,
+        frames: (req.frames != 0).then_some(req.frames as usize),
+    };
     let expert = if req.expert.is_empty() {
         None
     } else {
@@ -184,8 +212,7 @@ pub fn validate_evaluate(
         policy,
         episodes: req.episodes,
         seed: req.seed,
-        scenario: (!req.scenario.is_empty()).then(|| req.scenario.clone()),
-        frames: (req.frames != 0).then_some(req.frames),
+        world,
         expert,
     })
 }
@@ -250,14 +277,15 @@ mod tests {
             scenario: String::new(),
             frames: 0,
             expert: String::new(),
+            ..EvaluateRequest::default()
         };
         let spec = validate_evaluate(&req, &limits).unwrap();
         assert_eq!(spec.policy, PolicyRef::Current);
         assert_eq!(
-            (spec.episodes, spec.seed, spec.frames, spec.expert),
-            (20, 77, None, None)
+            (spec.episodes, spec.seed, spec.expert),
+            (20, 77, None)
         );
-        assert_eq!(spec.scenario, None);
+        assert_eq!(spec.world, magail_sim::scenario::World::default());
 
         req.policy = Some(evaluate_request::Policy::Version(3));
         req.scenario = "oval".into();
@@ -265,9 +293,23 @@ mod tests {
         req.frames = 500;
         let spec = validate_evaluate(&req, &limits).unwrap();
         assert_eq!(spec.policy, PolicyRef::Version(3));
-        assert_eq!(spec.scenario.as_deref(), Some("oval"));
+        assert_eq!(spec.world.scenario.as_deref(), Some("oval"));
         assert_eq!(spec.expert, Some(magail_sim::Style::Aggressive));
-        assert_eq!(spec.frames, Some(500));
+        assert_eq!(spec.world.frames, Some(500));
+        // The CLI's scenario names are the wire's: dense and fast-traffic are accepted, and a
+        // layout goes in its own field.
+        for name in ["default", "dense", "fast-traffic", "technical"] {
+            let mut r = req.clone();
+            r.scenario = name.into();
+            assert!(validate_evaluate(&r, &limits).is_ok(), "{name}");
+        }
+        let mut r = req.clone();
+        (r.layout, r.traffic_cars, r.speed_limit) = ("generated:9".into(), Some(3), Some(22.0));
+        let w = validate_evaluate(&r, &limits).unwrap().world;
+        assert_eq!(
+            (w.layout.as_deref(), w.traffic_cars, w.speed_limit),
+            (Some("generated:9"), Some(3), Some(22.0))
+        );
 
         req.policy = Some(evaluate_request::Policy::Checkpoint(
             "checkpoints/ckpt-12".into(),
@@ -292,6 +334,10 @@ mod tests {
         bad(|r| r.episodes = 21, "episodes is 21");
         bad(|r| r.frames = 1001, "frames is 1001");
         bad(|r| r.expert = "reckless".into(), "expert is \"reckless\"");
+        bad(|r| r.scenario = "generated:3".into(), "unknown scenario");
+        bad(|r| r.layout = "moon".into(), "unknown track layout");
+        bad(|r| r.speed_limit = Some(f64::NAN), "speed_limit is NaN");
+        bad(|r| r.traffic_cars = Some(201), "traffic_cars is 201");
         for path in ["../etc/passwd", "/abs/ckpt", "a/../../b", ""] {
             let mut r = req.clone();
             r.policy = Some(evaluate_request::Policy::Checkpoint(path.into()));

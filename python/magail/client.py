@@ -144,18 +144,33 @@ class LearnerClient:
         version: int | None = None,
         checkpoint: str | None = None,
         scenario: str = "",
+        layout: str = "",
+        traffic_cars: int | None = None,
+        speed_limit: float | None = None,
         frames: int = 0,
         expert: str = "",
         timeout: float = 600.0,
     ) -> dict[str, Any]:
         """Evaluates the current policy (or `version`, or a `checkpoint` path under the
         learner's run directory) on `episodes` seeds from `seed`, against the experts on the
-        same seeds: `{policy_version, episodes, frames, kl, policy, expert, seconds}`."""
+        same seeds, in the world `scenario` ("default", "oval", "technical", "dense",
+        "fast-traffic", as `magail eval --scenario`) with `layout`, `traffic_cars` and
+        `speed_limit` overriding it: `{policy_version, episodes, frames, kl, policy, expert,
+        seconds, world}` (`world` describes what was driven)."""
         if version is not None and checkpoint is not None:
             raise ValueError("give version or checkpoint, not both")
         req = pb.EvaluateRequest(
-            episodes=episodes, seed=seed, scenario=scenario, frames=frames, expert=expert
+            episodes=episodes,
+            seed=seed,
+            scenario=scenario,
+            layout=layout,
+            frames=frames,
+            expert=expert,
         )
+        if traffic_cars is not None:
+            req.traffic_cars = traffic_cars
+        if speed_limit is not None:
+            req.speed_limit = speed_limit
         if version is not None:
             req.version = version
         if checkpoint is not None:

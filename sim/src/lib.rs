@@ -10,7 +10,8 @@
 //! - [`obs`]: the TORCS-like "features" vector and the ego-centred camera raster;
 //! - [`expert`]: the three scripted expert styles;
 //! - [`demo`]: the versioned demonstration file format;
-//! - [`metrics`]: per-frame driving quantities, emergent metrics and KL histograms.
+//! - [`metrics`]: per-frame driving quantities, emergent metrics and KL histograms;
+//! - [`scenario`]: the named evaluation worlds and their overrides.
 //!
 //! Units are SI throughout (m, s, rad, m/s). One frame is 0.1 s; the car physics substeps.
 
@@ -22,6 +23,7 @@ pub mod error;
 pub mod expert;
 pub mod metrics;
 pub mod obs;
+pub mod scenario;
 pub mod track;
 pub mod traffic;
 

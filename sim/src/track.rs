@@ -205,6 +205,22 @@ impl TrackBuilder {
 
 impl Track {
     /// One of the built-in layouts, or `generated:SEED` for the seeded generator.
+    /// Whether `name` is a layout [`Track::named`] builds, without building it.
+    pub fn check_layout(name: &str) -> Result<(), String> {
+        let ok = match name.strip_prefix("generated:") {
+            Some(seed) => seed.parse::<u64>().is_ok(),
+            None => LAYOUT_NAMES.contains(&name),
+        };
+        if ok {
+            Ok(())
+        } else {
+            Err(format!(
+                "unknown track layout {name:?}; known layouts: {}",
+                known_layouts()
+            ))
+        }
+    }
+
     pub fn named(name: &str, lanes: usize, lane_width: f64) -> Result<Track, SimError> {
         if let Some(seed) = name.strip_prefix("generated:") {
             let seed: u64 = seed.parse().map_err(|_| SimError::UnknownLayout {

@@ -363,15 +363,10 @@ impl LearnerService {
                 (PolicyRef::Checkpoint(rel), None) => load_checkpoint(&shared.run_dir, rel)?,
                 _ => return Err(Status::internal("no policy resolved")),
             };
-            let mut sim = shared.cfg.sim.clone();
-            if let Some(layout) = &spec.scenario {
-                sim.layout = layout.clone();
-            }
-            if let Some(f) = spec.frames {
-                sim.episode_frames = f as usize;
-            }
-            sim.validate()
-                .map_err(|e| Status::invalid_argument(format!("scenario: {e}")))?;
+            let sim = spec
+                .world
+                .apply(&shared.cfg.sim)
+                .map_err(|e| Status::invalid_argument(format!("world: {e}")))?;
             let track = if sim.layout == shared.cfg.sim.layout {
                 Arc::clone(&shared.track)
             } else {
@@ -415,6 +410,7 @@ impl LearnerService {
                     policy: Some(report.emergent.into()),
                     expert: Some(experts.emergent.into()),
                     seconds: started.elapsed().as_secs_f64(),
+                    world: magail_sim::scenario::describe(&sim),
                 })
             })
         })
