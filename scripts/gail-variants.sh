@@ -11,6 +11,7 @@
 #
 # Environment: MAGAIL_BIN (default target/release/magail), PRESET (default quick), ALGO
 # (default ma-gail), JOBS (parallel runs, default 2), ITERATIONS (default: the preset's).
+# NICE (niceness of the runs, default 19).
 # Runs are niced; a finished (method, seed) with an eval.json is not run again.
 set -euo pipefail
 bin=${MAGAIL_BIN:-target/release/magail}
@@ -26,7 +27,7 @@ shift 2
 one_start() { # seed
     local dir=$out/start/seed-$1
     [ -f "$dir/eval.json" ] && return 0
-    nice -n 19 "$bin" train --algo "$algo" --preset "$preset" --seed "$1" --iterations 0 \
+    nice -n "${NICE:-19}" "$bin" train --algo "$algo" --preset "$preset" --seed "$1" --iterations 0 \
         --run-dir "$dir" >"$dir.log" 2>&1 || { echo "start seed $1 failed: $dir.log" >&2; return 1; }
 }
 
@@ -38,7 +39,7 @@ one_run() { # name toml seed
     cp -r "$start/checkpoints" "$start/demos.bin" "$start/bc.json" "$dir/"
     local iters=()
     [ -n "${ITERATIONS:-}" ] && iters=(--iterations "$ITERATIONS")
-    nice -n 19 "$bin" train --algo "$algo" --preset "$preset" --config "$2" --seed "$3" \
+    nice -n "${NICE:-19}" "$bin" train --algo "$algo" --preset "$preset" --config "$2" --seed "$3" \
         "${iters[@]}" --run-dir "$dir" --resume >"$dir.log" 2>&1 \
         || { echo "$1 seed $3 failed: $dir.log" >&2; return 1; }
 }

@@ -321,7 +321,15 @@ fn eval_loads_the_baselines_from_their_run_directories() {
 fn eval_drives_the_world_it_names_and_says_which() {
     let dir = tempfile::tempdir().expect("tmp");
     let out = magail(
-        &["train", "--algo", "sg", "--preset", "tiny", "--run-dir", "sg"],
+        &[
+            "train",
+            "--algo",
+            "sg",
+            "--preset",
+            "tiny",
+            "--run-dir",
+            "sg",
+        ],
         dir.path(),
     );
     assert!(out.status.success(), "{}", text(&out));
@@ -356,9 +364,61 @@ fn eval_drives_the_world_it_names_and_says_which() {
             .expect("eval json");
     assert_eq!(v["actions"], "mean", "{v}");
     let out = magail(
-        &["eval", "--run", "sg", "--layout", "atlantis", "--episodes", "1"],
+        &[
+            "eval",
+            "--run",
+            "sg",
+            "--layout",
+            "atlantis",
+            "--episodes",
+            "1",
+        ],
         dir.path(),
     );
     let t = text(&out);
-    assert!(!out.status.success() && t.contains("unknown track layout"), "{t}");
+    assert!(
+        !out.status.success() && t.contains("unknown track layout"),
+        "{t}"
+    );
+}
+
+/// `magail report --seeds`: one report per seed, then the tables over seeds (mean [min, max]),
+/// per-seed CSVs, each GAIL method beside its own BC start, the seed figure; and a second
+/// invocation reuses every (method, seed) instead of training again.
+#[test]
+fn a_multi_seed_report_aggregates_each_seed_and_is_resumable() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let args = [
+        "report",
+        "--preset",
+        "tiny",
+        "--methods",
+        "bc,ma-gail",
+        "--seeds",
+        "1,2",
+        "--out",
+        "r",
+    ];
+    let out = magail(&args, dir.path());
+    assert!(out.status.success(), "{}", text(&out));
+    let r = dir.path().join("r");
+    let md = std::fs::read_to_string(r.join("report.md")).expect("report.md");
+    assert!(md.contains("over 2 seeds"), "{md}");
+    assert!(md.contains("| MA-GAIL (features) — its BC start |"), "{md}");
+    assert!(md.contains("beats its own BC start"), "{md}");
+    let per_seed = std::fs::read_to_string(r.join("per-seed/emergent.csv")).expect("csv");
+    for seed in ["1", "2"] {
+        assert!(
+            per_seed
+                .lines()
+                .any(|l| l.starts_with(&format!("{seed},BC"))),
+            "{per_seed}"
+        );
+        assert!(r.join(format!("seed-{seed}/report.md")).is_file());
+    }
+    assert!(r.join("figures/seeds.png").is_file());
+    let again = magail(&args, dir.path());
+    let t = text(&again);
+    assert!(again.status.success(), "{t}");
+    assert!(t.contains("0 trained now, 2 reused"), "{t}");
 }

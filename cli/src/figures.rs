@@ -14,11 +14,12 @@ use std::sync::Arc;
 use std::sync::OnceLock;
 
 const FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
-const FONT: &str = "sans-serif";
+pub const FONT: &str = "sans-serif";
 
 type DrawResult<T> = std::result::Result<T, Box<dyn std::error::Error + Send + Sync>>;
 
-fn register_font() -> Result<()> {
+/// Registers the embedded font (once); every figure calls it before drawing text.
+pub fn ensure_font() -> Result<()> {
     static REGISTERED: OnceLock<bool> = OnceLock::new();
     let ok = *REGISTERED.get_or_init(|| {
         plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES).is_ok()
@@ -44,7 +45,7 @@ pub fn draw_all(
     sim: &SimConfig,
     track: &Arc<Track>,
 ) -> Result<Vec<(String, String)>> {
-    register_font()?;
+    ensure_font()?;
     let mut figs = Vec::new();
     let mut emit = |file: String, caption: String, r: DrawResult<()>| -> Result<()> {
         r.map_err(|e| anyhow!("drawing {}: {e}", dir.join(&file).display()))?;
@@ -631,7 +632,7 @@ pub fn scaling_plot(
     y_desc: &str,
     series: &[ScalingSeries],
 ) -> Result<()> {
-    register_font()?;
+    ensure_font()?;
     draw_scaling(path, title, x_desc, y_desc, series).map_err(|e| anyhow!("{e}"))
 }
 

@@ -11,6 +11,7 @@ mod measure;
 mod methods;
 mod pipeline;
 mod report;
+mod seeds;
 mod service;
 mod term;
 mod train;

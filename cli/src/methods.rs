@@ -174,6 +174,9 @@ pub struct MethodResult {
     pub curve: Vec<IterationStats>,
     /// Whether this invocation reused an earlier training run.
     pub reused: bool,
+    /// GAIL methods: the held-out evaluation of their BC start (iteration 0), when the run
+    /// wrote one.
+    pub bc_start: Option<magail_learner::eval::EvalReport>,
 }
 
 /// A method's colour by run name (`experts` is black; an unknown name gets a neutral olive).

@@ -37,8 +37,15 @@ pub struct ReportArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Base seed (demos, initialisation, rollouts, evaluation).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "seeds")]
     pub seed: Option<u64>,
+    /// Several seeds, comma-separated (e.g. 0,1,2,3,4): one report per seed in
+    /// OUT/seed-S (each seed changes demos, initialisation, rollouts and evaluation seeds;
+    /// the methods of one seed share its demos), then tables of the mean and min–max over
+    /// seeds, per-seed CSVs and a figure with one dot per seed in OUT. Resumable per
+    /// (method, seed).
+    #[arg(long, value_delimiter = ',')]
+    pub seeds: Vec<u64>,
     /// Methods to include, comma-separated (default: all fifteen). The paper's assignment of
     /// inputs: sg, mr, gail-gru on features; bc-camera, info-gail-camera, ma-gail-camera and
     /// ma-gail-no-{local,global,ra}-camera on the camera; and every neural method also on
@@ -79,13 +86,52 @@ pub fn run(args: ReportArgs) -> Result<()> {
     let methods = select(&args.methods)?;
     let out = args
         .out
+        .clone()
         .unwrap_or_else(|| PathBuf::from("runs").join(format!("report-{}", args.preset)));
+    // Read now: the tree may move on while a long report runs.
+    let commit = git_commit();
+    if args.seeds.is_empty() {
+        return report_one(&args.preset, &commit, &cfg, &methods, &out).map(|_| ());
+    }
+    let started = std::time::Instant::now();
+    let mut per_seed = Vec::with_capacity(args.seeds.len());
+    for &seed in &args.seeds {
+        tracing::info!("seed {seed} ({} seeds)", args.seeds.len());
+        let mut c = cfg.clone();
+        c.seed = seed;
+        let (results, tables) = report_one(
+            &args.preset,
+            &commit,
+            &c,
+            &methods,
+            &out.join(format!("seed-{seed}")),
+        )?;
+        per_seed.push((seed, results, tables));
+    }
+    crate::seeds::write_multi_seed(&out, &args.preset, &commit, &cfg, &per_seed)?;
+    println!(
+        "report over {} seeds in {:.1}s: {}",
+        args.seeds.len(),
+        started.elapsed().as_secs_f64(),
+        out.join("report.md").display()
+    );
+    Ok(())
+}
+
+/// The report of one seed in `out`: trains (or reuses) every method, writes the tables,
+/// figures and report.md there.
+fn report_one(
+    preset: &str,
+    commit: &str,
+    cfg: &TrainConfig,
+    methods: &[&'static Method],
+    out: &Path,
+) -> Result<(Vec<MethodResult>, Tables)> {
     std::fs::create_dir_all(out.join("figures"))
         .with_context(|| format!("cannot create the report directory {}", out.display()))?;
     let started = std::time::Instant::now();
-    // Read now: the tree may move on while a long report runs.
-    let commit = git_commit();
-    let demos = ensure_demos(&out, &cfg)?;
+    let out = out.to_path_buf();
+    let demos = ensure_demos(&out, cfg)?;
     let mut results = Vec::with_capacity(methods.len());
     for (i, m) in methods.iter().enumerate() {
         tracing::info!(
@@ -95,12 +141,7 @@ pub fn run(args: ReportArgs) -> Result<()> {
             m.label,
             m.variant
         );
-        results.push(train_or_reuse(
-            m,
-            &m.config(&cfg, &args.preset),
-            &out,
-            &demos,
-        )?);
+        results.push(train_or_reuse(m, &m.config(cfg, preset), &out, &demos)?);
     }
     let track = Arc::new(cfg.sim.build_track()?);
     let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
@@ -136,7 +177,7 @@ pub fn run(args: ReportArgs) -> Result<()> {
         &cfg.sim,
         &track,
     )?;
-    let md = report_markdown(&args.preset, &commit, &cfg, &results, &tables, &figs, &out);
+    let md = report_markdown(preset, commit, cfg, &results, &tables, &figs, &out);
     write(&out.join("report.md"), &md)?;
     let trained = results.iter().filter(|r| !r.reused).count();
     println!(
@@ -148,7 +189,7 @@ pub fn run(args: ReportArgs) -> Result<()> {
         out.join("report.md").display()
     );
     println!("{}", tables.emergent.to_markdown());
-    Ok(())
+    Ok((results, tables))
 }
 
 fn write(path: &Path, text: &str) -> Result<()> {
@@ -219,12 +260,16 @@ fn load_finished(
             ));
         }
     }
+    let bc_start = read(magail_learner::train::BC_START_EVAL)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
     Ok(MethodResult {
         method: m,
         summary,
         episodes,
         curve,
         reused: true,
+        bc_start,
     })
 }
 
@@ -309,7 +354,7 @@ pub enum Better {
 }
 
 /// One table of the report.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct Table {
     pub title: String,
     pub columns: Vec<(&'static str, Better, usize)>,
@@ -410,7 +455,7 @@ fn emergent_columns() -> Vec<(&'static str, Better, usize)> {
     ]
 }
 
-fn emergent_row(e: &magail_sim::metrics::Emergent) -> Vec<f64> {
+pub fn emergent_row(e: &magail_sim::metrics::Emergent) -> Vec<f64> {
     vec![
         e.lane_changes,
         e.offroad_frames,
@@ -418,6 +463,14 @@ fn emergent_row(e: &magail_sim::metrics::Emergent) -> Vec<f64> {
         e.distance_km,
         e.collisions,
     ]
+}
+
+/// The KL table's values of an evaluation, in column order (NaN where undefined).
+pub fn kl_row(kl: &std::collections::BTreeMap<String, f64>) -> Vec<f64> {
+    KL_COLUMNS
+        .iter()
+        .map(|(k, _)| kl.get(*k).copied().unwrap_or(f64::NAN))
+        .collect()
 }
 
 impl Tables {
@@ -431,13 +484,7 @@ impl Tables {
                 .collect(),
             rows: main
                 .iter()
-                .map(|r| {
-                    let vals = KL_COLUMNS
-                        .iter()
-                        .map(|(k, _)| r.summary.eval.kl.get(*k).copied().unwrap_or(f64::NAN))
-                        .collect();
-                    (r.method.label.to_string(), vals)
-                })
+                .map(|r| (r.method.label.to_string(), kl_row(&r.summary.eval.kl)))
                 .collect(),
             reference_rows: 0,
         };

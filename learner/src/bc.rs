@@ -328,7 +328,8 @@ mod tests {
         let episodes: Vec<ExpertEpisode> = (0..30)
             .map(|_| {
                 let obs = DMatrix::from_fn(dim, 12, |_, _| rng.normal());
-                let actions = DMatrix::from_fn(3, 12, |i, t| 0.3 * obs[(i, t)] + 0.1 * rng.normal());
+                let actions =
+                    DMatrix::from_fn(3, 12, |i, t| 0.3 * obs[(i, t)] + 0.1 * rng.normal());
                 ExpertEpisode {
                     obs,
                     actions,
@@ -357,7 +358,14 @@ mod tests {
             report.val_nll
         );
         let (_, val) = data.split(bc.val_fraction, 5);
-        let again = mean_nll(&mut policy, &data, &val, bc.batch_episodes, 0, &mut Rng::new(0));
+        let again = mean_nll(
+            &mut policy,
+            &data,
+            &val,
+            bc.batch_episodes,
+            0,
+            &mut Rng::new(0),
+        );
         assert_eq!(
             again, report.val_nll[report.best_epoch],
             "validation losses by epoch: {:?}",

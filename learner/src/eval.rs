@@ -1,11 +1,11 @@
 //! Evaluation on held-out seeds: KL divergences of the emergent distributions against the
 //! experts driving the same seeds, and emergent behaviour metrics (docs/design.md §7).
 
+pub use crate::config::EvalActions;
 use magail_actor::{Agent, RolloutError, RolloutOptions, rollout_parallel};
 use magail_model::Real;
 use magail_sim::metrics::Emergent;
 use magail_sim::{FrameInfo, SimConfig, Track};
-pub use crate::config::EvalActions;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -280,7 +280,9 @@ mod tests {
         let actions_of = |agent: Agent<'_, f64>, mode: EvalActions| {
             let (_, eps) = evaluate_episodes("a", agent, mode, &sim, &track, &seeds, &reference)
                 .expect("evaluate");
-            eps.into_iter().flat_map(|e| e.actions).collect::<Vec<[f32; 3]>>()
+            eps.into_iter()
+                .flat_map(|e| e.actions)
+                .collect::<Vec<[f32; 3]>>()
         };
         let acts = DMatrix::from_fn(3, 50, |i, j| 0.1 * ((i * 7 + j * 3) % 11) as f64);
         let sg = StaticGaussian::fit(&acts, 1e-6).expect("fit");
@@ -288,7 +290,10 @@ mod tests {
         let varies = |a: &[[f32; 3]]| a.iter().any(|x| x != &a[0]);
         let sg_mean = actions_of(Agent::StaticGaussian(&sg), EvalActions::Mean);
         assert!(!varies(&sg_mean), "SG's mean action is one constant action");
-        assert!(varies(&actions_of(Agent::StaticGaussian(&sg), EvalActions::Sampled)));
+        assert!(varies(&actions_of(
+            Agent::StaticGaussian(&sg),
+            EvalActions::Sampled
+        )));
         let mean = actions_of(Agent::Policy(&policy), EvalActions::Mean);
         let sampled = actions_of(Agent::Policy(&policy), EvalActions::Sampled);
         assert_ne!(mean, sampled, "a sampled policy does not drive its means");

@@ -317,7 +317,8 @@ pub fn train_critic(
                     eps[j] * e[(i, j)] + (1.0 - eps[j]) * p[(i, j)]
                 })
             };
-            last_loss += critic.gradient_penalty_grad(&mix(&ps, &es), &mix(&pa, &ea), g.grad_penalty);
+            last_loss +=
+                critic.gradient_penalty_grad(&mix(&ps, &es), &mix(&pa, &ea), g.grad_penalty);
         }
         opt.step_module(critic);
         if g.weight_clip > 0.0 {
@@ -388,18 +389,38 @@ mod tests {
             let mut critic = Critic::<f64>::new(4, 3, &[32, 32], Act::Tanh, 7);
             let mut opt = RmsProp::new(critic.num_params(), g.critic_lr);
             let mut rng = Rng::new(9);
-            train_critic(&mut critic, &mut opt, &mut rng, (&ps, &pa), (&es, &ea), 400, &g);
+            train_critic(
+                &mut critic,
+                &mut opt,
+                &mut rng,
+                (&ps, &pa),
+                (&es, &ea),
+                400,
+                &g,
+            );
             let mid = |p: &DMatrix<f64>, e: &DMatrix<f64>| (p + e) * 0.5;
             critic.zero_grad();
             let penalty = critic.gradient_penalty_grad(&mid(&ps, &es), &mid(&pa, &ea), 1.0);
-            let (dp, de) = (critic.score(&ps, &pa).0.mean(), critic.score(&es, &ea).0.mean());
+            let (dp, de) = (
+                critic.score(&ps, &pa).0.mean(),
+                critic.score(&es, &ea).0.mean(),
+            );
             (penalty, de - dp)
         };
         let (with_gp, gap_gp) = penalty_after(10.0);
         let (without, _) = penalty_after(0.0);
-        assert!(with_gp < 0.05, "mean (‖∇D‖ − 1)² with the penalty: {with_gp}");
-        assert!(without > 10.0 * with_gp, "without the penalty: {without} (with: {with_gp})");
-        assert!(gap_gp > 0.5, "the penalised critic still separates them: {gap_gp}");
+        assert!(
+            with_gp < 0.05,
+            "mean (‖∇D‖ − 1)² with the penalty: {with_gp}"
+        );
+        assert!(
+            without > 10.0 * with_gp,
+            "without the penalty: {without} (with: {with_gp})"
+        );
+        assert!(
+            gap_gp > 0.5,
+            "the penalised critic still separates them: {gap_gp}"
+        );
     }
 
     #[test]

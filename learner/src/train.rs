@@ -559,6 +559,9 @@ fn evaluate_on_held_out(
     )?)
 }
 
+/// Where a GAIL run writes the held-out evaluation of its BC start (iteration 0).
+pub const BC_START_EVAL: &str = "eval-bc-start.json";
+
 /// The GAIL stage's starting state: the newest valid checkpoint with `--resume`, otherwise the
 /// BC-pretrained policy with fresh critic, value net and optimisers, checkpointed as version 0
 /// (so a crash before the first periodic checkpoint resumes without repeating BC).
@@ -574,6 +577,15 @@ fn start_gail(
         return Ok(resumed);
     }
     let (policy, report) = pretrain(setup, dir, progress)?;
+    // The BC start's own held-out score, so every GAIL run can be read against where it began
+    // (`magail report` shows both). Evaluation draws from its own fixed noise seed: training
+    // is unchanged by it.
+    progress(Progress::Stage("evaluating the BC start"));
+    let (start, _) = evaluate_on_held_out(&variant_name(opts), Agent::Policy(&policy), setup)?;
+    write_atomic(
+        &dir.join(BC_START_EVAL),
+        &serde_json::to_vec_pretty(&start).unwrap_or_default(),
+    )?;
     let state = GailState::new(policy, &setup.cfg);
     if setup.cfg.checkpoint_every > 0 {
         checkpoint(dir, &state, setup.cfg.keep_checkpoints)?;

@@ -281,10 +281,7 @@ mod tests {
         };
         let spec = validate_evaluate(&req, &limits).unwrap();
         assert_eq!(spec.policy, PolicyRef::Current);
-        assert_eq!(
-            (spec.episodes, spec.seed, spec.expert),
-            (20, 77, None)
-        );
+        assert_eq!((spec.episodes, spec.seed, spec.expert), (20, 77, None));
         assert_eq!(spec.world, magail_sim::scenario::World::default());
 
         req.policy = Some(evaluate_request::Policy::Version(3));

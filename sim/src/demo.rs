@@ -634,7 +634,11 @@ mod tests {
             let reference = reference_episode(&cfg, &track, style, 21).expect("reference");
             assert_eq!(replay(&reference), reference.info, "{style:?}");
             let demo = record_episode(&cfg, &track, style, 21).expect("demo");
-            assert_ne!(replay(&demo), demo.info, "{style:?}: a demo carries its perturbations");
+            assert_ne!(
+                replay(&demo),
+                demo.info,
+                "{style:?}: a demo carries its perturbations"
+            );
         }
         let frames = expert_frames(&cfg, &track, &[21]).expect("frames");
         for (k, style) in Style::ALL.into_iter().enumerate() {
