@@ -8,6 +8,8 @@
 #   scripts/gail-variants.sh starts OUT "0 1 2 3 4"            # BC starts (iteration 0), evaluated
 #   scripts/gail-variants.sh run OUT NAME FILE.toml "0 1 2 3 4" # 20 GAIL iterations from each start
 #   scripts/gail-variants.sh table OUT NAME...                  # start, NAME... side by side
+# (a start's eval-mean.json, from `magail eval --run DIR --actions mean --json`, is read in place
+# of its eval.json: a start trained before the variants chose their action mode)
 #
 # Environment: MAGAIL_BIN (default target/release/magail), PRESET (default quick), ALGO
 # (default ma-gail), JOBS (parallel runs, default 2), ITERATIONS (default: the preset's).
@@ -72,7 +74,14 @@ for name in names:
     runs = sorted((out / name).glob("seed-*/eval.json"))
     if not runs:
         print(f"{name:<14} (no finished runs)"); continue
-    rows = [json.loads(p.read_text()) for p in runs]
+    def load(p):
+        # A start re-evaluated in another action mode (`magail eval --json`) is read instead.
+        alt = p.parent / "eval-mean.json"
+        if name == "start" and alt.exists():
+            j = json.loads(alt.read_text())
+            return {"eval": j["policy"], "experts": j["experts"]}
+        return json.loads(p.read_text())
+    rows = [load(p) for p in runs]
     experts = experts or rows[0]["experts"]["emergent"]
     cells = []
     for key, _, prec in cols:

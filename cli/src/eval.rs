@@ -37,8 +37,8 @@ pub struct EvalArgs {
     /// Speed limit, m/s (5..=80).
     #[arg(long)]
     pub speed_limit: Option<f64>,
-    /// How the policy acts: sampled or mean (default: the run's `eval_actions`, which the
-    /// training run's own evaluation used; sampled for --checkpoint).
+    /// How the policy acts: mean or sampled (default: the run's `eval_actions`, which the
+    /// training run's own evaluation used; mean for --checkpoint).
     #[arg(long, value_parser = parse_actions)]
     pub actions: Option<EvalActions>,
     /// Write the report as JSON here.

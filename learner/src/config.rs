@@ -346,16 +346,20 @@ impl LearnerConfig {
 }
 
 /// How the agents act in an evaluation: every method in the same mode.
+///
+/// The default is `Mean`, by evidence (RESULTS.md, 2026-12-17): sampled neural policies add
+/// independent Gaussian noise every frame, which no expert does (their own variability is slow
+/// OU noise on the command), and it is what their scores then measure — on two quick MA-GAIL
+/// BC starts, sampled vs mean: jerk KL 0.99/1.06 vs 0.03/0.02, off-road frames 74.4/25.3 vs
+/// 14.7/20.6. `magail eval --actions sampled` gives the other mode.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum EvalActions {
-    /// Sampled from the policy's action distribution (neural policies: μ + σ·z; SG and MR:
-    /// draws of their generative models), with a fixed noise seed: the policies as trained
-    /// (TRPO optimises the stochastic policy) and as noisy as the experts, whose commands
-    /// carry their style's own noise.
-    #[default]
+    /// Sampled from the action distribution (neural policies: μ + σ·z; SG and MR: draws of
+    /// their generative models), with a fixed noise seed.
     Sampled,
     /// The distribution's mean (neural policies: μ; MR: E[a | s]; SG: its constant mean).
+    #[default]
     Mean,
 }
 
