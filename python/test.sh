@@ -58,4 +58,4 @@ fi
 echo "== pytest python/tests"
 # Run from outside the source tree, so `import magail` is the installed wheel.
 cd "$VENV"
-"$VENV/bin/python" -m pytest -q -p no:cacheprovider "$REPO/python/tests" "$@"
+"$VENV/bin/python" -m pytest -q -rs -p no:cacheprovider "$REPO/python/tests" "$@"
