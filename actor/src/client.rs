@@ -51,6 +51,44 @@ const FULL_PAUSE: Duration = Duration::from_secs(5);
 /// lapsed or released reservation frees room in the same version).
 const IDLE_RECHECK: Duration = Duration::from_secs(1);
 
+/// How often a reservation is renewed while its episodes are rolled out: a quarter of the
+/// lease the learner announced (`ReserveResponse.lease_seconds`), so a renewal or two may be
+/// lost on a bad link without the lease lapsing; 2.5 s when the learner named none.
+fn renewal_interval(lease_seconds: f64) -> Duration {
+    if lease_seconds.is_finite() && lease_seconds > 0.0 {
+        Duration::from_secs_f64((lease_seconds / 4.0).clamp(0.2, 10.0))
+    } else {
+        Duration::from_millis(2500)
+    }
+}
+
+/// Runs `work` to its end, calling `renew` every `every` meanwhile. Each renewal is bounded by
+/// `every`, and none holds up the work: the work's result is returned the moment it is there.
+async fn renew_while<T, F, Fut>(
+    every: Duration,
+    work: impl std::future::Future<Output = T>,
+    mut renew: F,
+) -> T
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = ()>,
+{
+    tokio::pin!(work);
+    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            out = &mut work => return out,
+            _ = tick.tick() => {
+                tokio::select! {
+                    out = &mut work => return out,
+                    _ = tokio::time::timeout(every, renew()) => {}
+                }
+            }
+        }
+    }
+}
+
 type Client = LearnerClient<InterceptedService<Channel, ClientAuth>>;
 
 #[derive(Debug, Error)]
@@ -851,6 +889,7 @@ async fn produce(
     let mut waiting_logged = false;
     let mut reservations = true;
     let mut idle_logged = 0u64;
+    let mut lease_seconds = 0.0;
     loop {
         let current = policy_rx.borrow_and_update().clone();
         let Some(loaded) = current else {
@@ -883,7 +922,11 @@ async fn produce(
                 })
                 .await;
             match asked {
-                Ok(r) => (r.into_inner().granted as usize).min(opts.lockstep),
+                Ok(r) => {
+                    let r = r.into_inner();
+                    lease_seconds = r.lease_seconds;
+                    (r.granted as usize).min(opts.lockstep)
+                }
                 Err(s) if s.code() == tonic::Code::Unimplemented => {
                     tracing::info!(
                         "the learner does not reserve episodes (an older build); rolling out without reservations"
@@ -943,10 +986,32 @@ async fn produce(
             Arc::clone(&life.pool),
         );
         let started = Instant::now();
-        let trajs = tokio::task::spawn_blocking(move || {
+        let rollout = tokio::task::spawn_blocking(move || {
             pool.install(|| rollout_parallel(Agent::Policy(&p.policy), &sim, &track, &seeds, &ro))
-        })
-        .await
+        });
+        // While it rolls out, the actor renews its reservation (ReserveEpisodes for 0 more
+        // episodes), so the lease can be short: a partitioned or hung actor's reservation
+        // lapses within it and stops holding up the batch. (After the rollout, asking for the
+        // next batch renews it again until its episodes arrive.)
+        let trajs = if reservations {
+            let (renewer, id, version) = (client.clone(), shape.actor_id, loaded.version);
+            renew_while(renewal_interval(lease_seconds), rollout, move || {
+                let mut c = renewer.clone();
+                async move {
+                    let req = v1::ReserveRequest {
+                        actor_id: id,
+                        policy_version: version,
+                        episodes: 0,
+                    };
+                    if let Err(s) = c.reserve_episodes(req).await {
+                        tracing::debug!("renewing the reservation: {}", s.message());
+                    }
+                }
+            })
+            .await
+        } else {
+            rollout.await
+        }
         .map_err(|e| SessionError::Task(e.to_string()))??;
         let seconds = started.elapsed().as_secs_f64();
         let frames: usize = trajs.iter().map(Trajectory::frames).sum();
@@ -1065,5 +1130,64 @@ mod tests {
         ] {
             assert!(t.contains(name), "{name} missing from {t}");
         }
+    }
+
+    #[test]
+    fn a_reservation_is_renewed_four_times_per_lease() {
+        assert_eq!(renewal_interval(10.0), Duration::from_millis(2500));
+        assert_eq!(renewal_interval(0.1), Duration::from_millis(200));
+        assert_eq!(renewal_interval(1e6), Duration::from_secs(10));
+        // An older learner that names no lease.
+        assert_eq!(renewal_interval(0.0), Duration::from_millis(2500));
+        assert_eq!(renewal_interval(f64::NAN), Duration::from_millis(2500));
+    }
+
+    fn runtime() -> tokio::runtime::Runtime {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_time()
+            .build()
+            .unwrap()
+    }
+
+    #[test]
+    fn renewals_run_while_the_rollout_runs_and_stop_with_it() {
+        let renewals = Arc::new(AtomicU64::new(0));
+        let r = Arc::clone(&renewals);
+        let (out, at_end) = runtime().block_on(async move {
+            let work = async {
+                tokio::time::sleep(Duration::from_millis(300)).await;
+                7
+            };
+            let count = Arc::clone(&r);
+            let out = renew_while(Duration::from_millis(20), work, move || {
+                let r = Arc::clone(&count);
+                async move {
+                    r.fetch_add(1, Ordering::Relaxed);
+                }
+            })
+            .await;
+            let at_end = r.load(Ordering::Relaxed);
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            (out, at_end)
+        });
+        assert_eq!(out, 7);
+        // Every 20 ms over 300 ms: 15 on an idle machine; a loaded one may skip some.
+        assert!((3..=15).contains(&at_end), "{at_end} renewals");
+        // None once the rollout is over.
+        assert_eq!(renewals.load(Ordering::Relaxed), at_end);
+    }
+
+    #[test]
+    fn a_renewal_that_hangs_never_holds_up_the_rollout() {
+        let t0 = Instant::now();
+        let out = runtime().block_on(async {
+            let work = async {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                1
+            };
+            renew_while(Duration::from_millis(10), work, std::future::pending::<()>).await
+        });
+        assert_eq!(out, 1);
+        assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
     }
 }

@@ -102,9 +102,14 @@ impl LogBudget {
     }
 }
 
-/// How long a reservation holds if its episodes do not arrive (an actor that hangs without
-/// its connection dropping; a dropped one releases its reservations at once).
-pub(crate) const RESERVATION_LEASE: Duration = Duration::from_secs(30);
+/// How long a reservation holds unless renewed. Actors renew what they hold every quarter of
+/// the lease while they roll out (ReserveEpisodes for 0 episodes) and by asking again while
+/// they wait, so only an actor that cannot reach the learner — partitioned away, or hung
+/// without its connection dropping (a dropped one releases its reservations at once) — lets
+/// it lapse, and it holds up the batch at most this long. (With 30 s and no renewals, a 30 s
+/// partition of one actor of two stopped training for the whole 30 s:
+/// bench/netns_scenario.sh, scenario c.)
+pub(crate) const RESERVATION_LEASE: Duration = Duration::from_secs(10);
 
 /// Room in the batch promised to one actor (`ReserveEpisodes`).
 #[derive(Debug)]
@@ -865,6 +870,42 @@ mod tests {
         assert_eq!(b.grant(1, 3, 5, t0), 2);
         b.open = false;
         assert_eq!(b.grant(1, 3, 1, t0), 0);
+    }
+
+    #[test]
+    fn a_silent_actors_reservation_holds_up_the_batch_ten_seconds_at_most() {
+        let t0 = Instant::now();
+        let s = Duration::from_secs;
+        let mut b = batch(1, 8);
+        // Actor 1 reserves half the batch and goes silent (partitioned); actor 2 has the
+        // other half and asks for more once a second.
+        assert_eq!(b.grant(1, 1, 4, t0), 4);
+        assert_eq!(b.grant(2, 1, 4, t0), 4);
+        assert_eq!(b.grant(2, 1, 4, t0 + s(9)), 0);
+        assert_eq!(b.grant(2, 1, 4, t0 + s(10)), 4);
+    }
+
+    #[test]
+    fn renewals_keep_a_reservation_for_as_long_as_the_rollout_takes() {
+        let t0 = Instant::now();
+        let mut b = batch(1, 8);
+        assert_eq!(b.grant(1, 1, 4, t0), 4);
+        assert_eq!(b.grant(2, 1, 4, t0), 4);
+        // Minute-long rollouts, renewed (0 more episodes) every quarter of the lease: a third
+        // actor finds no room all along.
+        let mut t = t0;
+        while t < t0 + Duration::from_secs(60) {
+            t += RESERVATION_LEASE / 4;
+            assert_eq!(b.grant(1, 1, 0, t), 0);
+            assert_eq!(b.grant(2, 1, 0, t), 0);
+            assert_eq!(b.grant(3, 1, 4, t), 0, "at {:?}", t - t0);
+        }
+        assert_eq!(b.reserved.get(&1).map(|r| r.episodes), Some(4));
+        // Actor 2 stops renewing (cut off): its room goes to actor 3 once the lease is over.
+        assert_eq!(b.grant(1, 1, 0, t + RESERVATION_LEASE), 0);
+        assert_eq!(b.grant(3, 1, 4, t + RESERVATION_LEASE), 4);
+        // Its episodes arrive and take the reserved room.
+        assert!((0..4).all(|_| b.take_room(1)));
     }
 
     #[test]
