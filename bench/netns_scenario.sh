@@ -6,9 +6,10 @@
 #     sudo bench/netns_scenario.sh --bin target/release/magail --out /tmp/netns-run
 #     sudo bench/netns_scenario.sh --bin target/release/magail --scenarios b,c --iterations 6
 #
-# Not run by .ci/run: it needs root, takes ≈ 20 min on 2 cores, and its throughput figures are
-# timing-sensitive (run it on a quiet machine, at normal priority). Where network namespaces,
-# /dev/net/tun or the tools below are missing it prints a SKIP banner and exits 77 — never 0.
+# Not run by .ci/run: it needs root, takes ≈ 15 min on 2 cores (a,b,c,d), and its throughput
+# figures are timing-sensitive (run it on a quiet machine, at normal priority). Where network
+# namespaces, /dev/net/tun or the tools below are missing it prints a SKIP banner and exits 77,
+# never 0.
 #
 # What it builds (everything lives inside network namespaces it creates and deletes on exit;
 # the host's own interfaces, addresses and routes are never touched):
