@@ -136,6 +136,13 @@ pub struct GailConfig {
     /// `positive` (the same, shifted so the batch's lowest frame scores 0: every frame on the
     /// road then earns a reward, so ending an episode early never raises the return).
     pub reward_form: RewardForm,
+    /// σ of the GAIL policy's exploration relative to BC's refitted σ (log σ + ln scale),
+    /// applied once as the adversarial stage starts; the BC start (`ckpt-000000`) keeps BC's
+    /// own σ. Why an option: BC refits σ to the experts' residuals, and that much independent
+    /// noise every frame drives a quick MA-GAIL BC start off the road in 88 frames per episode
+    /// where its mean action leaves it for 15 (seed 0): the rollouts GAIL learns from are not
+    /// the policy it is evaluated as. 1 = off.
+    pub exploration_scale: f64,
     /// λ0: weight of the memory-smoothness reward (0 = the /RA ablation).
     pub lambda_ra: f64,
     /// λ1: weight of the InfoGAIL log Q(c|s,a) reward.
@@ -180,6 +187,7 @@ impl Default for GailConfig {
             weight_clip: 0.01,
             grad_penalty: 0.0,
             reward_form: RewardForm::Standardised,
+            exploration_scale: 1.0,
             lambda_ra: 0.1,
             lambda_info: 0.1,
             gamma: 0.99,
@@ -579,6 +587,12 @@ impl TrainConfig {
             return Err(format!(
                 "gail.gamma and gail.gae_lambda must be within [0, 1] (got {}, {})",
                 g.gamma, g.gae_lambda
+            ));
+        }
+        if !(g.exploration_scale > 0.0 && g.exploration_scale.is_finite()) {
+            return Err(format!(
+                "gail.exploration_scale must be positive (got {})",
+                g.exploration_scale
             ));
         }
         if !(self.trpo.max_kl > 0.0 && self.trpo.max_kl.is_finite()) {

@@ -571,10 +571,15 @@ fn start_gail(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(GailState, Option<BcReport>), TrainError> {
     let dir = &opts.run_dir;
+    let scale = setup.cfg.gail.exploration_scale;
     if opts.resume
-        && let Some(resumed) = resume(setup, dir)?
+        && let Some((mut state, bc)) = resume(setup, dir)?
     {
-        return Ok(resumed);
+        // A resume from the BC start itself starts the adversarial stage now.
+        if state.iteration == 0 {
+            scale_exploration(&mut state.policy, scale);
+        }
+        return Ok((state, bc));
     }
     let (policy, report) = pretrain(setup, dir, progress)?;
     // The BC start's own held-out score, so every GAIL run can be read against where it began
@@ -586,11 +591,25 @@ fn start_gail(
         &dir.join(BC_START_EVAL),
         &serde_json::to_vec_pretty(&start).unwrap_or_default(),
     )?;
-    let state = GailState::new(policy, &setup.cfg);
+    let mut state = GailState::new(policy, &setup.cfg);
     if setup.cfg.checkpoint_every > 0 {
         checkpoint(dir, &state, setup.cfg.keep_checkpoints)?;
     }
+    scale_exploration(&mut state.policy, scale);
     Ok((state, Some(report)))
+}
+
+/// Multiplies the policy's σ by `scale` (log σ is the last `act_dim` entries of θ, the
+/// `GaussianPolicy` invariant); the means are untouched. `scale == 1` changes nothing.
+pub fn scale_exploration(policy: &mut magail_model::nets::Policy<f64>, scale: f64) {
+    if scale == 1.0 {
+        return;
+    }
+    let act_dim = policy.config().act_dim;
+    let mut theta = policy.flat_params();
+    let tail = theta.len() - act_dim;
+    theta[tail..].iter_mut().for_each(|v| *v += scale.ln());
+    let _ = policy.set_flat_params(&theta);
 }
 
 /// How the GAIL iterations ended.
@@ -940,10 +959,19 @@ mod tests {
     /// uninterrupted run ends.
     #[test]
     fn resume_after_bc_skips_bc() {
+        // With a GAIL exploration scale too: the BC start is saved before it is applied, and a
+        // resume from the BC start applies it once, so both runs end in the same state.
+        for scale in [1.0, 0.5] {
+            resume_after_bc_skips_bc_with(scale);
+        }
+    }
+
+    fn resume_after_bc_skips_bc_with(scale: f64) {
         let base = tempfile::tempdir().expect("tmp");
         let mut cfg = TrainConfig::preset("tiny").expect("tiny");
         cfg.gail.iterations = 2;
         cfg.checkpoint_every = 2;
+        cfg.gail.exploration_scale = scale;
         let o = opts(Algo::MaGail, &base.path().join("run"));
         train(cfg.clone(), &o, &mut |_| {}).expect("full run");
         let ck = o.run_dir.join("checkpoints");
@@ -972,6 +1000,26 @@ mod tests {
         crate::checkpoint::same_state(&again, &final_bytes).expect("same final state");
         assert_eq!(resumed.iterations, 2);
         assert!(resumed.bc.is_some());
+    }
+
+    /// The exploration scale multiplies σ and leaves the means alone.
+    #[test]
+    fn the_exploration_scale_multiplies_sigma_only() {
+        use magail_model::policy::GaussianPolicy;
+        let cfg = TrainConfig::preset("tiny").expect("tiny");
+        let mut p = magail_model::nets::Policy::<f64>::new(&cfg.model);
+        let before = p.log_std().clone();
+        let sb = magail_model::SeqBatch::episode(nalgebra::DMatrix::from_fn(
+            cfg.model.obs_dim(),
+            5,
+            |i, t| ((i + t) as f64 * 0.1).sin(),
+        ));
+        let (mu, _) = GaussianPolicy::forward(&p, &sb);
+        scale_exploration(&mut p, 0.5);
+        for (a, b) in p.log_std().iter().zip(before.iter()) {
+            assert!((a.exp() / b.exp() - 0.5).abs() < 1e-12);
+        }
+        assert_eq!(GaussianPolicy::forward(&p, &sb).0, mu);
     }
 
     /// The camera observation: the trunk is pre-trained in setup, the demo frames are cached
