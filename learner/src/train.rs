@@ -494,17 +494,7 @@ pub fn run(
         }
         algo if !algo.is_gail() => {
             let (policy, report) = pretrain(&setup, dir, progress)?;
-            let bytes =
-                Snapshot::from_policy(&policy, 0)
-                    .to_bytes()
-                    .map_err(|e| TrainError::Fit {
-                        what: "snapshot",
-                        why: e.to_string(),
-                    })?;
-            write_atomic(
-                &dir.join("checkpoints").join("ckpt-000000.safetensors"),
-                &bytes,
-            )?;
+            save_snapshot(dir, &Snapshot::from_policy(&policy, 0))?;
             progress(Progress::Stage("evaluating"));
             (Some(report), 0, evaluate(Agent::Policy(&policy))?)
         }

@@ -358,22 +358,6 @@ pub fn fisher_vector_product<T: Real, P: GaussianPolicy<T>>(
     g
 }
 
-/// Memory-smoothness penalty of the reward augmentation, `1 − cos(m^L_t, m^L_{t−1})` per
-/// column of a `l × steps·batch` matrix of local reads (0 at t = 0 and for zero vectors).
-pub fn memory_cosine_penalty<T: Real>(m: &DMatrix<T>, steps: usize, batch: usize) -> Vec<T> {
-    let mut out = vec![T::c(0.0); steps * batch];
-    for t in 1..steps {
-        for b in 0..batch {
-            let (cur, prev) = (m.column(t * batch + b), m.column((t - 1) * batch + b));
-            let (nc, np) = (cur.norm(), prev.norm());
-            if nc > T::c(0.0) && np > T::c(0.0) {
-                out[t * batch + b] = T::c(1.0) - cur.dot(&prev) / (nc * np);
-            }
-        }
-    }
-    out
-}
-
 /// Sample actions a = μ + σ ⊙ ε into `out` (act_dim × N).
 pub fn sample_actions<T: Real>(
     means: &DMatrix<T>,
@@ -427,19 +411,6 @@ mod tests {
         assert!((s - adv.iter().sum::<f64>() / 20.0).abs() < 1e-12 && k.abs() < 1e-14);
         let (s2, g) = surrogate(&mut p, &full, &act, &adv, &lp);
         assert!((s - s2).abs() < 1e-12 && g.len() == p.num_params());
-        // reward augmentation penalty: identical consecutive reads → 0, opposite → 2
-        let m = DMatrix::from_fn(2, 6, |i, j| match j / 2 {
-            0 => 1.0 + i as f64,
-            1 => 1.0 + i as f64,
-            _ => -(1.0 + i as f64),
-        });
-        let pen = memory_cosine_penalty(&m, 3, 2);
-        assert!(
-            pen[..4].iter().all(|v| v.abs() < 1e-15)
-                && (pen[4] - 2.0).abs() < 1e-15
-                && (pen[5] - 2.0).abs() < 1e-15,
-            "{pen:?}"
-        );
         fn send_sync<X: Send + Sync>() {}
         send_sync::<Policy<f32>>();
         send_sync::<crate::nets::PolicyCache<f64>>();
