@@ -82,7 +82,9 @@ for name in names:
             return {"eval": j["policy"], "experts": j["experts"]}
         return json.loads(p.read_text())
     rows = [load(p) for p in runs]
-    experts = experts or rows[0]["experts"]["emergent"]
+    # The experts drive each seed's own evaluation seeds: their row is the mean over seeds.
+    experts = experts or {k: statistics.mean(r["experts"]["emergent"][k] for r in rows)
+                          for k, _, _ in cols}
     cells = []
     for key, _, prec in cols:
         v = [r["eval"]["emergent"][key] for r in rows]
@@ -95,7 +97,7 @@ for name in names:
         print(f"  {p.parent.name:<12}" + "".join(f"{e[k]:>22.{pr}f}" for k, _, pr in cols)
               + f"{statistics.mean(r['eval']['kl'][k] for k in kls):>20.3f}")
 if experts:
-    print(f"{'experts':<20}" + "".join(f"{experts[k]:>22.{pr}f}" for k, _, pr in cols))
+    print(f"{'experts (mean)':<20}" + "".join(f"{experts[k]:>22.{pr}f}" for k, _, pr in cols))
 EOF
     ;;
 *) usage ;;
