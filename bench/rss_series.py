@@ -21,19 +21,7 @@ import sys
 import threading
 import time
 
-
-def children(root):
-    out = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            stat = open(f"/proc/{pid}/stat").read()
-            if int(stat.rsplit(")", 1)[1].split()[1]) == root:
-                out.append(int(pid))
-        except OSError:
-            pass
-    return out
+from peak_rss import children  # the child-process lookup, shared
 
 
 def status(pid):
