@@ -77,6 +77,33 @@ pub enum BenchCommand {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// One behavioural-cloning epoch on seeded synthetic demonstrations at a preset's sizes:
+    /// unsharded on one thread (the arithmetic of `bc.shards = 1`), then with the minibatches
+    /// split in `--shards` parts on each `--threads` count; ratios to the first and to one
+    /// forward+backward pass over the same demonstrations.
+    Bc {
+        /// Size preset (tiny, quick, paper).
+        #[arg(long, default_value = "quick")]
+        preset: String,
+        /// Algorithm whose policy is cloned.
+        #[arg(long, default_value = "ma-gail")]
+        algo: String,
+        /// Synthetic demonstrations (of the preset's episode length).
+        #[arg(long, default_value_t = 40)]
+        demos: usize,
+        /// Parts each minibatch is split into (`bc.shards`).
+        #[arg(long, default_value_t = 2)]
+        shards: usize,
+        /// Thread counts of the learner's rayon pool to measure.
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        threads: Vec<usize>,
+        /// Timed repeats per figure (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Also write the results as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Learner-ingested frames/s with real actor processes on loopback (`magail launch`)
     /// against the in-process rollout rate of `magail train`, same config, same run; beyond
     /// the actor processes, the load generator stands in for more actors.
@@ -281,6 +308,126 @@ fn bench_learner(
         f32_kernels: magail_learner::gemm32::kernel_name(),
         works: out,
     })
+}
+
+#[derive(Debug, Serialize)]
+struct BcBenchReport {
+    machine: Machine,
+    preset: String,
+    algo: String,
+    demos: usize,
+    batch_episodes: usize,
+    episode_frames: usize,
+    policy_params: usize,
+    forward_backward_seconds: Figure,
+    runs: Vec<BcRun>,
+}
+
+#[derive(Debug, Serialize)]
+struct BcRun {
+    threads: usize,
+    shards: usize,
+    epoch_seconds: Figure,
+    /// Median epoch time of (1 thread, 1 shard) / this run's, per repeat.
+    speedup: Figure,
+    /// Epoch / one forward+backward pass, per repeat.
+    ratio: Figure,
+}
+
+fn bench_bc(
+    preset: &str,
+    algo: &str,
+    demos: usize,
+    shards: usize,
+    threads: &[usize],
+    repeats: usize,
+) -> Result<BcBenchReport> {
+    use magail_learner::bench::{BcBench, with_threads};
+    if demos < 2 || repeats == 0 || shards == 0 || threads.contains(&0) {
+        anyhow::bail!("--demos must be at least 2 and --repeats, --shards, --threads positive");
+    }
+    let algo: magail_learner::config::Algo = algo.parse().map_err(anyhow::Error::msg)?;
+    let bench = BcBench::new(algo, preset, demos).map_err(anyhow::Error::msg)?;
+    let one = |threads: usize, f: &(dyn Fn() -> f64 + Sync)| -> Result<Vec<f64>> {
+        with_threads(threads, || {
+            f(); // warm-up
+            (0..repeats).map(|_| f()).collect()
+        })
+        .map_err(anyhow::Error::msg)
+    };
+    let unit = one(1, &|| bench.time_forward_backward())?;
+    let unit_median = Figure::from_samples("", "s", unit.clone()).median;
+    let mut configs = vec![(1, 1)];
+    configs.extend(threads.iter().map(|&t| (t, shards)));
+    configs.dedup();
+    let mut runs = Vec::new();
+    let mut base = f64::NAN;
+    for (t, s) in configs {
+        let secs = one(t, &|| bench.time_epoch(s))?;
+        let median = Figure::from_samples("", "s", secs.clone()).median;
+        if runs.is_empty() {
+            base = median;
+        }
+        runs.push(BcRun {
+            threads: t,
+            shards: s,
+            speedup: Figure::from_samples(
+                "speed-up over 1 thread, 1 shard",
+                "×",
+                secs.iter().map(|x| base / x).collect(),
+            ),
+            ratio: Figure::from_samples(
+                "epoch / forward+backward",
+                "ratio",
+                secs.iter().map(|x| x / unit_median).collect(),
+            ),
+            epoch_seconds: Figure::from_samples("one BC epoch", "s", secs),
+        });
+    }
+    Ok(BcBenchReport {
+        machine: machine(),
+        preset: preset.into(),
+        algo: algo.name().into(),
+        demos,
+        batch_episodes: bench.cfg.bc.batch_episodes,
+        episode_frames: bench.cfg.sim.episode_frames,
+        policy_params: magail_model::params::ModuleExt::num_params(&bench.policy),
+        forward_backward_seconds: Figure::from_samples("one forward+backward pass", "s", unit),
+        runs,
+    })
+}
+
+fn print_bc(r: &BcBenchReport) {
+    println!(
+        "machine: {} cores, {}\nBC epoch, {} at the {} preset ({} policy parameters): {} synthetic demos of {} frames, minibatches of {} episodes (90 % train, 10 % validation)",
+        r.machine.cores,
+        r.machine.cpu,
+        r.algo,
+        r.preset,
+        r.policy_params,
+        r.demos,
+        r.episode_frames,
+        r.batch_episodes
+    );
+    let f = &r.forward_backward_seconds;
+    println!(
+        "  {:<36} {:>10.3} {} (min {:.3}, max {:.3}, {} repeats)",
+        "forward+backward, 1 thread", f.median, f.unit, f.min, f.max, f.repeats
+    );
+    for run in &r.runs {
+        let label = format!("{} thread(s), {} shard(s)", run.threads, run.shards);
+        println!(
+            "  {:<36} {:>10.3} s (min {:.3}, max {:.3}); speed-up {:.2}× (min {:.2}, max {:.2}); epoch / fwd+bwd {:.2}",
+            label,
+            run.epoch_seconds.median,
+            run.epoch_seconds.min,
+            run.epoch_seconds.max,
+            run.speedup.median,
+            run.speedup.min,
+            run.speedup.max,
+            run.ratio.median
+        );
+    }
 }
 
 fn read_reports(files: &[PathBuf]) -> Result<Vec<serde_json::Value>> {
@@ -569,6 +716,19 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
         } => {
             let report = bench_learner(mlp_only, samples, repeats, threads, &precision)?;
             print_learner(&report);
+            write_json(json, &report)
+        }
+        BenchCommand::Bc {
+            preset,
+            algo,
+            demos,
+            shards,
+            threads,
+            repeats,
+            json,
+        } => {
+            let report = bench_bc(&preset, &algo, demos, shards, &threads, repeats)?;
+            print_bc(&report);
             write_json(json, &report)
         }
         BenchCommand::Model {

@@ -6,8 +6,9 @@ use magail_model::Rng;
 use magail_model::nets::Policy;
 use magail_model::optim::{Adam, clip_grad_norm};
 use magail_model::params::ModuleExt;
-use magail_model::policy::{GaussianPolicy, SeqBatch, bc_nll};
+use magail_model::policy::{GaussianPolicy, SeqBatch, bc_nll_sharded};
 use nalgebra::DMatrix;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// What BC did.
@@ -99,6 +100,31 @@ fn episode_batches<'a>(
     })
 }
 
+/// One minibatch as `shards` near-equal parts of its sequences (episodes, or single frames
+/// for feed-forward policies), each with its slice of the codes: the unit of BC's data
+/// parallelism. `items` and `codes` have one entry per sequence.
+fn sharded<I: Copy>(
+    items: &[I],
+    codes: &[usize],
+    shards: usize,
+    build: impl Fn(&[I], &[usize]) -> (SeqBatch<f64>, DMatrix<f64>),
+) -> Vec<(SeqBatch<f64>, DMatrix<f64>)> {
+    let per = items.len().div_ceil(shards.max(1)).max(1);
+    items
+        .chunks(per)
+        .zip(codes.chunks(per))
+        .map(|(part, c)| build(part, c))
+        .collect()
+}
+
+/// Per batch, the policy's means (forward passes only, in parallel; results in batch order).
+fn par_means(policy: &Policy<f64>, batches: &[(SeqBatch<f64>, DMatrix<f64>)]) -> Vec<DMatrix<f64>> {
+    batches
+        .par_iter()
+        .map(|(sb, _)| policy.forward(sb).0)
+        .collect()
+}
+
 fn mean_nll(
     policy: &mut Policy<f64>,
     data: &ExpertData,
@@ -110,10 +136,13 @@ fn mean_nll(
     if idx.is_empty() {
         return f64::NAN;
     }
+    let batches: Vec<_> = episode_batches(data, idx, batch, code_dim, rng).collect();
+    let means = par_means(policy, &batches);
     let mut total = 0.0;
     let mut frames = 0.0;
-    for (sb, act) in episode_batches(data, idx, batch, code_dim, rng) {
-        let (nll, _) = bc_nll(policy, &sb, &act);
+    for ((sb, act), means) in batches.iter().zip(&means) {
+        let lp = magail_model::gaussian::log_prob(means, policy.log_std(), act);
+        let nll = -lp.iter().fold(0.0, |s, v| s + *v) / sb.len().max(1) as f64;
         total += nll * sb.len() as f64;
         frames += sb.len() as f64;
     }
@@ -141,8 +170,9 @@ pub fn refit_log_std(
     let act_dim = policy.act_dim();
     let mut sq = vec![0.0; act_dim];
     let mut n = 0.0;
-    for (sb, act) in episode_batches(data, idx, batch, code_dim, rng) {
-        let (means, _) = policy.forward(&sb);
+    let batches: Vec<_> = episode_batches(data, idx, batch, code_dim, rng).collect();
+    let all_means = par_means(policy, &batches);
+    for ((sb, act), means) in batches.iter().zip(&all_means) {
         for (col_m, col_a) in means.column_iter().zip(act.column_iter()) {
             for j in 0..act_dim {
                 let r = col_a[j] - col_m[j];
@@ -215,7 +245,8 @@ pub fn behavioural_cloning(
         let mut frames = 0.0;
         // Feed-forward policies learn from shuffled frames (many small steps); recurrent ones
         // from whole episodes, since every sequence must start at an episode start.
-        let minibatches: Vec<(SeqBatch<f64>, DMatrix<f64>)> = if feed_forward {
+        let shards = cfg.shards.max(1);
+        let minibatches: Vec<Vec<(SeqBatch<f64>, DMatrix<f64>)>> = if feed_forward {
             let mut pairs: Vec<(usize, usize)> = order
                 .iter()
                 .flat_map(|&e| (0..data.episodes[e].obs.ncols()).map(move |t| (e, t)))
@@ -225,14 +256,24 @@ pub fn behavioural_cloning(
                 .chunks(cfg.frame_batch.max(1))
                 .map(|c| {
                     let codes = random_codes(c.len(), code_dim, &mut rng);
-                    frame_batch(data, c, code_dim, &codes)
+                    sharded(c, &codes, shards, |part, codes| {
+                        frame_batch(data, part, code_dim, codes)
+                    })
                 })
                 .collect()
         } else {
-            episode_batches(data, &order, cfg.batch_episodes, code_dim, &mut rng).collect()
+            order
+                .chunks(cfg.batch_episodes.max(1))
+                .map(|chunk| {
+                    let codes = random_codes(chunk.len(), code_dim, &mut rng);
+                    sharded(chunk, &codes, shards, |part, codes| {
+                        episode_batch(data, part, code_dim, codes)
+                    })
+                })
+                .collect()
         };
         let steps = minibatches.len();
-        for (step, (sb, act)) in minibatches.into_iter().enumerate() {
+        for (step, parts) in minibatches.into_iter().enumerate() {
             on_event(BcEvent::Minibatch {
                 epoch,
                 epochs: cfg.epochs,
@@ -245,9 +286,9 @@ pub fn behavioural_cloning(
                     // truncated window of its last writes.
                     let (gobs, n) = data.global_batch(p.cfg.global_slots, &mut rng);
                     let window = p.cfg.bptt_window.min(8);
-                    p.bc_nll_with_build(&sb, &act, &gobs, n, window)
+                    p.bc_nll_with_build_sharded(&parts, &gobs, n, window)
                 }
-                (_, p) => bc_nll(p, &sb, &act),
+                (_, p) => bc_nll_sharded(p, &parts),
             };
             if !loss.is_finite() {
                 continue;
@@ -256,8 +297,9 @@ pub fn behavioural_cloning(
             let mut theta = policy.flat_params();
             opt.step(&mut theta, &grad);
             let _ = policy.set_flat_params(&theta);
-            epoch_loss += loss * sb.len() as f64;
-            frames += sb.len() as f64;
+            let len: usize = parts.iter().map(|(sb, _)| sb.len()).sum();
+            epoch_loss += loss * len as f64;
+            frames += len as f64;
         }
         if global {
             let (gobs, n) = data.global_batch(policy.config().global_slots, &mut rng);
@@ -350,6 +392,7 @@ mod tests {
             patience: 10,
             grad_clip: 5.0,
             refit_log_std: false,
+            shards: 2,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, 5, |_| {});
         assert!(
@@ -371,6 +414,75 @@ mod tests {
             "validation losses by epoch: {:?}",
             report.val_nll
         );
+    }
+
+    /// BC's data parallelism changes no result with the thread count: the same shards on one
+    /// thread and on two give the same bits (parameters, memory and losses), and two shards
+    /// follow the one-shard (unsharded) run to rounding, for a recurrent policy with a code
+    /// and for MA-GAIL through its global build.
+    #[test]
+    fn sharded_bc_is_the_same_on_one_thread_and_two_and_follows_the_unsharded_run() {
+        let mut rng = Rng::new(5);
+        for (kind, code_dim) in [(PolicyKind::Gru, 2), (PolicyKind::Magail, 0)] {
+            let mut cfg = ModelConfig::tiny();
+            cfg.kind = kind;
+            cfg.code_dim = code_dim;
+            let dim = cfg.obs.dim();
+            let episodes: Vec<ExpertEpisode> = (0..20)
+                .map(|_| {
+                    let obs = DMatrix::from_fn(dim, 10, |_, _| rng.normal());
+                    let actions =
+                        DMatrix::from_fn(3, 10, |i, t| 0.3 * obs[(i, t)] + 0.1 * rng.normal());
+                    ExpertEpisode {
+                        obs,
+                        actions,
+                        style: 0,
+                    }
+                })
+                .collect();
+            let data = ExpertData { episodes };
+            let run = |shards: usize, threads: usize| {
+                let mut policy = Policy::<f64>::new(&cfg);
+                policy.set_normalizer(Normalizer::identity(dim));
+                let bc = BcConfig {
+                    epochs: 3,
+                    lr: 3e-3,
+                    batch_episodes: 5,
+                    val_fraction: 0.2,
+                    shards,
+                    ..BcConfig::default()
+                };
+                let report = crate::bench::with_threads(threads, || {
+                    behavioural_cloning(&mut policy, &data, &bc, 9, |_| {})
+                })
+                .expect("a pool");
+                (policy, report)
+            };
+            let (p1, r1) = run(2, 1);
+            let (p2, r2) = run(2, 2);
+            assert_eq!(p1.flat_params(), p2.flat_params(), "{kind:?}: θ");
+            assert_eq!(p1.global_memory(), p2.global_memory(), "{kind:?}: M^G");
+            assert_eq!(
+                (&r1.train_nll, &r1.val_nll),
+                (&r2.train_nll, &r2.val_nll),
+                "{kind:?}"
+            );
+            let (p0, r0) = run(1, 2);
+            for (a, b) in r0.val_nll.iter().zip(&r1.val_nll) {
+                assert!(
+                    (a - b).abs() < 1e-8 * a.abs().max(1.0),
+                    "{kind:?}: {a} vs {b}"
+                );
+            }
+            let d = p0
+                .flat_params()
+                .iter()
+                .zip(p1.flat_params())
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(d < 1e-8, "{kind:?}: unsharded vs sharded θ differ by {d:e}");
+            assert_ne!(p0.flat_params(), Policy::<f64>::new(&cfg).flat_params());
+        }
     }
 
     /// Actions = the policy's own means + Gaussian noise of known σ per dimension: the refit
@@ -466,6 +578,7 @@ mod tests {
             patience: 40,
             grad_clip: 10.0,
             refit_log_std: true,
+            shards: 2,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, 3, |_| {});
         let best = report.val_nll[report.best_epoch];

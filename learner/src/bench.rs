@@ -4,6 +4,7 @@
 //! [`PolicyBatch::new`] + [`policy_update`] for the MLP-only work); only the data is made up.
 
 use crate::batch::PolicyBatch;
+use crate::bc::behavioural_cloning;
 use crate::config::{Algo, Precision, TrainConfig};
 use crate::data::{ExpertData, ExpertEpisode};
 use crate::gail::{GailState, gail_update};
@@ -239,6 +240,63 @@ impl LearnerTiming {
     }
 }
 
+/// One behavioural-cloning epoch at a preset's sizes on seeded synthetic demonstrations
+/// (`magail bench bc`): the training code itself ([`behavioural_cloning`] with one epoch:
+/// minibatch steps, MA-GAIL's builds, the log σ refit and the validation pass).
+#[derive(Clone, Debug)]
+pub struct BcBench {
+    pub cfg: TrainConfig,
+    pub policy: Policy<f64>,
+    pub data: ExpertData,
+}
+
+impl BcBench {
+    /// `demos` synthetic episodes of the preset's length for `algo`'s policy.
+    pub fn new(algo: Algo, preset: &str, demos: usize) -> Result<BcBench, String> {
+        let mut cfg = TrainConfig::preset(preset)
+            .ok_or_else(|| format!("unknown preset {preset:?}; expected tiny, quick or paper"))?
+            .for_algo(algo, false, false, false);
+        cfg.bc.epochs = 1;
+        let frames = cfg.sim.episode_frames;
+        let data = synthetic_expert_data(cfg.model.obs_dim(), demos.max(2), frames, 0xBC);
+        let mut policy = Policy::<f64>::new(&cfg.model);
+        if cfg.model.use_global && cfg.model.kind == PolicyKind::Magail {
+            let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut Rng::new(3));
+            policy.rebuild_global(&gobs, n);
+        }
+        Ok(BcBench { cfg, policy, data })
+    }
+
+    /// Seconds of one epoch with each minibatch split into `shards` parts, on the current
+    /// rayon pool.
+    pub fn time_epoch(&self, shards: usize) -> f64 {
+        let mut policy = self.policy.clone();
+        let bc = crate::config::BcConfig {
+            shards,
+            ..self.cfg.bc.clone()
+        };
+        let t = Instant::now();
+        let report = behavioural_cloning(&mut policy, &self.data, &bc, 1, |_| {});
+        std::hint::black_box(report);
+        t.elapsed().as_secs_f64()
+    }
+
+    /// Seconds of one forward+backward pass of the BC loss over every demonstration, in the
+    /// epoch's minibatches, unsharded (the unit of the ratio; no global build).
+    pub fn time_forward_backward(&self) -> f64 {
+        let mut policy = self.policy.clone();
+        let idx: Vec<usize> = (0..self.data.episodes.len()).collect();
+        let code_dim = self.cfg.model.code_dim;
+        let t = Instant::now();
+        for chunk in idx.chunks(self.cfg.bc.batch_episodes.max(1)) {
+            let codes = vec![0; chunk.len()];
+            let (sb, act) = crate::bc::episode_batch(&self.data, chunk, code_dim, &codes);
+            std::hint::black_box(magail_model::policy::bc_nll(&mut policy, &sb, &act));
+        }
+        t.elapsed().as_secs_f64()
+    }
+}
+
 /// Runs `f` on a rayon pool of `threads` threads (the learner's parallel work follows it).
 pub fn with_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> Result<R, String> {
     rayon::ThreadPoolBuilder::new()
@@ -270,6 +328,17 @@ mod tests {
             e.actions.row(0).iter().all(|a| (-1.0..=1.0).contains(a))
                 && e.actions.rows(1, 2).iter().all(|a| (0.0..=1.0).contains(a))
         }));
+    }
+
+    #[test]
+    fn the_bc_epoch_bench_runs_the_real_epoch_at_the_presets_sizes() {
+        let bench = BcBench::new(Algo::MaGail, "tiny", 6).expect("tiny");
+        assert_eq!(bench.data.episodes.len(), 6);
+        assert_eq!(bench.cfg.bc.epochs, 1);
+        let frames = bench.cfg.sim.episode_frames;
+        assert!(bench.data.episodes.iter().all(|e| e.obs.ncols() == frames));
+        assert!(bench.time_epoch(2) > 0.0 && bench.time_forward_backward() > 0.0);
+        assert!(BcBench::new(Algo::MaGail, "huge", 6).is_err());
     }
 
     #[test]

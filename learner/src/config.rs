@@ -92,6 +92,11 @@ pub struct BcConfig {
     /// After each epoch, set log σ to its maximum-likelihood value given the means (the RMS
     /// residual on the training split) instead of leaving it to Adam.
     pub refit_log_std: bool,
+    /// Parts each minibatch is split into and evaluated in parallel on the learner's cores
+    /// (by episodes; by frames for feed-forward policies). The gradient is the minibatch's
+    /// gradient to rounding and does not depend on the thread count; 1 reproduces the
+    /// unsharded arithmetic bit for bit. More parts than cores only adds overhead.
+    pub shards: usize,
 }
 
 impl Default for BcConfig {
@@ -105,6 +110,7 @@ impl Default for BcConfig {
             patience: 5,
             grad_clip: 5.0,
             refit_log_std: true,
+            shards: 2,
         }
     }
 }
@@ -599,6 +605,12 @@ impl TrainConfig {
             return Err(format!(
                 "trpo.max_kl must be positive (got {})",
                 self.trpo.max_kl
+            ));
+        }
+        if self.bc.shards == 0 || self.bc.shards > 1024 {
+            return Err(format!(
+                "bc.shards must be within 1..=1024 (got {})",
+                self.bc.shards
             ));
         }
         if !(0.0..0.9).contains(&self.bc.val_fraction) {

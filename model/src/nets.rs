@@ -524,6 +524,70 @@ impl<T: Real> MagailPolicy<T> {
             self.flat_grad(),
         )
     }
+
+    /// [`MagailPolicy::bc_nll_with_build`] over a minibatch given as `shards`, evaluated in
+    /// parallel: the build runs once (it is one recurrent pass shared by every sequence), each
+    /// shard returns its gradient and its dL/dM^G, and the summed dL/dM^G is carried back
+    /// through the build once. Shards are summed in order (the result depends on the
+    /// sharding, never on the thread count); one shard is exactly `bc_nll_with_build`.
+    pub fn bc_nll_with_build_sharded(
+        &mut self,
+        shards: &[(SeqBatch<T>, DMatrix<T>)],
+        expert_obs: &DMatrix<T>,
+        n_demos: usize,
+        window: usize,
+    ) -> (T, Vec<T>) {
+        use crate::params::ModuleExt;
+        if let [(batch, actions)] = shards {
+            return self.bc_nll_with_build(batch, actions, expert_obs, n_demos, window);
+        }
+        let trace = match &self.global {
+            Some(g) => {
+                let (e, ec) = self.enc.forward(&normalised(&self.norm, expert_obs));
+                let (mem, tr) = crate::memory::build_global_traced(g, &e, n_demos, window);
+                self.global_mem = mem;
+                Some((tr, ec))
+            }
+            None => None,
+        };
+        let frames = shards.iter().map(|(b, _)| b.len()).sum::<usize>();
+        let nf = T::c(frames.max(1) as f64);
+        let parts = crate::policy::par_shards(self, shards, |q, (batch, actions)| {
+            q.zero_grad();
+            let (means, cache) = q.forward(batch);
+            let w = vec![-T::c(1.0) / nf; batch.len()];
+            let lp = crate::gaussian::log_prob(&means, &q.log_std.value, actions);
+            let (dmean, dls) =
+                crate::gaussian::log_prob_backward(&means, &q.log_std.value, actions, &w);
+            let dg = q.backward_with_global_grad(&cache, &dmean);
+            q.log_std.grad += dls;
+            let lp = lp.iter().fold(T::c(0.0), |s, v| s + *v);
+            (lp, q.flat_grad(), dg)
+        });
+        let mut dg_total: Option<DMatrix<T>> = None;
+        let mut sums = Vec::with_capacity(parts.len());
+        for (lp, g, dg) in parts {
+            if let Some(dg) = dg {
+                match &mut dg_total {
+                    Some(t) => *t += dg,
+                    None => dg_total = Some(dg),
+                }
+            }
+            sums.push((lp, g));
+        }
+        let (nll, mut grad) = crate::policy::sum_shard_grads(sums, self.num_params(), nf);
+        if let (Some((tr, ec)), Some(dg)) = (trace.as_ref(), dg_total.as_ref()) {
+            self.zero_grad();
+            if let Some(g) = self.global.as_mut() {
+                let de = crate::memory::build_backward(g, tr, dg);
+                self.enc.backward(ec, &de);
+            }
+            for (o, x) in grad.iter_mut().zip(self.flat_grad()) {
+                *o += x;
+            }
+        }
+        (nll, grad)
+    }
 }
 
 /// GAIL-GRU policy: s = enc(o), h_t = GRU(s_t, h_{t−1}), μ = head([h; c]).
@@ -1510,5 +1574,92 @@ mod tests {
         let err = rel_err(&g, &num);
         eprintln!("GRADCHECK BC loss through the global build (all params incl. encoder): {err:e}");
         assert!(err < 1e-6, "BC-through-build rel err {err:e}");
+    }
+
+    /// Sequences `seqs` of a lockstep batch (and the matching action columns).
+    fn sequences(
+        b: &SeqBatch<f64>,
+        act: &DMatrix<f64>,
+        seqs: &[usize],
+    ) -> (SeqBatch<f64>, DMatrix<f64>) {
+        let cols: Vec<usize> = (0..b.steps)
+            .flat_map(|t| seqs.iter().map(move |&s| t * b.batch + s))
+            .collect();
+        let mut part = SeqBatch::new(b.obs.select_columns(cols.iter()), b.steps, seqs.len());
+        if let Some(c) = &b.code {
+            part = part.with_code(c.select_columns(seqs.iter()));
+        }
+        (part, act.select_columns(cols.iter()))
+    }
+
+    /// The sharded BC losses are the whole-minibatch losses: the same mean NLL and gradient
+    /// (to rounding) for every policy kind, with a code, and through MA-GAIL's global build;
+    /// one shard gives the unsharded bits exactly.
+    #[test]
+    fn sharded_bc_losses_equal_the_whole_minibatch_losses() {
+        let close = |a: &[f64], b: &[f64]| {
+            let scale = a.iter().map(|x| x.abs()).fold(1e-300, f64::max);
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max)
+                / scale
+        };
+        for kind in [PolicyKind::Mlp, PolicyKind::Gru, PolicyKind::Magail] {
+            for code_dim in [0, 2] {
+                let cfg = ModelConfig {
+                    code_dim,
+                    ..micro(kind)
+                };
+                let mut p = Policy::<f64>::new(&cfg);
+                let (b, act, _) = data(&cfg, 4, 5, 31);
+                let (l_all, g_all) = crate::policy::bc_nll(&mut p, &b, &act);
+                let shards = [
+                    sequences(&b, &act, &[0, 1, 2]),
+                    sequences(&b, &act, &[3, 4]),
+                ];
+                let (l_sh, g_sh) = crate::policy::bc_nll_sharded(&mut p, &shards);
+                assert!((l_all - l_sh).abs() < 1e-12, "{kind:?}: {l_all} vs {l_sh}");
+                assert!(close(&g_all, &g_sh) < 1e-12, "{kind:?} code {code_dim}");
+                let one = [sequences(&b, &act, &[0, 1, 2, 3, 4])];
+                assert_eq!(
+                    crate::policy::bc_nll_sharded(&mut p, &one),
+                    (l_all, g_all),
+                    "one shard is bc_nll"
+                );
+            }
+        }
+        let cfg = ModelConfig {
+            global_slots: 6,
+            ..micro(PolicyKind::Magail)
+        };
+        let Policy::Magail(p) = Policy::<f64>::new(&cfg) else {
+            panic!("kind")
+        };
+        let (b, act, _) = data(&cfg, 4, 5, 23);
+        let mut rng = Rng::new(24);
+        let expert = DMatrix::from_fn(6, 6, |_, _| rng.normal());
+        let (l_all, g_all) = p.clone().bc_nll_with_build(&b, &act, &expert, 2, 3);
+        let shards = [
+            sequences(&b, &act, &[0, 1]),
+            sequences(&b, &act, &[2, 3, 4]),
+        ];
+        let mut q = p.clone();
+        let (l_sh, g_sh) = q.bc_nll_with_build_sharded(&shards, &expert, 2, 3);
+        assert!((l_all - l_sh).abs() < 1e-12, "{l_all} vs {l_sh}");
+        let err = close(&g_all, &g_sh);
+        assert!(err < 1e-12, "through the build: rel err {err:e}");
+        let mut r = p.clone();
+        let _ = r.bc_nll_with_build(&b, &act, &expert, 2, 3);
+        assert_eq!(
+            q.global_mem, r.global_mem,
+            "both leave the rebuilt M^G in place"
+        );
+        let one = [sequences(&b, &act, &[0, 1, 2, 3, 4])];
+        assert_eq!(
+            p.clone().bc_nll_with_build_sharded(&one, &expert, 2, 3),
+            (l_all, g_all),
+            "one shard is bc_nll_with_build"
+        );
     }
 }

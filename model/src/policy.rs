@@ -313,6 +313,45 @@ pub fn bc_nll<T: Real, P: GaussianPolicy<T>>(
     (-lp.iter().fold(T::c(0.0), |s, v| s + *v) / nf, g)
 }
 
+/// [`bc_nll`] of one minibatch given as `shards` (each a sequence batch and its actions),
+/// evaluated in parallel on the rayon pool: the mean NLL over every frame of every shard and
+/// its gradient, the same quantity as `bc_nll` on the whole minibatch up to rounding. Shards
+/// are summed in order, so the result depends on the sharding, never on the thread count;
+/// one shard is exactly `bc_nll`.
+pub fn bc_nll_sharded<T: Real, P: GaussianPolicy<T> + Send + Sync>(
+    p: &mut P,
+    shards: &[(SeqBatch<T>, DMatrix<T>)],
+) -> (T, Vec<T>) {
+    if let [(batch, actions)] = shards {
+        return bc_nll(p, batch, actions);
+    }
+    let frames = shards.iter().map(|(b, _)| b.len()).sum::<usize>();
+    let nf = T::c(frames.max(1) as f64);
+    let parts = par_shards(p, shards, |q, (batch, actions)| {
+        let w = vec![-T::c(1.0) / nf; batch.len()];
+        let (lp, g) = weighted_log_prob_grad(q, batch, actions, &w);
+        (lp.iter().fold(T::c(0.0), |s, v| s + *v), g)
+    });
+    sum_shard_grads(parts, p.num_params(), nf)
+}
+
+/// (Σ log-likelihood, gradient) per shard → (mean NLL, summed gradient), in shard order.
+pub(crate) fn sum_shard_grads<T: Real>(
+    parts: Vec<(T, Vec<T>)>,
+    params: usize,
+    frames: T,
+) -> (T, Vec<T>) {
+    let mut grad = vec![T::c(0.0); params];
+    let mut lp = T::c(0.0);
+    for (l, g) in parts {
+        lp += l;
+        for (o, x) in grad.iter_mut().zip(g) {
+            *o += x;
+        }
+    }
+    (-lp / frames, grad)
+}
+
 /// Mean KL(old ‖ current) over the batch, given the old means and log-std.
 pub fn mean_kl<T: Real, P: GaussianPolicy<T>>(
     p: &P,
