@@ -422,6 +422,13 @@ pub struct TrainConfig {
     /// Checkpoints kept on disk.
     pub keep_checkpoints: usize,
     pub seed: u64,
+    /// Observation features the policy does not see (names of feature groups such as
+    /// `prev_action_1`, or single features such as `prev_steer_1`): their normalised input is
+    /// ≈ 0 whatever the raw value. For testing how much a policy leans on them (the previous actions invite
+    /// behavioural cloning to copy the last action). Features observation only; not written
+    /// when empty.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub hide_features: Vec<String>,
     /// The camera observation's trunk settings; absent (and not serialised, so a features
     /// run's config.json is unchanged) = the features observation.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -451,6 +458,7 @@ impl TrainConfig {
             checkpoint_every: 5,
             keep_checkpoints: 3,
             seed: 0,
+            hide_features: Vec::new(),
             camera: None,
         }
     }
@@ -582,6 +590,34 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// The observation indices `hide_features` names (a group name covers the group).
+    pub fn hidden_feature_indices(&self) -> Result<Vec<usize>, String> {
+        let mut out = Vec::new();
+        for name in &self.hide_features {
+            if let Some(&(_, start, len)) = magail_sim::obs::FEATURE_GROUPS
+                .iter()
+                .find(|(g, _, _)| g == name)
+            {
+                out.extend(start..start + len);
+            } else if let Some(i) = magail_sim::FEATURE_NAMES.iter().position(|f| f == name) {
+                out.push(i);
+            } else {
+                let groups: Vec<&str> = magail_sim::obs::FEATURE_GROUPS
+                    .iter()
+                    .map(|g| g.0)
+                    .collect();
+                return Err(format!(
+                    "hide_features: unknown feature {name:?}; expected a group ({}) or a \
+                     feature name",
+                    groups.join(", ")
+                ));
+            }
+        }
+        out.sort_unstable();
+        out.dedup();
+        Ok(out)
+    }
+
     /// Checks the combination of values, naming the first bad one.
     pub fn validate(&self) -> Result<(), String> {
         self.sim.validate().map_err(|e| e.to_string())?;
@@ -629,6 +665,12 @@ impl TrainConfig {
                 "camera.pretrain_batch, pretrain_frames and pretrain_lr must be positive".into(),
             );
         }
+        if !self.hide_features.is_empty() {
+            if self.camera.is_some() {
+                return Err("hide_features applies to the features observation only".into());
+            }
+            self.hidden_feature_indices()?;
+        }
         if self.demos_per_style == 0 {
             return Err("demos_per_style must be positive".into());
         }
@@ -639,6 +681,28 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn hidden_features_are_named_by_group_or_feature_and_checked() {
+        let mut cfg = TrainConfig::preset("tiny").expect("preset");
+        assert_eq!(cfg.hidden_feature_indices(), Ok(vec![]));
+        cfg.hide_features = vec!["prev_action_2".into(), "prev_steer_1".into()];
+        assert_eq!(cfg.hidden_feature_indices(), Ok(vec![67, 70, 71, 72]));
+        assert_eq!(cfg.validate(), Ok(()));
+        cfg.hide_features.push("prev_gear".into());
+        let err = cfg.validate().expect_err("unknown name");
+        assert!(
+            err.contains("\"prev_gear\"") && err.contains("prev_action_1"),
+            "{err}"
+        );
+        // Not written when empty: a features run's config.json is unchanged.
+        let plain = TrainConfig::preset("tiny").expect("preset");
+        assert!(
+            !serde_json::to_string(&plain)
+                .expect("json")
+                .contains("hide_features")
+        );
+    }
 
     #[test]
     fn precision_defaults_to_f64_and_f32_needs_an_mlp_policy() {

@@ -250,7 +250,9 @@ pub fn pretrain(
     if let Some(t) = &setup.trunk {
         policy.set_trunk(t.clone());
     }
-    policy.set_normalizer(Normalizer::fit(&data.all_obs()));
+    let mut norm = Normalizer::fit(&data.all_obs());
+    norm.hide(&cfg.hidden_feature_indices().map_err(TrainError::Config)?);
+    policy.set_normalizer(norm);
     let mut rng = magail_model::Rng::new(cfg.seed ^ 0x61);
     let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut rng);
     policy.rebuild_global(&gobs, n);

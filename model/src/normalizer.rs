@@ -13,6 +13,9 @@ pub struct Normalizer<T: Real> {
     pub std: DMatrix<T>,
 }
 
+/// The scale of a hidden input dimension (see [`Normalizer::hide`]).
+pub const HIDDEN_SCALE: f64 = 1e30;
+
 impl<T: Real> Normalizer<T> {
     /// Identity normaliser.
     pub fn identity(dim: usize) -> Self {
@@ -49,6 +52,19 @@ impl<T: Real> Normalizer<T> {
         Normalizer {
             mean: DMatrix::from_iterator(d, 1, mean.into_iter().map(T::c)),
             std: DMatrix::from_vec(d, 1, std),
+        }
+    }
+    /// Hides input dimensions `idx` from the network: mean 0 and a scale of
+    /// [`HIDDEN_SCALE`], so a normalised value there is ≈ 1e-30 × the raw input — below the
+    /// rounding of anything it is added to — and its weights get no usable gradient. Finite
+    /// (snapshots refuse non-finite scales) and representable in f32, so actors hide the
+    /// same dimensions.
+    pub fn hide(&mut self, idx: &[usize]) {
+        for &i in idx {
+            if i < self.dim() {
+                self.mean[i] = T::c(0.0);
+                self.std[i] = T::c(HIDDEN_SCALE);
+            }
         }
     }
     /// Width.
@@ -99,5 +115,55 @@ mod tests {
             );
         }
         assert!(y.row(2).iter().all(|v| *v == 0.0), "constant dim maps to 0");
+    }
+
+    /// A hidden dimension normalises to ≈ 0 whatever its value (the policy's output does not
+    /// change by a bit when it moves), the others are untouched, and the hidden scale survives a
+    /// snapshot round trip in f32 (actors see what the learner saw).
+    #[test]
+    fn hidden_dimensions_normalise_to_zero_and_survive_a_snapshot() {
+        use crate::config::ModelConfig;
+        use crate::nets::Policy;
+        use crate::policy::{GaussianPolicy, SeqBatch};
+        let mut rng = crate::rng::Rng::new(4);
+        let cfg = ModelConfig::tiny();
+        let d = cfg.obs_dim();
+        let x = DMatrix::<f64>::from_fn(d, 50, |_, _| 2.0 * rng.normal() + 1.0);
+        let mut nz = Normalizer::fit(&x);
+        let plain = nz.clone();
+        nz.hide(&[67, 68, 72]);
+        let (mut a, mut b) = (x.clone(), x.clone());
+        nz.apply(&mut a);
+        plain.apply(&mut b);
+        for i in 0..d {
+            if [67, 68, 72].contains(&i) {
+                assert!(a.row(i).iter().all(|v| v.abs() < 1e-28), "dim {i} hidden");
+            } else {
+                assert_eq!(a.row(i), b.row(i), "dim {i} untouched");
+            }
+        }
+        let mut p = Policy::<f64>::new(&cfg);
+        p.set_normalizer(nz);
+        let mut moved = x.clone();
+        for j in 0..50 {
+            moved[(67, j)] += 10.0;
+            moved[(72, j)] -= 3.0;
+        }
+        let mean =
+            |p: &Policy<f64>, o: &DMatrix<f64>| p.forward(&SeqBatch::new(o.clone(), 10, 5)).0;
+        assert_eq!(
+            mean(&p, &x),
+            mean(&p, &moved),
+            "hidden inputs change nothing"
+        );
+        let bytes = crate::snapshot::Snapshot::from_policy(&p, 1)
+            .to_bytes()
+            .expect("encode");
+        let q: Policy<f32> = crate::snapshot::Snapshot::from_bytes(&bytes)
+            .and_then(|s| s.load_policy())
+            .expect("load");
+        assert_eq!(q.normalizer().std[67], HIDDEN_SCALE as f32);
+        assert_eq!(q.normalizer().mean[67], 0.0);
+        assert!(q.normalizer().std[0].is_finite());
     }
 }
