@@ -128,6 +128,15 @@ pub struct GailConfig {
     /// then starts from a fit of BC's rollouts against the experts instead of from noise,
     /// and the first TRPO steps follow a signal rather than the critic's initialisation.
     pub critic_warmup: usize,
+    /// Behavioural-cloning steps after every TRPO step (0 = none): Adam steps of
+    /// `bc_lr` on minibatches of `bc.batch_episodes` expert episodes (the BC stage's NLL,
+    /// split in `bc.shards`), log σ left to TRPO. A BC term that keeps the adversarial stage
+    /// near the demonstrations (as in Jena et al. 2020, "Augmenting GAIL with BC"), here
+    /// interleaved rather than added to the surrogate so TRPO's trust region is unchanged.
+    pub bc_steps: usize,
+    /// Step size of those BC steps (a fresh Adam every iteration, so no optimiser state
+    /// crosses a checkpoint).
+    pub bc_lr: f64,
     /// Which policy actions the critic compares with the experts' recorded commands.
     pub critic_actions: CriticActions,
     pub critic_lr: f64,
@@ -187,6 +196,8 @@ impl Default for GailConfig {
             batch_episodes: 8,
             n_critic: 20,
             critic_warmup: 0,
+            bc_steps: 0,
+            bc_lr: 1e-4,
             critic_actions: CriticActions::Executed,
             critic_lr: 5e-5,
             critic_batch: 512,
@@ -630,6 +641,9 @@ impl TrainConfig {
                 "gail.gamma and gail.gae_lambda must be within [0, 1] (got {}, {})",
                 g.gamma, g.gae_lambda
             ));
+        }
+        if g.bc_steps > 0 && !(g.bc_lr > 0.0 && g.bc_lr.is_finite()) {
+            return Err(format!("gail.bc_lr must be positive (got {})", g.bc_lr));
         }
         if !(g.exploration_scale > 0.0 && g.exploration_scale.is_finite()) {
             return Err(format!(

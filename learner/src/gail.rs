@@ -103,6 +103,9 @@ pub struct IterationStats {
     pub critic_seconds: f64,
     pub policy_seconds: f64,
     pub global_refresh_seconds: f64,
+    /// Mean expert NLL over the iteration's BC steps (`gail.bc_steps`; absent without them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bc_nll: Option<f64>,
 }
 
 /// Seeds of the training rollouts of `iteration`: top bit clear, so never an evaluation seed.
@@ -262,6 +265,9 @@ pub fn gail_update(
     let update = policy_update(state, cfg, &batch, &rewards);
     stats.value_loss = update.value_loss;
     stats.trpo = update.trpo;
+    if g.bc_steps > 0 {
+        stats.bc_nll = Some(bc_regularisation(state, data, cfg));
+    }
     stats.policy_seconds = t2.elapsed().as_secs_f64();
 
     // 6. Refresh the global memory, bump the version.
@@ -278,6 +284,48 @@ pub fn gail_update(
         stats.global_refresh_seconds = t3.elapsed().as_secs_f64();
     }
     stats
+}
+
+/// `gail.bc_steps` Adam steps of the BC loss on random minibatches of expert episodes (a fresh
+/// Adam at `gail.bc_lr`); log σ is left as TRPO set it. Returns the mean NLL of the steps.
+fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig) -> f64 {
+    let code_dim = state.policy.config().code_dim;
+    let act_dim = state.policy.act_dim();
+    let mut opt = magail_model::optim::Adam::new(state.policy.num_params(), cfg.gail.bc_lr);
+    let per = cfg.bc.batch_episodes.clamp(1, data.episodes.len().max(1));
+    let mut total = 0.0;
+    for _ in 0..cfg.gail.bc_steps {
+        let mut idx: Vec<usize> = (0..data.episodes.len()).collect();
+        shuffle(&mut idx, &mut state.rng);
+        idx.truncate(per);
+        let codes: Vec<usize> = (0..idx.len())
+            .map(|_| {
+                if code_dim > 0 {
+                    state.rng.below(code_dim)
+                } else {
+                    0
+                }
+            })
+            .collect();
+        let part = idx.len().div_ceil(cfg.bc.shards.max(1)).max(1);
+        let shards: Vec<_> = idx
+            .chunks(part)
+            .zip(codes.chunks(part))
+            .map(|(e, c)| crate::bc::episode_batch(data, e, code_dim, c))
+            .collect();
+        let (nll, mut grad) = magail_model::policy::bc_nll_sharded(&mut state.policy, &shards);
+        if !nll.is_finite() {
+            continue;
+        }
+        let tail = grad.len() - act_dim;
+        grad[tail..].iter_mut().for_each(|v| *v = 0.0);
+        magail_model::optim::clip_grad_norm(&mut grad, cfg.bc.grad_clip);
+        let mut theta = state.policy.flat_params();
+        opt.step(&mut theta, &grad);
+        let _ = state.policy.set_flat_params(&theta);
+        total += nll;
+    }
+    total / cfg.gail.bc_steps.max(1) as f64
 }
 
 /// `steps` RMSprop steps of the WGAN critic on random minibatches of policy and expert
@@ -420,6 +468,49 @@ mod tests {
         assert!(
             gap_gp > 0.5,
             "the penalised critic still separates them: {gap_gp}"
+        );
+    }
+
+    /// `gail.bc_steps` pulls the policy towards the demonstrations after the TRPO step: the
+    /// expert NLL ends lower than without them, from the same state and batch; the TRPO step
+    /// itself and log σ are the same in both, and the NLL is logged only when the steps run.
+    #[test]
+    fn bc_steps_after_the_trpo_step_lower_the_expert_nll_and_leave_log_std_alone() {
+        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+        cfg = cfg.for_algo(crate::config::Algo::GailGru, false, false, false);
+        let frames = cfg.sim.episode_frames;
+        let dim = cfg.model.obs_dim();
+        let data = crate::bench::synthetic_expert_data(dim, 8, frames, 3);
+        let trajs = crate::bench::synthetic_trajectories(dim, 4 * frames, frames, 4);
+        let policy = Policy::<f64>::new(&cfg.model);
+        let start = GailState::new(policy, &cfg);
+        let nll = |p: &mut Policy<f64>| {
+            let idx: Vec<usize> = (0..data.episodes.len()).collect();
+            let (sb, act) = crate::bc::episode_batch(&data, &idx, 0, &vec![0; idx.len()]);
+            magail_model::policy::bc_nll(p, &sb, &act).0
+        };
+        let (mut plain, mut with_bc) = (start.clone(), start.clone());
+        let a = gail_update(&mut plain, &data, &cfg, &trajs);
+        cfg.gail.bc_steps = 10;
+        cfg.gail.bc_lr = 3e-3;
+        let b = gail_update(&mut with_bc, &data, &cfg, &trajs);
+        assert_eq!(a.trpo, b.trpo, "the same TRPO step");
+        assert!(a.bc_nll.is_none() && b.bc_nll.is_some_and(f64::is_finite));
+        let (na, nb) = (nll(&mut plain.policy), nll(&mut with_bc.policy));
+        assert!(
+            nb < na - 1e-3,
+            "expert NLL with BC steps {nb} vs without {na}"
+        );
+        assert_eq!(plain.policy.log_std(), with_bc.policy.log_std());
+        let line = serde_json::to_string(&a).expect("json");
+        assert!(
+            !line.contains("bc_nll"),
+            "no new key without the option: {line}"
+        );
+        assert!(
+            serde_json::to_string(&b)
+                .expect("json")
+                .contains("\"bc_nll\"")
         );
     }
 
