@@ -26,6 +26,7 @@
 # (a CA and a certificate for 10.77.0.1 and 127.0.0.1 made with openssl) and requires the
 # token (MAGAIL_TOKEN); standalone `magail actor`s join it with --tls-ca and the token.
 #
+# --actor-args "..." adds arguments to every `magail actor` (e.g. "--compress").
 # Scenarios (--scenarios, any of n,a,v,b,c,d; default a,b,c,d):
 #   n  the network alone: each link's round trip, a cut and a heal (seconds; no magail)
 #   a  loopback baseline: learner and actors in one namespace on 127.0.0.1 (TLS + token)
@@ -63,6 +64,7 @@ LOSS=0.01
 PARTITION=30
 RECOVER_TIMEOUT=180
 MIN_RATIO=0.9
+ACTOR_ARGS=
 PREFIX=mgns$$
 
 usage() { sed -n '2,45p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
@@ -80,6 +82,7 @@ while [ $# -gt 0 ]; do
     --partition) PARTITION=$2; shift 2 ;;
     --recover-timeout) RECOVER_TIMEOUT=$2; shift 2 ;;
     --min-ratio) MIN_RATIO=$2; shift 2 ;;
+    --actor-args) ACTOR_ARGS=$2; shift 2 ;;
     -h|--help) usage ;;
     *) echo "unknown argument $1" >&2; usage ;;
   esac
@@ -327,7 +330,7 @@ start() {
     ACTOR_ACCEPTED[$k]=0; ACTOR_RECONNECTS[$k]=0; ACTOR_CONNECTED[$k]=0
     ip netns exec "$ns" env MAGAIL_TOKEN="$TOKEN" timeout 3600 "$BIN" actor --learner $url \
       --tls-ca "$OUT/tls/ca.pem" --name a$k --lockstep "$LOCKSTEP" --seed $k \
-      --metrics-addr $maddr > "$RUN/actor$k.out" 2> "$RUN/actor$k.log" &
+      --metrics-addr $maddr $ACTOR_ARGS > "$RUN/actor$k.out" 2> "$RUN/actor$k.log" &
     PIDS+=($!)
   done
   wait_until 600 "policy version 1 (setup + BC)" version_at_least 1

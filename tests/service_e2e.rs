@@ -225,27 +225,27 @@ async fn learner_and_two_actors_train_refuse_bad_input_and_answer_every_rpc() {
     .await
     .unwrap();
 
-    // Two real actors train it to the end.
+    // Two real actors train it to the end; the second gzips its messages both ways
+    // (`--compress`), the first does not: the learner serves both.
     let url = format!("http://{addr}");
-    let mut actors: Vec<Proc> = ["actor-1", "actor-2"]
+    let mut actors: Vec<Proc> = [("actor-1", false), ("actor-2", true)]
         .iter()
-        .map(|&name| {
-            Proc::spawn(
+        .map(|&(name, compress)| {
+            let mut args = vec![
+                "actor",
+                "--learner",
+                &url,
+                "--name",
                 name,
-                &[
-                    "actor",
-                    "--learner",
-                    &url,
-                    "--name",
-                    name,
-                    "--metrics-addr",
-                    "127.0.0.1:0",
-                    "--give-up-after",
-                    "20",
-                ],
-                dir.path(),
-                Some(TOKEN),
-            )
+                "--metrics-addr",
+                "127.0.0.1:0",
+                "--give-up-after",
+                "20",
+            ];
+            if compress {
+                args.push("--compress");
+            }
+            Proc::spawn(name, &args, dir.path(), Some(TOKEN))
         })
         .collect();
     let actor_metrics: Vec<String> = actors

@@ -171,6 +171,10 @@ pub struct ActorOptions {
     /// PEM certificate(s) of the authority that signed the learner's TLS certificate; the
     /// learner URL must then be `https://`. `None`: plaintext.
     pub tls_ca: Option<Vec<u8>>,
+    /// gzip every message both ways (episodes up, snapshots down). Worth it only where the
+    /// link, not the CPU, is the limit: episodes and snapshots shrink to about half, at a
+    /// compression cost on both ends (the learner always accepts and offers gzip).
+    pub compress: bool,
 }
 
 impl Default for ActorOptions {
@@ -186,6 +190,7 @@ impl Default for ActorOptions {
             give_up_after: Some(Duration::from_secs(300)),
             seed: 0,
             tls_ca: None,
+            compress: false,
         }
     }
 }
@@ -539,6 +544,11 @@ async fn session(
         .map_err(|e| (SessionError::Connect(e.to_string()), false))?;
     let mut client: Client =
         LearnerClient::with_interceptor(channel, auth.clone()).max_decoding_message_size(4 << 20);
+    if opts.compress {
+        client = client
+            .send_compressed(tonic::codec::CompressionEncoding::Gzip)
+            .accept_compressed(tonic::codec::CompressionEncoding::Gzip);
+    }
     let caps = v1::ActorCapabilities {
         num_envs: u32::try_from(opts.lockstep).unwrap_or(u32::MAX),
         obs_dim: N_FEATURES as u32,

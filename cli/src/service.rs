@@ -145,6 +145,10 @@ pub struct ActorArgs {
     /// `https://...`).
     #[arg(long)]
     pub tls_ca: Option<PathBuf>,
+    /// gzip episodes and snapshots on the wire (for slow or lossy links: they shrink to
+    /// about half, at some CPU on both ends).
+    #[arg(long)]
+    pub compress: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -351,6 +355,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
             ),
             None => None,
         },
+        compress: args.compress,
         ..ActorOptions::default()
     };
     client::check_options(&opts).map_err(|e| anyhow!(e))?;

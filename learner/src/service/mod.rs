@@ -431,7 +431,11 @@ impl BoundLearner {
         let svc = LearnerServer::new(grpc::LearnerService {
             shared: Arc::clone(&shared),
         })
-        .max_decoding_message_size(shared.max_message_bytes);
+        .max_decoding_message_size(shared.max_message_bytes)
+        // Actors on slow links may gzip (`magail actor --compress`); the others are unaffected:
+        // replies are compressed only for a client that asks for it.
+        .accept_compressed(tonic::codec::CompressionEncoding::Gzip)
+        .send_compressed(tonic::codec::CompressionEncoding::Gzip);
         let svc = framing::TrackFraming::new(tonic::service::interceptor::InterceptedService::new(
             svc, auth,
         ));
