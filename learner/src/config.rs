@@ -133,6 +133,8 @@ pub struct GailConfig {
     /// split in `bc.shards`), log σ left to TRPO. A BC term that keeps the adversarial stage
     /// near the demonstrations (as in Jena et al. 2020, "Augmenting GAIL with BC"), here
     /// interleaved rather than added to the surrogate so TRPO's trust region is unchanged.
+    /// Default 10 at 3e-4 by the 5-seed evidence in RESULTS.md (MA-GAIL's off-road frames
+    /// 45.1 → 14.4 against the same BC starts); 0 gives the plain GAIL update.
     pub bc_steps: usize,
     /// Step size of those BC steps (a fresh Adam every iteration, so no optimiser state
     /// crosses a checkpoint).
@@ -196,8 +198,8 @@ impl Default for GailConfig {
             batch_episodes: 8,
             n_critic: 20,
             critic_warmup: 0,
-            bc_steps: 0,
-            bc_lr: 1e-4,
+            bc_steps: 10,
+            bc_lr: 3e-4,
             critic_actions: CriticActions::Executed,
             critic_lr: 5e-5,
             critic_batch: 512,

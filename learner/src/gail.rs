@@ -490,6 +490,7 @@ mod tests {
             magail_model::policy::bc_nll(p, &sb, &act).0
         };
         let (mut plain, mut with_bc) = (start.clone(), start.clone());
+        cfg.gail.bc_steps = 0;
         let a = gail_update(&mut plain, &data, &cfg, &trajs);
         cfg.gail.bc_steps = 10;
         cfg.gail.bc_lr = 3e-3;
