@@ -79,7 +79,7 @@ pub fn frame_batch(
 
 /// One latent code per sequence for InfoGAIL policies (all zero when the policy takes none;
 /// then no random number is drawn).
-fn random_codes(n: usize, code_dim: usize, rng: &mut Rng) -> Vec<usize> {
+pub(crate) fn random_codes(n: usize, code_dim: usize, rng: &mut Rng) -> Vec<usize> {
     (0..n)
         .map(|_| if code_dim > 0 { rng.below(code_dim) } else { 0 })
         .collect()
@@ -103,7 +103,7 @@ fn episode_batches<'a>(
 /// One minibatch as `shards` near-equal parts of its sequences (episodes, or single frames
 /// for feed-forward policies), each with its slice of the codes: the unit of BC's data
 /// parallelism. `items` and `codes` have one entry per sequence.
-fn sharded<I: Copy>(
+pub(crate) fn sharded<I: Copy>(
     items: &[I],
     codes: &[usize],
     shards: usize,
@@ -357,6 +357,24 @@ mod tests {
     use magail_model::config::{ModelConfig, PolicyKind};
     use magail_model::normalizer::Normalizer;
 
+    /// `n` episodes of `frames` random observations whose actions are a linear function of
+    /// the first three features plus noise.
+    fn linear_episodes(dim: usize, n: usize, frames: usize, rng: &mut Rng) -> ExpertData {
+        let episodes = (0..n)
+            .map(|_| {
+                let obs = DMatrix::from_fn(dim, frames, |_, _| rng.normal());
+                let actions =
+                    DMatrix::from_fn(3, frames, |i, t| 0.3 * obs[(i, t)] + 0.1 * rng.normal());
+                ExpertEpisode {
+                    obs,
+                    actions,
+                    style: 0,
+                }
+            })
+            .collect();
+        ExpertData { episodes }
+    }
+
     /// MA-GAIL's global memory is not part of θ: after early stopping restores the best
     /// epoch's θ, the policy must also carry the memory that epoch was validated with, so it
     /// reproduces the best validation loss exactly (not the loss of the best encoder paired
@@ -365,21 +383,8 @@ mod tests {
     fn the_best_epoch_is_restored_with_its_own_global_memory() {
         let cfg = ModelConfig::tiny();
         assert!(cfg.kind == PolicyKind::Magail && cfg.use_global);
-        let mut rng = Rng::new(11);
         let dim = cfg.obs.dim();
-        let episodes: Vec<ExpertEpisode> = (0..30)
-            .map(|_| {
-                let obs = DMatrix::from_fn(dim, 12, |_, _| rng.normal());
-                let actions =
-                    DMatrix::from_fn(3, 12, |i, t| 0.3 * obs[(i, t)] + 0.1 * rng.normal());
-                ExpertEpisode {
-                    obs,
-                    actions,
-                    style: 0,
-                }
-            })
-            .collect();
-        let data = ExpertData { episodes };
+        let data = linear_episodes(dim, 30, 12, &mut Rng::new(11));
         let mut policy = Policy::<f64>::new(&cfg);
         policy.set_normalizer(Normalizer::identity(dim));
         // A step size large enough that the validation loss does not fall every epoch.
@@ -428,19 +433,7 @@ mod tests {
             cfg.kind = kind;
             cfg.code_dim = code_dim;
             let dim = cfg.obs.dim();
-            let episodes: Vec<ExpertEpisode> = (0..20)
-                .map(|_| {
-                    let obs = DMatrix::from_fn(dim, 10, |_, _| rng.normal());
-                    let actions =
-                        DMatrix::from_fn(3, 10, |i, t| 0.3 * obs[(i, t)] + 0.1 * rng.normal());
-                    ExpertEpisode {
-                        obs,
-                        actions,
-                        style: 0,
-                    }
-                })
-                .collect();
-            let data = ExpertData { episodes };
+            let data = linear_episodes(dim, 20, 10, &mut rng);
             let run = |shards: usize, threads: usize| {
                 let mut policy = Policy::<f64>::new(&cfg);
                 policy.set_normalizer(Normalizer::identity(dim));

@@ -298,21 +298,10 @@ fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig
         let mut idx: Vec<usize> = (0..data.episodes.len()).collect();
         shuffle(&mut idx, &mut state.rng);
         idx.truncate(per);
-        let codes: Vec<usize> = (0..idx.len())
-            .map(|_| {
-                if code_dim > 0 {
-                    state.rng.below(code_dim)
-                } else {
-                    0
-                }
-            })
-            .collect();
-        let part = idx.len().div_ceil(cfg.bc.shards.max(1)).max(1);
-        let shards: Vec<_> = idx
-            .chunks(part)
-            .zip(codes.chunks(part))
-            .map(|(e, c)| crate::bc::episode_batch(data, e, code_dim, c))
-            .collect();
+        let codes = crate::bc::random_codes(idx.len(), code_dim, &mut state.rng);
+        let shards = crate::bc::sharded(&idx, &codes, cfg.bc.shards, |e, c| {
+            crate::bc::episode_batch(data, e, code_dim, c)
+        });
         let (nll, mut grad) = magail_model::policy::bc_nll_sharded(&mut state.policy, &shards);
         if !nll.is_finite() {
             continue;

@@ -479,6 +479,21 @@ impl<T: Real> MagailPolicy<T> {
         dg
     }
 
+    /// Rebuilds M^G from `expert_obs` tracing its last `window` steps; returns the trace and
+    /// the encoder cache of the expert frames (None without a global memory).
+    fn rebuild_global_traced(
+        &mut self,
+        expert_obs: &DMatrix<T>,
+        n_demos: usize,
+        window: usize,
+    ) -> Option<(crate::memory::BuildTrace<T>, EncCache<T>)> {
+        let g = self.global.as_ref()?;
+        let (e, ec) = self.enc.forward(&normalised(&self.norm, expert_obs));
+        let (mem, tr) = crate::memory::build_global_traced(g, &e, n_demos, window);
+        self.global_mem = mem;
+        Some((tr, ec))
+    }
+
     /// BC step that also trains the global controllers through the build: rebuilds M^G from
     /// `expert_obs` (see [`MagailPolicy::rebuild_global`]) tracing its last `window` lockstep
     /// steps, then returns the mean NLL of `actions` and the flat gradient, including the path
@@ -492,15 +507,7 @@ impl<T: Real> MagailPolicy<T> {
         window: usize,
     ) -> (T, Vec<T>) {
         use crate::params::ModuleExt;
-        let trace = match &self.global {
-            Some(g) => {
-                let (e, ec) = self.enc.forward(&normalised(&self.norm, expert_obs));
-                let (mem, tr) = crate::memory::build_global_traced(g, &e, n_demos, window);
-                self.global_mem = mem;
-                Some((tr, ec))
-            }
-            None => None,
-        };
+        let trace = self.rebuild_global_traced(expert_obs, n_demos, window);
         self.zero_grad();
         let (means, cache) = self.forward(batch);
         let nf = T::c(batch.len().max(1) as f64);
@@ -541,15 +548,7 @@ impl<T: Real> MagailPolicy<T> {
         if let [(batch, actions)] = shards {
             return self.bc_nll_with_build(batch, actions, expert_obs, n_demos, window);
         }
-        let trace = match &self.global {
-            Some(g) => {
-                let (e, ec) = self.enc.forward(&normalised(&self.norm, expert_obs));
-                let (mem, tr) = crate::memory::build_global_traced(g, &e, n_demos, window);
-                self.global_mem = mem;
-                Some((tr, ec))
-            }
-            None => None,
-        };
+        let trace = self.rebuild_global_traced(expert_obs, n_demos, window);
         let frames = shards.iter().map(|(b, _)| b.len()).sum::<usize>();
         let nf = T::c(frames.max(1) as f64);
         let parts = crate::policy::par_shards(self, shards, |q, (batch, actions)| {
@@ -1543,8 +1542,12 @@ mod tests {
         assert_eq!(c.local_reads().map(|a| a.shape()), Some((4, 10)));
     }
 
-    #[test]
-    fn bc_through_global_build_matches_finite_differences() {
+    /// A micro MA-GAIL policy with 6 global slots, a batch of `batch` 4-step sequences and
+    /// 6 expert frames (2 demos of 3) to build M^G from.
+    fn magail_with_experts(
+        batch: usize,
+        seed: u64,
+    ) -> (MagailPolicy<f64>, SeqBatch<f64>, DMatrix<f64>, DMatrix<f64>) {
         let cfg = ModelConfig {
             global_slots: 6,
             ..micro(PolicyKind::Magail)
@@ -1552,9 +1555,15 @@ mod tests {
         let Policy::Magail(p) = Policy::<f64>::new(&cfg) else {
             panic!("kind")
         };
-        let (b, act, _) = data(&cfg, 4, 2, 21);
-        let mut rng = Rng::new(22);
+        let (b, act, _) = data(&cfg, 4, batch, seed);
+        let mut rng = Rng::new(seed + 1);
         let expert = DMatrix::from_fn(6, 6, |_, _| rng.normal());
+        (p, b, act, expert)
+    }
+
+    #[test]
+    fn bc_through_global_build_matches_finite_differences() {
+        let (p, b, act, expert) = magail_with_experts(2, 21);
         // full window (3 lockstep steps of 2 demos): exact gradient of the BC loss where M^G
         // is a function of θ through the build (controllers and encoder)
         let mut a = p.clone();
@@ -1629,16 +1638,7 @@ mod tests {
                 );
             }
         }
-        let cfg = ModelConfig {
-            global_slots: 6,
-            ..micro(PolicyKind::Magail)
-        };
-        let Policy::Magail(p) = Policy::<f64>::new(&cfg) else {
-            panic!("kind")
-        };
-        let (b, act, _) = data(&cfg, 4, 5, 23);
-        let mut rng = Rng::new(24);
-        let expert = DMatrix::from_fn(6, 6, |_, _| rng.normal());
+        let (p, b, act, expert) = magail_with_experts(5, 23);
         let (l_all, g_all) = p.clone().bc_nll_with_build(&b, &act, &expert, 2, 3);
         let shards = [
             sequences(&b, &act, &[0, 1]),
