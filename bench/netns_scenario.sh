@@ -27,6 +27,8 @@
 # token (MAGAIL_TOKEN); standalone `magail actor`s join it with --tls-ca and the token.
 #
 # --actor-args "..." adds arguments to every `magail actor` (e.g. "--compress").
+# --sysctl KEY=VALUE (repeatable) sets a per-namespace sysctl in the learner and actor hosts,
+# e.g. net.ipv4.tcp_slow_start_after_idle=0 (the host's own settings are untouched).
 # Scenarios (--scenarios, any of n,a,v,b,c,d; default a,b,c,d):
 #   n  the network alone: each link's round trip, a cut and a heal (seconds; no magail)
 #   a  loopback baseline: learner and actors in one namespace on 127.0.0.1 (TLS + token)
@@ -65,6 +67,7 @@ PARTITION=30
 RECOVER_TIMEOUT=180
 MIN_RATIO=0.9
 ACTOR_ARGS=
+SYSCTLS=
 PREFIX=mgns$$
 
 usage() { sed -n '2,45p' "$0" | sed 's/^# \{0,1\}//'; exit 2; }
@@ -83,6 +86,7 @@ while [ $# -gt 0 ]; do
     --recover-timeout) RECOVER_TIMEOUT=$2; shift 2 ;;
     --min-ratio) MIN_RATIO=$2; shift 2 ;;
     --actor-args) ACTOR_ARGS=$2; shift 2 ;;
+    --sysctl) SYSCTLS="$SYSCTLS $2"; shift 2 ;;
     -h|--help) usage ;;
     *) echo "unknown argument $1" >&2; usage ;;
   esac
@@ -149,13 +153,20 @@ trap 'log "interrupted"; exit 130' INT TERM
 
 ns_a() { echo "${PREFIX}-a$1"; }
 
+# host_up NS: create a learner or actor host namespace, loopback up, --sysctl settings applied.
+host_up() {
+  ip netns add "$1" || return 1
+  ip -n "$1" link set lo up
+  local kv
+  for kv in $SYSCTLS; do ip netns exec "$1" sysctl -q -w "$kv" || return 1; done
+}
+
 # net_up DELAY_MS LOSS: the router, the learner host and ACTORS actor hosts, each actor link
 # through its own netem_tun forwarder.
 net_up() {
   local delay=$1 loss=$2 k ns
-  ip netns add $NS_L && ip netns add $NS_R || return 1
+  host_up $NS_L && ip netns add $NS_R || return 1
   ip -n $NS_R link set lo up
-  ip -n $NS_L link set lo up
   ip netns exec $NS_R sh -c 'echo 1 > /proc/sys/net/ipv4/ip_forward;
     echo 0 > /proc/sys/net/ipv4/conf/all/rp_filter; echo 0 > /proc/sys/net/ipv4/conf/default/rp_filter'
   # Created directly inside the namespaces: no interface ever appears in the host's.
@@ -167,8 +178,7 @@ net_up() {
   ip -n $NS_L route add 10.77.0.0/16 via 10.77.0.254
   for k in $(seq "$ACTORS"); do
     ns=$(ns_a $k)
-    ip netns add "$ns" || return 1
-    ip -n "$ns" link set lo up
+    host_up "$ns" || return 1
     ip -n $NS_R link add ra$k type veth peer name eth0 netns "$ns" || return 1
     ip -n $NS_R addr add 10.77.$k.254/24 dev ra$k
     ip -n $NS_R link set ra$k up
@@ -312,7 +322,7 @@ start() {
   printf '[bc]\nepochs = 1\n' > "$RUN/bc1.toml"
   local listen url k ns maddr
   case $SCEN in
-    a) ip netns add $NS_L && ip -n $NS_L link set lo up || return 1
+    a) host_up $NS_L || return 1
        listen=127.0.0.1:50051; url=https://127.0.0.1:50051 ;;
     v) net_up 0 0 || return 1; listen=10.77.0.1:50051; url=https://10.77.0.1:50051 ;;
     *) net_up "$DELAY_MS" "$LOSS" || return 1; listen=10.77.0.1:50051; url=https://10.77.0.1:50051 ;;
