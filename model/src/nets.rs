@@ -508,15 +508,8 @@ impl<T: Real> MagailPolicy<T> {
     ) -> (T, Vec<T>) {
         use crate::params::ModuleExt;
         let trace = self.rebuild_global_traced(expert_obs, n_demos, window);
-        self.zero_grad();
-        let (means, cache) = self.forward(batch);
         let nf = T::c(batch.len().max(1) as f64);
-        let w = vec![-T::c(1.0) / nf; batch.len()];
-        let lp = crate::gaussian::log_prob(&means, &self.log_std.value, actions);
-        let (dmean, dls) =
-            crate::gaussian::log_prob_backward(&means, &self.log_std.value, actions, &w);
-        let dg = self.backward_with_global_grad(&cache, &dmean);
-        self.log_std.grad += dls;
+        let (lp, dg) = self.nll_grad_and_global_grad(batch, actions, nf);
         if let (Some(g), Some((tr, ec)), Some(dg)) =
             (self.global.as_mut(), trace.as_ref(), dg.as_ref())
         {
@@ -526,10 +519,28 @@ impl<T: Real> MagailPolicy<T> {
             self.enc.backward(ec, &de);
         }
 
-        (
-            -lp.iter().fold(T::c(0.0), |s, v| s + *v) / nf,
-            self.flat_grad(),
-        )
+        (-lp / nf, self.flat_grad())
+    }
+
+    /// Zeroes the gradients, then accumulates ∂(Σ NLL / `frames`)/∂θ over `batch` (M^G held
+    /// fixed) and returns Σ log π and dL/dM^G: the per-sequence half of the BC-through-build
+    /// losses.
+    fn nll_grad_and_global_grad(
+        &mut self,
+        batch: &SeqBatch<T>,
+        actions: &DMatrix<T>,
+        frames: T,
+    ) -> (T, Option<DMatrix<T>>) {
+        use crate::params::ModuleExt;
+        self.zero_grad();
+        let (means, cache) = self.forward(batch);
+        let w = vec![-T::c(1.0) / frames; batch.len()];
+        let lp = crate::gaussian::log_prob(&means, &self.log_std.value, actions);
+        let (dmean, dls) =
+            crate::gaussian::log_prob_backward(&means, &self.log_std.value, actions, &w);
+        let dg = self.backward_with_global_grad(&cache, &dmean);
+        self.log_std.grad += dls;
+        (lp.iter().fold(T::c(0.0), |s, v| s + *v), dg)
     }
 
     /// [`MagailPolicy::bc_nll_with_build`] over a minibatch given as `shards`, evaluated in
@@ -552,15 +563,7 @@ impl<T: Real> MagailPolicy<T> {
         let frames = shards.iter().map(|(b, _)| b.len()).sum::<usize>();
         let nf = T::c(frames.max(1) as f64);
         let parts = crate::policy::par_shards(self, shards, |q, (batch, actions)| {
-            q.zero_grad();
-            let (means, cache) = q.forward(batch);
-            let w = vec![-T::c(1.0) / nf; batch.len()];
-            let lp = crate::gaussian::log_prob(&means, &q.log_std.value, actions);
-            let (dmean, dls) =
-                crate::gaussian::log_prob_backward(&means, &q.log_std.value, actions, &w);
-            let dg = q.backward_with_global_grad(&cache, &dmean);
-            q.log_std.grad += dls;
-            let lp = lp.iter().fold(T::c(0.0), |s, v| s + *v);
+            let (lp, dg) = q.nll_grad_and_global_grad(batch, actions, nf);
             (lp, q.flat_grad(), dg)
         });
         let mut dg_total: Option<DMatrix<T>> = None;
