@@ -10,8 +10,6 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::*;
-use magail_proto::auth::ClientAuth;
-use magail_proto::v1::learner_client::LearnerClient;
 use magail_proto::v1::{self, Phase};
 use rcgen::{
     BasicConstraints, CertificateParams, CertifiedIssuer, DnType, IsCa, KeyPair, KeyUsagePurpose,
@@ -57,16 +55,18 @@ fn pki(dir: &Path) -> Pki {
 }
 
 async fn tls_client(url: &str, ca: &Path) -> Result<Client, String> {
-    let pem = std::fs::read(ca).unwrap();
-    let ch = magail_actor::client::learner_endpoint(url, Some(&pem))?
-        .connect_timeout(Duration::from_secs(5))
+    let opts = magail_client::ConnectOptions {
+        token: Some(TOKEN.into()),
+        connect_timeout: Some(Duration::from_secs(5)),
+        ..Default::default()
+    }
+    .with_ca_file(ca)
+    .map_err(|e| e.to_string())?;
+    magail_client::Learner::new(url, &opts)
+        .map_err(|e| e.to_string())?
         .connect()
         .await
-        .map_err(|e| format!("{e}: {:?}", std::error::Error::source(&e)))?;
-    Ok(LearnerClient::with_interceptor(
-        ch,
-        ClientAuth::new(Some(TOKEN)).unwrap(),
-    ))
+        .map_err(|e| e.to_string())
 }
 
 #[tokio::test(flavor = "current_thread")]
@@ -118,13 +118,16 @@ async fn tls_learner_serves_trusted_clients_only_and_enforces_evaluate_limits() 
     }
 
     // Plaintext to the TLS port fails; so does TLS trusting another CA.
-    let plain = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+    let plain_opts = magail_client::ConnectOptions {
+        token: Some(TOKEN.into()),
+        connect_timeout: Some(Duration::from_secs(5)),
+        ..Default::default()
+    };
+    let plain = magail_client::Learner::new(&format!("http://{addr}"), &plain_opts)
         .unwrap()
-        .connect_timeout(Duration::from_secs(5))
         .connect()
         .await;
-    if let Ok(ch) = plain {
-        let mut c = LearnerClient::with_interceptor(ch, ClientAuth::new(Some(TOKEN)).unwrap());
+    if let Ok(mut c) = plain {
         let r = tokio::time::timeout(Duration::from_secs(10), c.status(v1::StatusRequest {}))
             .await
             .expect("a plaintext call is answered or fails within 10 s");
@@ -138,11 +141,12 @@ async fn tls_learner_serves_trusted_clients_only_and_enforces_evaluate_limits() 
         }
     }
     // With the learner URL over http:// and a CA, the client refuses before connecting.
-    let e = magail_actor::client::learner_endpoint(
-        &format!("http://{addr}"),
-        Some(&std::fs::read(&pki.ca).unwrap()),
-    )
-    .unwrap_err();
+    let opts = magail_client::ConnectOptions::default()
+        .with_ca_file(&pki.ca)
+        .unwrap();
+    let e = magail_client::Learner::new(&format!("http://{addr}"), &opts)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("https://"), "{e}");
 
     // A trusting client: Status, then the Evaluate limits.

@@ -24,10 +24,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use magail_client::{ClientError, ConnectOptions, Learner, LearnerConnection};
 use magail_model::snapshot::Snapshot;
 use magail_model::{Policy, Rng};
-use magail_proto::auth::ClientAuth;
-use magail_proto::v1::learner_client::LearnerClient;
 use magail_proto::v1::{self, GoodbyeReason, snapshot_event};
 use magail_proto::{
     ACTION_DIM, Ending, INFO_DIM, OBS_CAMERA_TRUNK, OBS_FEATURES, SnapshotAssembler,
@@ -38,12 +37,10 @@ use prost::Message as _;
 use thiserror::Error;
 use tokio::sync::{Semaphore, mpsc, watch};
 use tokio_stream::StreamExt as _;
-use tonic::service::interceptor::InterceptedService;
-use tonic::transport::{Channel, Endpoint};
 use tracing::Instrument as _;
 
-use crate::metrics_http::Exposition;
 use crate::rollout::{Agent, RolloutError, RolloutOptions, Trajectory, rollout_parallel};
+use magail_metrics::Exposition;
 
 /// Longest pause after a QUEUE_FULL before trying again without a new snapshot.
 const FULL_PAUSE: Duration = Duration::from_secs(5);
@@ -89,7 +86,7 @@ where
     }
 }
 
-type Client = LearnerClient<InterceptedService<Channel, ClientAuth>>;
+type Client = LearnerConnection;
 
 #[derive(Debug, Error)]
 pub enum ActorError {
@@ -200,26 +197,14 @@ pub fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
 }
 
-/// The endpoint of `url`, with TLS trusting `tls_ca` (PEM) when given. Shared by the actor
-/// and `magail eval --remote`.
-pub fn learner_endpoint(url: &str, tls_ca: Option<&[u8]>) -> Result<Endpoint, String> {
-    let endpoint =
-        Endpoint::from_shared(url.to_string()).map_err(|e| format!("learner URL {url:?}: {e}"))?;
-    match tls_ca {
-        None => Ok(endpoint),
-        Some(ca) => {
-            if !url.starts_with("https://") {
-                return Err(format!(
-                    "with a TLS CA the learner URL must start with https:// (got {url:?})"
-                ));
-            }
-            endpoint
-                .tls_config(
-                    tonic::transport::ClientTlsConfig::new()
-                        .ca_certificate(tonic::transport::Certificate::from_pem(ca)),
-                )
-                .map_err(|e| format!("TLS configuration for {url}: {e}"))
-        }
+/// How the actor reaches its learner (the one client library's options).
+pub fn connect_options(opts: &ActorOptions) -> ConnectOptions {
+    ConnectOptions {
+        token: opts.auth_token.clone(),
+        tls_ca: opts.tls_ca.clone(),
+        connect_timeout: Some(Duration::from_secs(5)),
+        compress: opts.compress,
+        keep_alive: Some(Duration::from_secs(20)),
     }
 }
 
@@ -409,19 +394,8 @@ pub fn check_options(opts: &ActorOptions) -> Result<(), ActorError> {
     if opts.threads == 0 {
         return Err(ActorError::Options("threads must be at least 1".into()));
     }
-    ClientAuth::new(opts.auth_token.as_deref()).map_err(|e| ActorError::Options(e.to_string()))?;
-    let uri: tonic::codegen::http::Uri = opts
-        .learner
-        .parse()
-        .map_err(|e| ActorError::Options(format!("learner URL {:?}: {e}", opts.learner)))?;
-    if !matches!(uri.scheme_str(), Some("http" | "https")) || uri.host().is_none() {
-        return Err(ActorError::Options(format!(
-            "learner URL {:?} must look like http://HOST:PORT (or https://)",
-            opts.learner
-        )));
-    }
-    Endpoint::from_shared(opts.learner.clone())
-        .map_err(|e| ActorError::Options(format!("learner URL {:?}: {e}", opts.learner)))?;
+    Learner::new(&opts.learner, &connect_options(opts))
+        .map_err(|e| ActorError::Options(e.to_string()))?;
     Ok(())
 }
 
@@ -431,14 +405,8 @@ pub async fn run(
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<ActorExit, ActorError> {
     check_options(&opts)?;
-    let auth = ClientAuth::new(opts.auth_token.as_deref())
+    let learner = Learner::new(&opts.learner, &connect_options(&opts))
         .map_err(|e| ActorError::Options(e.to_string()))?;
-    let endpoint = learner_endpoint(&opts.learner, opts.tls_ca.as_deref())
-        .map_err(ActorError::Options)?
-        .connect_timeout(Duration::from_secs(5))
-        .tcp_nodelay(true)
-        .http2_keep_alive_interval(Duration::from_secs(20))
-        .keep_alive_timeout(Duration::from_secs(20));
     let instance = mix(opts.seed ^ u64::from(std::process::id()) ^ now_nanos());
     let mut rng = Rng::new(instance);
     let pool = rayon::ThreadPoolBuilder::new()
@@ -463,7 +431,7 @@ pub async fn run(
         }
         let joined_before = life.actor_id;
         let span = tracing::info_span!("session", actor = life.actor_id);
-        let result = session(&opts, &endpoint, &auth, &mut life, &metrics, &mut shutdown)
+        let result = session(&opts, &learner, &mut life, &metrics, &mut shutdown)
             .instrument(span)
             .await;
         metrics.connected.store(0, Ordering::Relaxed);
@@ -532,23 +500,18 @@ fn rpc(rpc: &'static str) -> impl FnOnce(tonic::Status) -> SessionError {
 /// successful Join (which resets the backoff).
 async fn session(
     opts: &ActorOptions,
-    endpoint: &Endpoint,
-    auth: &ClientAuth,
+    learner: &Learner,
     life: &mut Life,
     metrics: &Arc<ActorMetrics>,
     shutdown: &mut watch::Receiver<bool>,
 ) -> Result<ActorExit, (SessionError, bool)> {
-    let channel = endpoint
-        .connect()
-        .await
-        .map_err(|e| (SessionError::Connect(e.to_string()), false))?;
-    let mut client: Client =
-        LearnerClient::with_interceptor(channel, auth.clone()).max_decoding_message_size(4 << 20);
-    if opts.compress {
-        client = client
-            .send_compressed(tonic::codec::CompressionEncoding::Gzip)
-            .accept_compressed(tonic::codec::CompressionEncoding::Gzip);
-    }
+    let mut client: Client = learner.connect().await.map_err(|e| {
+        let reason = match e {
+            ClientError::Connect { reason, .. } => reason,
+            other => other.to_string(),
+        };
+        (SessionError::Connect(reason), false)
+    })?;
     let caps = v1::ActorCapabilities {
         num_envs: u32::try_from(opts.lockstep).unwrap_or(u32::MAX),
         obs_dim: N_FEATURES as u32,

@@ -305,7 +305,7 @@ fn bench_learner(
     Ok(LearnerReport {
         machine: machine(),
         threads,
-        f32_kernels: magail_learner::gemm32::kernel_name(),
+        f32_kernels: magail_kernels::gemm32::kernel_name(),
         works: out,
     })
 }

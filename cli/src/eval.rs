@@ -62,10 +62,16 @@ pub struct EvalArgs {
 
 /// `magail eval --remote`: the client of the learner's Evaluate RPC.
 fn run_remote(args: &EvalArgs, url: &str) -> Result<()> {
-    use magail_proto::auth::ClientAuth;
-    use magail_proto::v1::learner_client::LearnerClient;
     use magail_proto::v1::{EvaluateRequest, evaluate_request::Policy};
-    let auth = ClientAuth::new(args.auth_token.as_deref()).map_err(|e| anyhow!("{e}"))?;
+    let mut opts = magail_client::ConnectOptions {
+        token: args.auth_token.clone(),
+        connect_timeout: Some(std::time::Duration::from_secs(10)),
+        ..Default::default()
+    };
+    if let Some(ca) = &args.tls_ca {
+        opts = opts.with_ca_file(ca)?;
+    }
+    let learner = magail_client::Learner::new(url, &opts)?;
     let policy = match (&args.checkpoint, args.policy_version) {
         (Some(p), _) => Some(Policy::Checkpoint(p.display().to_string())),
         (None, Some(v)) => Some(Policy::Version(v)),
@@ -95,21 +101,7 @@ fn run_remote(args: &EvalArgs, url: &str) -> Result<()> {
         .build()
         .context("cannot start the async runtime")?;
     let response = rt.block_on(async {
-        let ca = match &args.tls_ca {
-            Some(p) => Some(
-                std::fs::read(p)
-                    .with_context(|| format!("cannot read the TLS CA {}", p.display()))?,
-            ),
-            None => None,
-        };
-        let endpoint = magail_actor::client::learner_endpoint(url, ca.as_deref())
-            .map_err(|e| anyhow!(e))?
-            .connect_timeout(std::time::Duration::from_secs(10));
-        let channel = endpoint
-            .connect()
-            .await
-            .with_context(|| format!("cannot reach the learner at {url}"))?;
-        let mut client = LearnerClient::with_interceptor(channel, auth);
+        let mut client = learner.connect().await?;
         client
             .evaluate(request)
             .await

@@ -11,7 +11,6 @@
 //! counter equals the clients' count of accepted acknowledgements.
 
 use anyhow::{Context, Result, anyhow, bail};
-use magail_proto::v1::learner_client::LearnerClient;
 use magail_proto::v1::{self, RejectReason};
 use magail_proto::{Ending, TrajectoryBuilder, TrajectoryHeader};
 use serde::Serialize;
@@ -167,11 +166,10 @@ fn template(join: &v1::JoinResponse) -> Result<v1::Trajectory> {
 /// One actor connection: join, stream until `stop`, then collect every outstanding ack.
 async fn client(
     k: usize,
-    channel: Channel,
+    mut c: magail_client::LearnerConnection,
     every: u64,
     stop: Arc<AtomicBool>,
 ) -> Result<ClientStats> {
-    let mut c = LearnerClient::new(channel);
     let join = c
         .join(v1::JoinRequest {
             actor_name: format!("load-{k}"),
@@ -537,12 +535,15 @@ async fn load(args: &LoadArgs, run_dir: &Path) -> Result<LoadReport> {
     }
     let (addr, metrics) = (addr.unwrap_or_default(), metrics.unwrap_or_default());
     tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
-    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
-        .connect_timeout(Duration::from_secs(5))
-        .connect()
-        .await
-        .with_context(|| format!("cannot reach the learner at {addr}"))?;
-    let mut status = LearnerClient::new(channel.clone());
+    let learner = magail_client::Learner::new(
+        &format!("http://{addr}"),
+        &magail_client::ConnectOptions {
+            connect_timeout: Some(Duration::from_secs(5)),
+            ..Default::default()
+        },
+    )?;
+    let channel = learner.open_channel().await?;
+    let mut status = learner.client(channel.clone());
     // Setup and BC pretraining come first (seconds for `tiny`, minutes for `quick`).
     let deadline = Instant::now() + Duration::from_secs(1800);
     let first = loop {
@@ -573,12 +574,9 @@ async fn load(args: &LoadArgs, run_dir: &Path) -> Result<LoadReport> {
     let mut tasks = Vec::with_capacity(args.clients);
     for k in 0..args.clients {
         // One HTTP/2 connection per client, as separate actor processes would have.
-        let ch = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
-            .connect_timeout(Duration::from_secs(5))
-            .connect_lazy();
         tasks.push(tokio::spawn(client(
             k,
-            ch,
+            learner.connect_lazy(),
             args.invalid_every,
             Arc::clone(&stop),
         )));

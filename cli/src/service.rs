@@ -10,8 +10,7 @@ use crate::args::{ConfigArgs, MethodArgs};
 use anyhow::{Context, Result, anyhow, bail};
 use indicatif::ProgressBar;
 use magail_actor::client::{self, ActorExit, ActorMetrics, ActorOptions};
-use magail_actor::metrics_http;
-use magail_learner::service::{self, ServiceOptions, ServiceOutcome};
+use magail_service::{self as service, ServiceOptions, ServiceOutcome};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::Stdio;
@@ -383,12 +382,12 @@ pub fn actor(args: ActorArgs) -> Result<()> {
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let (mstop_tx, mut mstop_rx) = tokio::sync::watch::channel(false);
         if let Some(addr) = args.metrics_addr {
-            let (listener, bound) = metrics_http::bind(addr)
+            let (listener, bound) = magail_metrics::bind(addr)
                 .await
                 .with_context(|| format!("cannot listen on {addr} for metrics"))?;
             say(&format!("metrics on http://{bound}/metrics"));
             let m = Arc::clone(&metrics);
-            tokio::spawn(metrics_http::serve(
+            tokio::spawn(magail_metrics::serve(
                 listener,
                 Arc::new(move || m.render()),
                 async move {
@@ -708,23 +707,19 @@ async fn launch_async(
 
 /// Updates the progress bar from the learner's Status once a second.
 async fn poll_status(url: String, token: String, bar: ProgressBar) {
-    use magail_proto::auth::ClientAuth;
-    use magail_proto::v1::learner_client::LearnerClient;
-    let Ok(auth) = ClientAuth::new(Some(&token)) else {
-        return;
+    let opts = magail_client::ConnectOptions {
+        token: Some(token),
+        ..Default::default()
     };
-    let Ok(endpoint) = tonic::transport::Endpoint::from_shared(url) else {
+    // The progress display is best effort: a learner it cannot reach shows no numbers.
+    let Ok(learner) = magail_client::Learner::new(&url, &opts) else {
         return;
     };
     let mut client = None;
     loop {
         tokio::time::sleep(Duration::from_secs(1)).await;
         if client.is_none() {
-            client = endpoint
-                .connect()
-                .await
-                .ok()
-                .map(|ch| LearnerClient::with_interceptor(ch, auth.clone()));
+            client = learner.connect().await.ok();
         }
         let Some(c) = client.as_mut() else { continue };
         match c.status(magail_proto::v1::StatusRequest {}).await {

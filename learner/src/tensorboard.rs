@@ -53,13 +53,6 @@ impl From<TbError> for TrainError {
     }
 }
 
-/// The same for the learner service's training task.
-impl From<TbError> for crate::service::ServiceError {
-    fn from(e: TbError) -> crate::service::ServiceError {
-        crate::service::ServiceError::Train(e.into())
-    }
-}
-
 /// CRC-32C (Castagnoli, reflected polynomial 0x82F63B78), byte-wise table.
 const CRC32C_TABLE: [u32; 256] = {
     let mut t = [0u32; 256];

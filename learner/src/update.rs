@@ -255,8 +255,7 @@ impl Kernels {
         fvp_shards: &[bool],
     ) -> Box<dyn TrpoObjective + 'a> {
         if self == Kernels::F32
-            && let Some(eng) =
-                crate::mlp32::PolicyEngine::new(policy, batch, advantages, fvp_shards)
+            && let Some(eng) = crate::mlp32::policy_engine(policy, batch, advantages, fvp_shards)
         {
             return Box::new(eng);
         }
@@ -430,8 +429,9 @@ impl TrpoObjective for F64Objective<'_> {
 mod tests {
     use super::*;
     use crate::config::Precision;
-    use crate::mlp32::{PolicyEngine, ValueEngine};
+    use crate::mlp32::policy_engine;
     use magail_actor::Trajectory;
+    use magail_kernels::mlp32::ValueEngine;
     use magail_model::policy::surrogate_and_kl;
 
     #[test]
@@ -514,7 +514,7 @@ mod tests {
         let adv: Vec<f64> = (0..batch.frames()).map(|_| rng.normal()).collect();
         let fvp_shards = [true, false, true];
         let mut eng =
-            PolicyEngine::new(&state.policy, &batch, &adv, &fvp_shards).expect("an MLP policy");
+            policy_engine(&state.policy, &batch, &adv, &fvp_shards).expect("an MLP policy");
         let nf = batch.frames() as f64;
         let (mut s64, mut g64) = (0.0, vec![0.0; state.policy.num_params()]);
         let mut off = 0;

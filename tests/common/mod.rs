@@ -9,9 +9,7 @@ use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use magail_proto::auth::ClientAuth;
 use magail_proto::v1;
-use magail_proto::v1::learner_client::LearnerClient;
 use magail_proto::{Ending, TrajectoryBuilder, TrajectoryHeader};
 
 pub const TOKEN: &str = "e2e-token";
@@ -206,18 +204,19 @@ pub fn sample(text: &str, series: &str) -> f64 {
         .unwrap()
 }
 
-pub type Client = LearnerClient<
-    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, ClientAuth>,
->;
+pub type Client = magail_client::LearnerConnection;
 
 pub async fn client(addr: &str, token: Option<&str>) -> Client {
-    let ch = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
-        .unwrap()
-        .connect_timeout(Duration::from_secs(5))
+    let opts = magail_client::ConnectOptions {
+        token: token.map(str::to_string),
+        connect_timeout: Some(Duration::from_secs(5)),
+        ..Default::default()
+    };
+    magail_client::Learner::new(&format!("http://{addr}"), &opts)
+        .expect("a well-formed learner address")
         .connect()
         .await
-        .expect("connect to the learner");
-    LearnerClient::with_interceptor(ch, ClientAuth::new(token).unwrap())
+        .expect("connect to the learner")
 }
 
 pub fn episode(actor_id: u64, sequence: u64, version: u64, frames: usize) -> v1::Trajectory {

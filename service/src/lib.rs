@@ -46,7 +46,6 @@ use std::sync::atomic::{AtomicI32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use magail_actor::Trajectory;
-use magail_actor::metrics_http;
 use magail_model::snapshot::Snapshot;
 use magail_proto::auth::ServerAuth;
 use magail_proto::v1::learner_server::LearnerServer;
@@ -58,9 +57,9 @@ use magail_proto::{
 use thiserror::Error;
 use tokio::sync::watch;
 
-use crate::config::TrainConfig;
-use crate::gail::GailState;
-use crate::train::{
+use magail_learner::config::TrainConfig;
+use magail_learner::gail::GailState;
+use magail_learner::train::{
     Outcome, Progress, RolloutSource, Setup, TrainError, TrainOptions, TrainSummary,
     describe_iteration,
 };
@@ -316,7 +315,7 @@ pub async fn bind(cfg: TrainConfig, opts: ServiceOptions) -> Result<BoundLearner
     })?;
     let metrics = match opts.metrics_addr {
         Some(a) => Some(
-            metrics_http::bind(a)
+            magail_metrics::bind(a)
                 .await
                 .map_err(|source| ServiceError::Bind { addr: a, source })?,
         ),
@@ -466,7 +465,7 @@ impl BoundLearner {
             tracing::info!("metrics at http://{a}/metrics");
             let s = Arc::clone(&shared);
             let mut stop = stop_server_tx.subscribe();
-            tokio::spawn(metrics_http::serve(
+            tokio::spawn(magail_metrics::serve(
                 listener,
                 Arc::new(move || s.render_metrics()),
                 async move {
@@ -593,7 +592,7 @@ fn log_progress(shared: &Shared, p: Progress) {
     }
 }
 
-/// The training task: [`crate::train::run`] on a blocking thread of training's pool, with the
+/// The training task: [`magail_learner::train::run`] on a blocking thread of training's pool, with the
 /// remote actors as its rollout source. When `stop` turns true during setup, BC or the final
 /// evaluation, that work is abandoned (nothing new to checkpoint); during collection or an
 /// update the loop itself stops after the update in progress and writes a checkpoint.
@@ -617,7 +616,7 @@ async fn training(
     let sink = Arc::clone(&shared);
     let mut job = tokio::task::spawn_blocking(move || {
         pool.install(|| {
-            crate::train::run(cfg, &topts, &mut actors, &mut |p| log_progress(&sink, p))
+            magail_learner::train::run(cfg, &topts, &mut actors, &mut |p| log_progress(&sink, p))
         })
     });
     let joined = tokio::select! {
@@ -717,7 +716,8 @@ impl RolloutSource for RemoteActors {
         }
         if !self.serving
             && self.resume
-            && let Some(c) = crate::checkpoint::service_counters(&shared.run_dir, state.iteration)
+            && let Some(c) =
+                magail_learner::checkpoint::service_counters(&shared.run_dir, state.iteration)
         {
             shared.counters.continue_from(&c);
             tracing::info!(
@@ -795,7 +795,7 @@ impl RolloutSource for RemoteActors {
         *self.stop.borrow()
     }
 
-    fn counters(&self) -> Option<crate::checkpoint::ServiceCounters> {
+    fn counters(&self) -> Option<magail_learner::checkpoint::ServiceCounters> {
         Some(self.shared.counters.snapshot())
     }
 
@@ -854,7 +854,7 @@ mod tests {
 
     fn opts(listen: &str, token: Option<&str>, insecure: bool) -> ServiceOptions {
         let train = TrainOptions {
-            algo: crate::config::Algo::MaGail,
+            algo: magail_learner::config::Algo::MaGail,
             run_dir: PathBuf::from("unused"),
             demos: None,
             no_reward_aug: false,

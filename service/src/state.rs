@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicI32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use magail_actor::metrics_http::{Exposition, Histogram};
+use magail_metrics::{Exposition, Histogram};
 use magail_model::Policy;
 use magail_proto::v1::{self, Phase, RejectReason, SnapshotChunk};
 use magail_proto::{
@@ -18,9 +18,9 @@ use magail_proto::{
 use magail_sim::Track;
 use tokio::sync::{Notify, watch};
 
-use crate::checkpoint::ServiceCounters;
-use crate::config::TrainConfig;
-use crate::gail::IterationStats;
+use magail_learner::checkpoint::ServiceCounters;
+use magail_learner::config::TrainConfig;
+use magail_learner::gail::IterationStats;
 
 /// Locks a mutex, recovering the data if a panicking thread poisoned it (all state here stays
 /// consistent between statements).

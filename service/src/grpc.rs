@@ -23,7 +23,7 @@ use tracing::Instrument as _;
 
 use super::framing::{BodyEnd, FrameWatch};
 use super::state::{ActorEntry, Shared, StreamGuard, lock};
-use crate::eval::{evaluate_counted, score};
+use magail_learner::eval::{evaluate_counted, score};
 
 /// Acknowledgements buffered per trajectory stream before the handler stops reading (and
 /// HTTP/2 flow control pushes back on the actor).

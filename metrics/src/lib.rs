@@ -1,4 +1,4 @@
-//! A minimal `/metrics` endpoint in the Prometheus text exposition format (version 0.0.4),
+//! The `/metrics` endpoint in the Prometheus text exposition format (version 0.0.4),
 //! served by both the actor and the learner.
 //!
 //! Written by hand on a tokio `TcpListener` rather than pulled in as a crate: the format is a

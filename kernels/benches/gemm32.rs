@@ -3,7 +3,7 @@
 //! them) beside matrixmultiply on the same operands (`gemm_slices`), in one run.
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use magail_learner::gemm32;
+use magail_kernels::gemm32;
 use magail_model::linalg::{Tr, gemm_slices};
 use magail_model::rng::Rng;
 
