@@ -6,7 +6,7 @@
 //!   (each episode draws its action noise from its own generator).
 //! - Policies never see simulator internals: only the observation they were trained on.
 
-use magail_model::baselines::{MixtureRegression, StaticGaussian};
+use magail_model::baselines::FrameBaseline;
 use magail_model::config::ObsSpec;
 use magail_model::nets::Policy;
 use magail_model::{Real, Rng};
@@ -59,8 +59,8 @@ impl Trajectory {
 #[derive(Clone, Copy, Debug)]
 pub enum Agent<'a, T: Real> {
     Policy(&'a Policy<T>),
-    StaticGaussian(&'a StaticGaussian),
-    Mixture(&'a MixtureRegression),
+    /// A fitted non-neural baseline (SG, MR, …), acting on the current frame's features.
+    Baseline(&'a dyn FrameBaseline),
 }
 
 /// How to roll out.
@@ -302,23 +302,10 @@ pub fn rollout<T: Real>(
                     }
                     (a, lp)
                 }
-                (Agent::StaticGaussian(sg), _) => {
-                    let a = if opts.stochastic {
-                        sg.sample(&mut slot.rng)
-                    } else {
-                        sg.mean.clone()
-                    };
-                    ([a[0], a[1], a[2]], 0.0)
-                }
-                (Agent::Mixture(mr), _) => {
-                    let start = slot.traj.obs.len() - dim;
-                    let x: Vec<f64> = slot.traj.obs[start..].iter().map(|v| *v as f64).collect();
-                    let a = if opts.stochastic {
-                        mr.sample(&x, &mut slot.rng)
-                    } else {
-                        mr.predict_mean(&x)
-                    };
-                    ([a[0], a[1], a[2]], 0.0)
+                (Agent::Baseline(b), _) => {
+                    let features = &slot.traj.obs[slot.traj.obs.len() - dim..];
+                    let rng = opts.stochastic.then_some(&mut slot.rng);
+                    (b.act(features, rng), 0.0)
                 }
                 _ => ([0.0; 3], 0.0),
             };
@@ -514,9 +501,9 @@ mod tests {
             4,
             &[0.0, 0.1, -0.1, 0.0, 0.3, 0.3, 0.4, 0.2, 0.0, 0.0, 0.1, 0.0],
         );
-        let sg = StaticGaussian::fit(&actions, 1e-6).expect("fit");
+        let sg = magail_model::baselines::StaticGaussian::fit(&actions, 1e-6).expect("fit");
         let t = rollout(
-            Agent::<f64>::StaticGaussian(&sg),
+            Agent::<f64>::Baseline(&sg),
             &sim,
             &track,
             &[2, 3],

@@ -76,8 +76,8 @@ impl Method {
 /// and GAIL-GRU), then every camera method again on features, so the effect of the visual
 /// state shows row against row.
 pub const METHODS: [Method; 15] = [
-    Method::new("sg", "SG", Algo::Sg, (140, 86, 75)),
-    Method::new("mr", "MR", Algo::Mr, (127, 127, 127)),
+    Method::new("sg", "SG", Algo::SG, (140, 86, 75)),
+    Method::new("mr", "MR", Algo::MR, (127, 127, 127)),
     Method::new("gail-gru", "GAIL-GRU", Algo::GailGru, (31, 119, 180)),
     Method {
         camera: true,

@@ -731,7 +731,7 @@ mod tests {
             let cfg = m.config(&TrainConfig::preset("tiny").expect("tiny"), "tiny");
             assert_eq!(run_name(&opts, &cfg), m.variant);
             // The paper's assignment: SG, MR and GAIL-GRU only ever on features.
-            if matches!(m.algo, Algo::Sg | Algo::Mr | Algo::GailGru) {
+            if m.algo.baseline().is_some() || m.algo == Algo::GailGru {
                 assert!(!m.camera, "{}", m.variant);
             }
         }

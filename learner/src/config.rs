@@ -1,19 +1,19 @@
 //! Training configuration: one struct for every algorithm, with named presets.
 
 use crate::trpo::TrpoConfig;
+use magail_model::baselines::BaselineSpec;
 use magail_model::config::{ModelConfig, ObsSpec, PolicyKind};
 use magail_model::trunk::{AUX_FEATURES, TrunkSpec};
 use magail_sim::SimConfig;
 use serde::{Deserialize, Serialize};
 
-/// The algorithms of the paper's comparison.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
+/// The algorithms of the paper's comparison: the non-neural baselines of
+/// [`magail_model::baselines`]' registry, behavioural cloning and the three GAIL methods.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Algo {
-    /// Static Gaussian over actions (maximum likelihood).
-    Sg,
-    /// Mixture regression: GMM over [features; action], actions by GMR.
-    Mr,
+    /// A non-neural baseline fitted to the demonstrations (SG, MR, … — see
+    /// [`magail_model::baselines::BASELINES`]).
+    Baseline(&'static BaselineSpec),
     /// Behavioural cloning of an MLP Gaussian policy.
     Bc,
     /// GAIL with a GRU policy.
@@ -25,19 +25,23 @@ pub enum Algo {
 }
 
 impl Algo {
-    pub const ALL: [Algo; 6] = [
-        Algo::Sg,
-        Algo::Mr,
-        Algo::Bc,
-        Algo::GailGru,
-        Algo::InfoGail,
-        Algo::MaGail,
-    ];
+    /// Static Gaussian over actions (maximum likelihood).
+    pub const SG: Algo = Algo::Baseline(&magail_model::baselines::static_gaussian::SPEC);
+    /// Mixture regression: GMM over [features; action], actions by GMR.
+    pub const MR: Algo = Algo::Baseline(&magail_model::baselines::mixture::SPEC);
+
+    /// Every algorithm: the registered baselines, then the neural methods.
+    pub fn all() -> Vec<Algo> {
+        magail_model::baselines::BASELINES
+            .iter()
+            .map(|b| Algo::Baseline(b))
+            .chain([Algo::Bc, Algo::GailGru, Algo::InfoGail, Algo::MaGail])
+            .collect()
+    }
 
     pub fn name(self) -> &'static str {
         match self {
-            Algo::Sg => "sg",
-            Algo::Mr => "mr",
+            Algo::Baseline(b) => b.name,
             Algo::Bc => "bc",
             Algo::GailGru => "gail-gru",
             Algo::InfoGail => "info-gail",
@@ -49,9 +53,17 @@ impl Algo {
         matches!(self, Algo::GailGru | Algo::InfoGail | Algo::MaGail)
     }
 
+    /// The fitted baseline's registry entry, for a non-neural method.
+    pub fn baseline(self) -> Option<&'static BaselineSpec> {
+        match self {
+            Algo::Baseline(b) => Some(b),
+            _ => None,
+        }
+    }
+
     pub fn policy_kind(self) -> Option<PolicyKind> {
         match self {
-            Algo::Sg | Algo::Mr => None,
+            Algo::Baseline(_) => None,
             Algo::Bc | Algo::InfoGail => Some(PolicyKind::Mlp),
             Algo::GailGru => Some(PolicyKind::Gru),
             Algo::MaGail => Some(PolicyKind::Magail),
@@ -62,15 +74,28 @@ impl Algo {
 impl std::str::FromStr for Algo {
     type Err = String;
     fn from_str(s: &str) -> Result<Algo, String> {
-        Algo::ALL
-            .into_iter()
-            .find(|a| a.name() == s)
-            .ok_or_else(|| {
-                format!(
-                    "unknown algorithm {s:?}; expected one of {}",
-                    Algo::ALL.map(|a| a.name()).join(", ")
-                )
-            })
+        let all = Algo::all();
+        all.iter().copied().find(|a| a.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = all.iter().map(|a| a.name()).collect();
+            format!(
+                "unknown algorithm {s:?}; expected one of {}",
+                names.join(", ")
+            )
+        })
+    }
+}
+
+// By name, as configs and summaries have always spelled it ("sg", "gail-gru", …).
+impl Serialize for Algo {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
+}
+
+impl<'de> Deserialize<'de> for Algo {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Algo, D::Error> {
+        let name = String::deserialize(d)?;
+        name.parse().map_err(serde::de::Error::custom)
     }
 }
 

@@ -10,12 +10,12 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-/// Whatever a snapshot holds, ready to act: a neural policy, or the SG or MR baseline.
+/// Whatever a snapshot holds, ready to act: a neural policy, or one of the registered
+/// baselines.
 #[derive(Debug)]
 pub enum LoadedAgent {
     Policy(Box<magail_model::Policy<f64>>),
-    StaticGaussian(magail_model::baselines::StaticGaussian),
-    Mixture(Box<magail_model::baselines::MixtureRegression>),
+    Baseline(Box<dyn magail_model::baselines::FrameBaseline>),
 }
 
 impl LoadedAgent {
@@ -23,19 +23,16 @@ impl LoadedAgent {
     pub fn from_snapshot(
         snap: &magail_model::snapshot::Snapshot,
     ) -> Result<LoadedAgent, magail_model::snapshot::SnapshotError> {
-        use magail_model::snapshot::{KIND_MR, KIND_SG};
-        Ok(match snap.kind.as_str() {
-            KIND_SG => LoadedAgent::StaticGaussian(snap.load_static_gaussian()?),
-            KIND_MR => LoadedAgent::Mixture(Box::new(snap.load_mixture()?)),
-            _ => LoadedAgent::Policy(Box::new(snap.load_policy()?)),
+        Ok(match magail_model::baselines::load(snap) {
+            Some(baseline) => LoadedAgent::Baseline(baseline?),
+            None => LoadedAgent::Policy(Box::new(snap.load_policy()?)),
         })
     }
 
     pub fn agent(&self) -> Agent<'_, f64> {
         match self {
             LoadedAgent::Policy(p) => Agent::Policy(p),
-            LoadedAgent::StaticGaussian(sg) => Agent::StaticGaussian(sg),
-            LoadedAgent::Mixture(mr) => Agent::Mixture(mr),
+            LoadedAgent::Baseline(b) => Agent::Baseline(&**b),
         }
     }
 }
@@ -288,10 +285,10 @@ mod tests {
         let sg = StaticGaussian::fit(&acts, 1e-6).expect("fit");
         let policy = Policy::<f64>::new(&ModelConfig::tiny());
         let varies = |a: &[[f32; 3]]| a.iter().any(|x| x != &a[0]);
-        let sg_mean = actions_of(Agent::StaticGaussian(&sg), EvalActions::Mean);
+        let sg_mean = actions_of(Agent::Baseline(&sg), EvalActions::Mean);
         assert!(!varies(&sg_mean), "SG's mean action is one constant action");
         assert!(varies(&actions_of(
-            Agent::StaticGaussian(&sg),
+            Agent::Baseline(&sg),
             EvalActions::Sampled
         )));
         let mean = actions_of(Agent::Policy(&policy), EvalActions::Mean);

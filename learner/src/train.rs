@@ -20,7 +20,7 @@ use crate::eval::{
 use crate::gail::{GailState, IterationStats, gail_update, rollout_options, train_seeds};
 use magail_actor::{Agent, Trajectory, rollout_parallel};
 use magail_model::ModuleExt;
-use magail_model::baselines::{EmConfig, MixtureRegression, StaticGaussian};
+use magail_model::baselines::FitData;
 use magail_model::nets::Policy;
 use magail_model::normalizer::Normalizer;
 use magail_model::snapshot::Snapshot;
@@ -458,41 +458,20 @@ pub fn run(
     let name = variant_name(opts);
     let evaluate = |agent: Agent<'_, f64>| evaluate_on_held_out(&name, agent, &setup);
     let (bc, iterations, (eval, episodes)) = match opts.algo {
-        Algo::Sg => {
-            progress(Progress::Stage("fitting the static Gaussian"));
-            let sg =
-                StaticGaussian::fit(&data.all_actions(), 1e-6).map_err(|e| TrainError::Fit {
-                    what: "SG",
-                    why: e.to_string(),
-                })?;
-            save_snapshot(dir, &Snapshot::from_static_gaussian(&sg, &cfg.model, 0))?;
-            progress(Progress::Stage("evaluating"));
-            (None, 0, evaluate(Agent::StaticGaussian(&sg))?)
-        }
-        Algo::Mr => {
-            progress(Progress::Stage("fitting the mixture regression (EM)"));
-            // EM over the joint [features; action] on a thinned set of frames.
-            let (x, a) = (data.all_obs(), data.all_actions());
-            let stride = (x.ncols() / 8_000).max(1);
-            let keep: Vec<usize> = (0..x.ncols()).step_by(stride).collect();
-            let em = EmConfig {
-                components: 5,
-                max_iters: 60,
+        Algo::Baseline(spec) => {
+            progress(Progress::Stage(spec.fitting));
+            let fit = FitData {
+                obs: &data.all_obs(),
+                actions: &data.all_actions(),
                 seed: cfg.seed,
-                ..EmConfig::default()
             };
-            let mr = MixtureRegression::fit(
-                &crate::bc::select_columns(&x, &keep),
-                &crate::bc::select_columns(&a, &keep),
-                &em,
-            )
-            .map_err(|e| TrainError::Fit {
-                what: "MR",
+            let baseline = (spec.fit)(fit).map_err(|e| TrainError::Fit {
+                what: spec.name,
                 why: e.to_string(),
             })?;
-            save_snapshot(dir, &Snapshot::from_mixture(&mr, &cfg.model, 0))?;
+            save_snapshot(dir, &baseline.to_snapshot(&cfg.model, 0))?;
             progress(Progress::Stage("evaluating"));
-            (None, 0, evaluate(Agent::Mixture(&mr))?)
+            (None, 0, evaluate(Agent::Baseline(&*baseline))?)
         }
         algo if !algo.is_gail() => {
             let (policy, report) = pretrain(&setup, dir, progress)?;
@@ -804,9 +783,9 @@ mod tests {
     #[test]
     fn every_algorithm_and_ablation_trains_on_the_tiny_preset() {
         let base = tempfile::tempdir().expect("tmp");
-        let mut cases: Vec<TrainOptions> = Algo::ALL
-            .iter()
-            .map(|&a| opts(a, &base.path().join(a.name())))
+        let mut cases: Vec<TrainOptions> = Algo::all()
+            .into_iter()
+            .map(|a| opts(a, &base.path().join(a.name())))
             .collect();
         for (k, (ra, l, g)) in [
             (true, false, false),
@@ -1067,7 +1046,7 @@ mod tests {
             .expect("f32 snapshot");
         assert_eq!(actor.trunk().expect("actor trunk").spec, spec);
         // SG and MR have no policy to put a trunk in front of.
-        let e = setup(cfg, &opts(Algo::Sg, &base.path().join("sg")), &mut |_| {})
+        let e = setup(cfg, &opts(Algo::SG, &base.path().join("sg")), &mut |_| {})
             .expect_err("sg on camera");
         assert!(e.to_string().contains("features"), "{e}");
     }

@@ -12,7 +12,6 @@
 //! tensor (name, shape, bytes, in name order), so a flipped byte anywhere is detected: either
 //! the safetensors header no longer parses, or the CRC no longer matches.
 
-use crate::baselines::{Component, MixtureRegression, StaticGaussian};
 use crate::config::ModelConfig;
 use crate::nets::Policy;
 use crate::normalizer::Normalizer;
@@ -26,10 +25,6 @@ use thiserror::Error;
 
 /// `kind` of a policy snapshot.
 pub const KIND_POLICY: &str = "policy";
-/// `kind` of a Static Gaussian snapshot.
-pub const KIND_SG: &str = "static_gaussian";
-/// `kind` of a Mixture Regression snapshot.
-pub const KIND_MR: &str = "mixture_regression";
 
 /// Snapshot format written by this build.
 pub const FORMAT_VERSION: u32 = 1;
@@ -476,7 +471,8 @@ impl Snapshot {
         })
     }
 
-    fn take<T: Real>(
+    /// The tensor `name` as a matrix of exactly `expected` (rows, columns).
+    pub fn take<T: Real>(
         &self,
         name: &str,
         expected: (usize, usize),
@@ -523,7 +519,8 @@ impl Snapshot {
         Ok(())
     }
 
-    fn expect_kind(&self, kind: &str) -> Result<(), SnapshotError> {
+    /// Refuses a snapshot of another kind, naming both.
+    pub fn expect_kind(&self, kind: &str) -> Result<(), SnapshotError> {
         if self.kind != kind {
             return Err(SnapshotError::BadField {
                 field: "kind",
@@ -531,126 +528,6 @@ impl Snapshot {
             });
         }
         Ok(())
-    }
-
-    /// Snapshot a Static Gaussian baseline (`sg.mean`, `sg.cov`).
-    pub fn from_static_gaussian(sg: &StaticGaussian, config: &ModelConfig, version: u64) -> Self {
-        let mut tensors = BTreeMap::new();
-        tensors.insert(
-            "sg.mean".into(),
-            Tensor::from_matrix(&DMatrix::from_column_slice(
-                sg.mean.len(),
-                1,
-                sg.mean.as_slice(),
-            )),
-        );
-        tensors.insert("sg.cov".into(), Tensor::from_matrix(&sg.cov));
-        Snapshot {
-            kind: KIND_SG.into(),
-            version,
-            config: config.clone(),
-            extra: String::new(),
-            tensors,
-        }
-    }
-
-    /// Load a Static Gaussian baseline.
-    pub fn load_static_gaussian(&self) -> Result<StaticGaussian, SnapshotError> {
-        self.expect_kind(KIND_SG)?;
-        let d = self
-            .tensors
-            .get("sg.mean")
-            .map(|t| t.rows)
-            .ok_or_else(|| SnapshotError::MissingTensor("sg.mean".into()))?;
-        let mean = self.take::<f64>("sg.mean", (d, 1))?;
-        let cov = self.take::<f64>("sg.cov", (d, d))?;
-        Ok(StaticGaussian {
-            mean: mean.column(0).into_owned(),
-            cov,
-        })
-    }
-
-    /// Snapshot a Mixture Regression baseline (`mr.weights` K×1, `mr.means` d×K,
-    /// `mr.cov.<k>` d×d, `mr.norm.mean`, `mr.norm.std`; dx in `extra`).
-    pub fn from_mixture(mr: &MixtureRegression, config: &ModelConfig, version: u64) -> Self {
-        let mut tensors = BTreeMap::new();
-        let k = mr.comps.len();
-        let d = mr.dx + mr.da;
-        tensors.insert(
-            "mr.weights".into(),
-            Tensor::from_matrix(&DMatrix::from_iterator(
-                k,
-                1,
-                mr.comps.iter().map(|c| c.weight),
-            )),
-        );
-        tensors.insert(
-            "mr.means".into(),
-            Tensor::from_matrix(&DMatrix::from_fn(d, k, |i, j| mr.comps[j].mean[i])),
-        );
-        for (i, c) in mr.comps.iter().enumerate() {
-            tensors.insert(format!("mr.cov.{i}"), Tensor::from_matrix(&c.cov));
-        }
-        tensors.insert("mr.norm.mean".into(), Tensor::from_matrix(&mr.norm.mean));
-        tensors.insert("mr.norm.std".into(), Tensor::from_matrix(&mr.norm.std));
-        Snapshot {
-            kind: KIND_MR.into(),
-            version,
-            config: config.clone(),
-            extra: format!("{{\"dx\":{}}}", mr.dx),
-            tensors,
-        }
-    }
-
-    /// Load a Mixture Regression baseline.
-    pub fn load_mixture(&self) -> Result<MixtureRegression, SnapshotError> {
-        self.expect_kind(KIND_MR)?;
-        let extra: serde_json::Value =
-            serde_json::from_str(&self.extra).map_err(|e| SnapshotError::BadField {
-                field: "extra",
-                msg: e.to_string(),
-            })?;
-        let dx = extra
-            .get("dx")
-            .and_then(|v| v.as_u64())
-            .ok_or(SnapshotError::MissingField("extra.dx"))? as usize;
-        let k = self
-            .tensors
-            .get("mr.weights")
-            .map(|t| t.rows)
-            .ok_or_else(|| SnapshotError::MissingTensor("mr.weights".into()))?;
-        let d = self
-            .tensors
-            .get("mr.means")
-            .map(|t| t.rows)
-            .ok_or_else(|| SnapshotError::MissingTensor("mr.means".into()))?;
-        if dx >= d {
-            return Err(SnapshotError::BadField {
-                field: "extra",
-                msg: format!("dx = {dx} but the joint width is {d}"),
-            });
-        }
-        let w = self.take::<f64>("mr.weights", (k, 1))?;
-        let means = self.take::<f64>("mr.means", (d, k))?;
-        let mut comps = Vec::with_capacity(k);
-        for i in 0..k {
-            let cov = self.take::<f64>(&format!("mr.cov.{i}"), (d, d))?;
-            comps.push(Component {
-                weight: w[(i, 0)],
-                mean: means.column(i).into_owned(),
-                cov,
-            });
-        }
-        let norm = Normalizer {
-            mean: self.take("mr.norm.mean", (dx, 1))?,
-            std: self.take("mr.norm.std", (dx, 1))?,
-        };
-        MixtureRegression::from_parts(comps, dx, d - dx, norm).map_err(|e| {
-            SnapshotError::BadField {
-                field: "mr",
-                msg: e.to_string(),
-            }
-        })
     }
 
     /// Rebuild the policy: config → architecture, then parameters, normaliser, global memory.
@@ -986,47 +863,5 @@ mod tests {
         let q: Policy<f32> = Snapshot::from_policy(&p, 1).load_policy().expect("convert");
         assert_eq!(q.num_params(), p.num_params());
         assert!(Snapshot::from_bytes(b"not a snapshot at all").is_err());
-    }
-
-    #[test]
-    fn baselines_round_trip() {
-        let mut rng = Rng::new(9);
-        let x = DMatrix::from_fn(2, 400, |_, _| rng.normal());
-        let a = DMatrix::from_fn(3, 400, |i, j| x[(i % 2, j)] * 0.5 + 0.1 * rng.normal());
-        let cfg = ModelConfig::tiny();
-        let sg = crate::baselines::StaticGaussian::fit(&a, 1e-6).expect("sg");
-        let bytes = Snapshot::from_static_gaussian(&sg, &cfg, 3)
-            .to_bytes()
-            .expect("enc");
-        let back = Snapshot::from_bytes(&bytes)
-            .and_then(|s| s.load_static_gaussian())
-            .expect("dec");
-        assert_eq!(back, sg);
-        let mr = crate::baselines::MixtureRegression::fit(
-            &x,
-            &a,
-            &crate::baselines::EmConfig {
-                components: 3,
-                ..Default::default()
-            },
-        )
-        .expect("mr");
-        let snap = Snapshot::from_bytes(
-            &Snapshot::from_mixture(&mr, &cfg, 3)
-                .to_bytes()
-                .expect("enc"),
-        )
-        .expect("dec");
-        let back = snap.load_mixture().expect("load");
-        assert_eq!(back.comps, mr.comps);
-        assert_eq!(
-            back.predict_mean(&[0.3, -0.2]),
-            mr.predict_mean(&[0.3, -0.2])
-        );
-        // a baseline snapshot is not a policy
-        assert!(matches!(
-            snap.load_policy::<f64>(),
-            Err(SnapshotError::BadField { field: "kind", .. })
-        ));
     }
 }
