@@ -8,8 +8,8 @@ use std::path::PathBuf;
 /// The algorithm and its ablations.
 #[derive(Clone, Debug, clap::Args)]
 pub struct MethodArgs {
-    /// Algorithm: sg, mr, bc, gail-gru, info-gail, ma-gail (the learner and launch train the
-    /// GAIL variants only).
+    /// Algorithm: a registered baseline (sg, mr, …), bc, gail-gru, info-gail or ma-gail; an
+    /// unknown name lists every one (the learner and launch train the GAIL variants only).
     #[arg(long, default_value = "ma-gail", value_parser = parse_algo)]
     pub algo: Algo,
     /// Ablation: no memory-smoothness reward (λ0 = 0).

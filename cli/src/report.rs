@@ -721,7 +721,7 @@ mod tests {
         );
         let e = select(&["ma-gal".into()]).expect_err("unknown");
         assert!(e.to_string().contains("ma-gal") && e.to_string().contains("info-gail"));
-        assert_eq!(select(&[]).expect("all").len(), 15);
+        assert_eq!(select(&[]).expect("all").len(), METHODS.len());
     }
 
     #[test]
