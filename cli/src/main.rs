@@ -13,6 +13,7 @@ mod pipeline;
 mod report;
 mod seeds;
 mod service;
+mod tables;
 mod term;
 mod train;
 

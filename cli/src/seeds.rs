@@ -3,7 +3,7 @@
 //! own BC start, and the paper's closeness claims counted seed by seed.
 
 use crate::methods::MethodResult;
-use crate::report::{Better, Table, Tables};
+use crate::tables::{Better, Table, Tables};
 use anyhow::{Result, anyhow};
 use magail_learner::config::TrainConfig;
 use plotters::prelude::*;
@@ -36,9 +36,9 @@ fn with_bc_starts(table: &Table, results: &[MethodResult], kl: bool) -> Table {
             .and_then(|r| r.bc_start.as_ref());
         if let Some(s) = start {
             let v = if kl {
-                crate::report::kl_row(&s.kl)
+                crate::tables::kl_row(&s.kl)
             } else {
-                crate::report::emergent_row(&s.emergent)
+                crate::tables::emergent_row(&s.emergent)
             };
             rows.push((format!("{label}{BC_START}"), v));
         }

@@ -8,6 +8,7 @@
 //! the gRPC learner that trains with remote actors; [`tensorboard`] writes the per-iteration
 //! figures as TensorBoard event files.
 
+pub mod backend;
 pub mod batch;
 pub mod bc;
 pub mod bench;
@@ -22,6 +23,7 @@ pub mod gae;
 pub mod gail;
 pub mod mlp32;
 pub mod rewards;
+pub mod state;
 pub mod tensorboard;
 pub mod train;
 pub mod trpo;

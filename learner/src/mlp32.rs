@@ -1,10 +1,10 @@
 //! The f32 backend of [`crate::update::policy_update`] for MLP policies: the kernels crate's
-//! engines ([`magail_kernels::mlp32`]) behind the update's [`ValueFit`] and [`TrpoObjective`],
+//! engines ([`magail_kernels::mlp32`]) behind the backend traits [`ValueFit`] and [`TrpoObjective`],
 //! so the update itself (GAE, the value-fit schedule, CG, the line search) is the one every
 //! precision shares.
 
+use crate::backend::{TrpoObjective, ValueFit};
 use crate::batch::PolicyBatch;
-use crate::update::{TrpoObjective, ValueFit};
 use magail_kernels::mlp32::{PolicyEngine, ValueEngine};
 use magail_model::nets::{Policy, ValueNet};
 use magail_model::params::Module;

@@ -16,8 +16,8 @@
 //! Wall times are the only non-deterministic content; `metrics.jsonl` stays the record of a
 //! run, the event file is a view of it.
 
+use crate::error::TrainError;
 use crate::gail::IterationStats;
-use crate::train::TrainError;
 use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
