@@ -184,9 +184,9 @@ fn bench_model(
             cfg.global_slots = k;
         }
         let runs: Vec<_> = (0..repeats.max(1))
-            .map(|_| magail_model::bench::bench_policy_step(&cfg, batch.max(1), iters.max(1)))
+            .map(|_| magail_bench::model::bench_policy_step(&cfg, batch.max(1), iters.max(1)))
             .collect();
-        let fig = |n: &str, u: &str, f: &dyn Fn(&magail_model::bench::BenchReport) -> f64| {
+        let fig = |n: &str, u: &str, f: &dyn Fn(&magail_bench::model::BenchReport) -> f64| {
             Figure::from_samples(n, u, runs.iter().map(f).collect())
         };
         let first = &runs[0];
@@ -250,7 +250,7 @@ fn bench_learner(
     threads: usize,
     precision: &str,
 ) -> Result<LearnerReport> {
-    use magail_learner::bench::{LearnerBench, LearnerWork, with_threads};
+    use magail_bench::learner::{LearnerBench, LearnerWork, with_threads};
     use magail_learner::config::Precision;
     if samples == 0 || repeats == 0 || threads == 0 {
         anyhow::bail!("--samples, --repeats and --threads must be positive");
@@ -277,7 +277,7 @@ fn bench_learner(
             (0..repeats).map(|_| bench.time_once()).collect::<Vec<_>>()
         })
         .map_err(anyhow::Error::msg)?;
-        let fig = |n: &str, u: &str, f: &dyn Fn(&magail_learner::bench::LearnerTiming) -> f64| {
+        let fig = |n: &str, u: &str, f: &dyn Fn(&magail_bench::learner::LearnerTiming) -> f64| {
             Figure::from_samples(n, u, runs.iter().map(f).collect())
         };
         let n = bench.samples() as f64;
@@ -342,7 +342,7 @@ fn bench_bc(
     threads: &[usize],
     repeats: usize,
 ) -> Result<BcBenchReport> {
-    use magail_learner::bench::{BcBench, with_threads};
+    use magail_bench::learner::{BcBench, with_threads};
     if demos < 2 || repeats == 0 || shards == 0 || threads.contains(&0) {
         anyhow::bail!("--demos must be at least 2 and --repeats, --shards, --threads positive");
     }

@@ -445,7 +445,7 @@ mod tests {
                     shards,
                     ..BcConfig::default()
                 };
-                let report = crate::bench::with_threads(threads, || {
+                let report = crate::fixtures::with_threads(threads, || {
                     behavioural_cloning(&mut policy, &data, &bc, 9, |_| {})
                 })
                 .expect("a pool");

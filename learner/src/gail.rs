@@ -413,8 +413,8 @@ mod tests {
         cfg = cfg.for_algo(crate::config::Algo::GailGru, false, false, false);
         let frames = cfg.sim.episode_frames;
         let dim = cfg.model.obs_dim();
-        let data = crate::bench::synthetic_expert_data(dim, 8, frames, 3);
-        let trajs = crate::bench::synthetic_trajectories(dim, 4 * frames, frames, 4);
+        let data = crate::fixtures::synthetic_expert_data(dim, 8, frames, 3);
+        let trajs = crate::fixtures::synthetic_trajectories(dim, 4 * frames, frames, 4);
         let policy = Policy::<f64>::new(&cfg.model);
         let start = GailState::new(policy, &cfg);
         let nll = |p: &mut Policy<f64>| {

@@ -11,7 +11,6 @@
 pub mod backend;
 pub mod batch;
 pub mod bc;
-pub mod bench;
 pub mod camera;
 pub mod cg;
 pub mod checkpoint;
@@ -19,6 +18,7 @@ pub mod config;
 pub mod data;
 pub mod error;
 pub mod eval;
+pub mod fixtures;
 pub mod gae;
 pub mod gail;
 pub mod mlp32;

@@ -108,8 +108,8 @@ mod tests {
     fn fisher_vector_products_are_symmetric_and_positive() {
         use crate::batch::PolicyBatch;
         use crate::gail::GailState;
-        let cfg = crate::bench::mlp_only_config();
-        let trajs = crate::bench::synthetic_trajectories(cfg.model.obs_dim(), 2_100, 300, 5);
+        let cfg = crate::fixtures::mlp_only_config();
+        let trajs = crate::fixtures::synthetic_trajectories(cfg.model.obs_dim(), 2_100, 300, 5);
         let state = GailState::new(Policy::new(&cfg.model), &cfg);
         let batch = PolicyBatch::new(&state.policy, &trajs, 2);
         let adv = vec![1.0; batch.frames()];

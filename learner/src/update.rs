@@ -471,8 +471,8 @@ mod tests {
 
     /// The MLP-only work on a small batch: 250-frame episodes, so shards of 2 episodes.
     fn mlp_case(samples: usize) -> (TrainConfig, GailState, Vec<Trajectory>) {
-        let cfg = crate::bench::mlp_only_config();
-        let trajs = crate::bench::synthetic_trajectories(cfg.model.obs_dim(), samples, 250, 11);
+        let cfg = crate::fixtures::mlp_only_config();
+        let trajs = crate::fixtures::synthetic_trajectories(cfg.model.obs_dim(), samples, 250, 11);
         let state = GailState::new(Policy::new(&cfg.model), &cfg);
         (cfg, state, trajs)
     }
@@ -628,17 +628,17 @@ mod tests {
         );
         let (again, _, _) = run(&cfg);
         assert_eq!(again.policy.flat_params(), s32.policy.flat_params());
-        let (two, _, _) = crate::bench::with_threads(2, || run(&cfg)).expect("pool");
+        let (two, _, _) = crate::fixtures::with_threads(2, || run(&cfg)).expect("pool");
         assert!(rel(&delta(&two, &policy), &d32) < 1e-4);
     }
     /// The policy half on its own: with reward = the sampled steering action and no
     /// discounting, the TRPO step moves the mean steering up, inside the trust region.
     #[test]
     fn policy_update_follows_the_rewards_within_the_trust_region() {
-        let mut cfg = crate::bench::mlp_only_config();
+        let mut cfg = crate::fixtures::mlp_only_config();
         cfg.gail.gamma = 0.0;
         cfg.gail.gae_lambda = 0.0;
-        let trajs = crate::bench::synthetic_trajectories(cfg.model.obs_dim(), 1_000, 250, 4);
+        let trajs = crate::fixtures::synthetic_trajectories(cfg.model.obs_dim(), 1_000, 250, 4);
         let mut state = GailState::new(Policy::new(&cfg.model), &cfg);
         let batch = PolicyBatch::new(&state.policy, &trajs, 2);
         assert_eq!((batch.frames(), batch.shards()), (1_000, 2));
@@ -681,8 +681,8 @@ mod tests {
     #[test]
     #[should_panic(expected = "one reward per frame")]
     fn policy_update_rejects_a_reward_vector_of_the_wrong_length() {
-        let cfg = crate::bench::mlp_only_config();
-        let trajs = crate::bench::synthetic_trajectories(cfg.model.obs_dim(), 20, 10, 4);
+        let cfg = crate::fixtures::mlp_only_config();
+        let trajs = crate::fixtures::synthetic_trajectories(cfg.model.obs_dim(), 20, 10, 4);
         let mut state = GailState::new(Policy::new(&cfg.model), &cfg);
         let batch = PolicyBatch::new(&state.policy, &trajs, 2);
         policy_update(&mut state, &cfg, &batch, &[0.0; 19]);

@@ -24,7 +24,6 @@
 pub mod act;
 pub mod attention;
 pub mod baselines;
-pub mod bench;
 pub mod config;
 pub mod conv;
 pub mod gaussian;

@@ -2,12 +2,12 @@
 //! and the global-memory read rate against a plain gemm of the same shape, measured in the
 //! same run.
 
-use crate::attention::{FusedScratch, attend_shared_fused};
-use crate::config::ModelConfig;
-use crate::linalg::{Tr, gemm};
-use crate::nets::Policy;
-use crate::params::ModuleExt;
-use crate::rng::Rng;
+use magail_model::attention::{FusedScratch, attend_shared_fused};
+use magail_model::config::ModelConfig;
+use magail_model::linalg::{Tr, gemm};
+use magail_model::nets::Policy;
+use magail_model::params::ModuleExt;
+use magail_model::rng::Rng;
 use nalgebra::DMatrix;
 use std::fmt;
 use std::time::Instant;
@@ -178,7 +178,7 @@ impl fmt::Display for TrainBenchReport {
 /// Time one BC gradient and one Fisher-vector product of the config's policy in f64 over
 /// `episodes` episodes of `steps` frames (random data), single-threaded.
 pub fn bench_train_step(cfg: &ModelConfig, episodes: usize, steps: usize) -> TrainBenchReport {
-    use crate::policy::{GaussianPolicy, SeqBatch, bc_nll, fisher_vector_product};
+    use magail_model::policy::{GaussianPolicy, SeqBatch, bc_nll, fisher_vector_product};
     let mut p = Policy::<f64>::new(cfg);
     let mut rng = Rng::new(cfg.seed ^ 0x7EA1);
     let n = episodes.max(1) * steps.max(1);

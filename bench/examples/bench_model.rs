@@ -1,5 +1,5 @@
 //! `cargo run --release -p magail-model --example bench_model [preset] [batch] [iters]`
-use magail_model::bench::bench_policy_step;
+use magail_bench::model::bench_policy_step;
 use magail_model::config::ModelConfig;
 
 fn main() {
@@ -15,11 +15,11 @@ fn main() {
             Some(cfg) => {
                 println!("{}", bench_policy_step(&cfg, batch, iters));
                 if std::env::var_os("BENCH_TRAIN").is_some() {
-                    println!("{}", magail_model::bench::bench_train_step(&cfg, 4, 500));
+                    println!("{}", magail_bench::model::bench_train_step(&cfg, 4, 500));
                     let demos = (cfg.global_slots / 500).max(1);
                     println!(
                         "global memory build ({demos} demos, f64): {:.2} s",
-                        magail_model::bench::bench_global_build(&cfg, demos)
+                        magail_bench::model::bench_global_build(&cfg, demos)
                     );
                 }
             }

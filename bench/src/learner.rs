@@ -1,24 +1,26 @@
-//! Benchmark support for `magail bench learner`: one learner iteration on a fixed, seeded
-//! synthetic batch, timed in the same run as one forward+backward pass of the policy over the
-//! same batch. The iteration runs the training code itself ([`gail_update`], or
+//! `magail bench learner` and `magail bench bc`: one learner iteration, or one BC epoch, on a
+//! fixed seeded batch, timed in the same run as one forward+backward pass of the policy over
+//! the same batch. The iteration runs the training code itself ([`gail_update`], or
 //! [`PolicyBatch::new`] + [`policy_update`] for the MLP-only work); only the data is made up.
 
-use crate::batch::PolicyBatch;
-use crate::bc::behavioural_cloning;
-use crate::config::{Algo, Precision, TrainConfig};
-use crate::data::{ExpertData, ExpertEpisode};
-use crate::gail::{GailState, gail_update};
-use crate::trpo::TrpoStats;
-use crate::update::policy_update;
 use magail_actor::Trajectory;
+use magail_learner::batch::PolicyBatch;
+use magail_learner::bc::behavioural_cloning;
+use magail_learner::config::{Algo, Precision, TrainConfig};
+use magail_learner::data::ExpertData;
+use magail_learner::fixtures::{
+    magail_quick_config, mlp_only_config, synthetic_expert_data, synthetic_trajectories,
+};
+use magail_learner::gail::{GailState, gail_update};
+use magail_learner::trpo::TrpoStats;
+use magail_learner::update::policy_update;
 use magail_model::Rng;
-use magail_model::config::{FEATURES_DIM, ModelConfig, ObsSpec, PolicyKind};
-use magail_model::layers::Act;
+use magail_model::config::PolicyKind;
 use magail_model::nets::Policy;
 use magail_model::params::ModuleExt;
-use magail_sim::FrameInfo;
-use nalgebra::DMatrix;
 use std::time::Instant;
+
+pub use magail_learner::fixtures::with_threads;
 
 /// Which iteration to time.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -40,92 +42,6 @@ impl LearnerWork {
             LearnerWork::MagailQuick => "ma-gail-quick",
         }
     }
-}
-
-/// The configuration of the MLP-only work (see [`LearnerWork::MlpOnly`]).
-pub fn mlp_only_config() -> TrainConfig {
-    let mut cfg =
-        TrainConfig::preset("quick")
-            .unwrap_or_default()
-            .for_algo(Algo::Bc, false, false, false);
-    cfg.model = ModelConfig {
-        name: "mlp-64x64".into(),
-        kind: PolicyKind::Mlp,
-        obs: ObsSpec::Features { dim: FEATURES_DIM },
-        enc_hidden: vec![64],
-        head_hidden: vec![64],
-        value_hidden: vec![64, 64],
-        act: Act::Tanh,
-        code_dim: 0,
-        ..ModelConfig::quick()
-    };
-    cfg.gail.value_epochs = 10;
-    // sb3's batch_size = n_steps: each of the 10 value updates is one full-batch step.
-    cfg.gail.value_batch = 0;
-    cfg.gail.fvp_fraction = 1.0;
-    cfg.gail.n_critic = 0;
-    cfg.trpo.cg_iters = 10;
-    cfg.trpo.damping = 0.1;
-    cfg.trpo.max_kl = 0.01;
-    cfg
-}
-
-/// The configuration of the MA-GAIL work: the `quick` preset as `magail train` uses it.
-pub fn magail_quick_config() -> TrainConfig {
-    TrainConfig::preset("quick")
-        .unwrap_or_default()
-        .for_algo(Algo::MaGail, false, false, false)
-}
-
-/// `samples` frames of made-up on-policy data as episodes of `episode_frames` frames (the
-/// last one shorter if needed): standard-normal observations, actions N(0, 0.6²), seeded.
-pub fn synthetic_trajectories(
-    obs_dim: usize,
-    samples: usize,
-    episode_frames: usize,
-    seed: u64,
-) -> Vec<Trajectory> {
-    let mut rng = Rng::new(seed);
-    let len = episode_frames.max(1);
-    let mut out = Vec::new();
-    let mut left = samples;
-    while left > 0 {
-        let frames = left.min(len);
-        left -= frames;
-        out.push(Trajectory {
-            seed: out.len() as u64,
-            version: 1,
-            obs: (0..frames * obs_dim).map(|_| rng.normal() as f32).collect(),
-            obs_dim,
-            actions: (0..frames * 3).map(|_| 0.6 * rng.normal() as f32).collect(),
-            logp: vec![0.0; frames],
-            info: vec![FrameInfo::default(); frames],
-            code: None,
-        });
-    }
-    out
-}
-
-/// `episodes` made-up expert episodes of `frames` frames (standard-normal observations,
-/// actions in the simulator's ranges), seeded.
-pub fn synthetic_expert_data(
-    obs_dim: usize,
-    episodes: usize,
-    frames: usize,
-    seed: u64,
-) -> ExpertData {
-    let mut rng = Rng::new(seed);
-    let episodes = (0..episodes)
-        .map(|i| ExpertEpisode {
-            obs: DMatrix::from_fn(obs_dim, frames, |_, _| rng.normal()),
-            actions: DMatrix::from_fn(3, frames, |k, _| {
-                let u = rng.uniform();
-                if k == 0 { 2.0 * u - 1.0 } else { u }
-            }),
-            style: i % 3,
-        })
-        .collect();
-    ExpertData { episodes }
 }
 
 /// Everything one timed iteration starts from; cloned afresh for every repeat so that every
@@ -172,7 +88,7 @@ impl LearnerBench {
     }
 
     /// The same work at another `[learner] precision` (f32 runs the MLP-only work through
-    /// [`crate::mlp32`]; MA-GAIL has no f32 path).
+    /// [`magail_learner::mlp32`]; MA-GAIL has no f32 path).
     pub fn with_precision(mut self, precision: Precision) -> LearnerBench {
         self.cfg.learner.precision = precision;
         self
@@ -196,7 +112,7 @@ impl LearnerBench {
         // The unit of the ratio, in the precision of the iteration.
         let t = Instant::now();
         let loglik = match self.cfg.learner.precision {
-            Precision::F32 => crate::mlp32::forward_backward(&state.policy, &batch)
+            Precision::F32 => magail_learner::mlp32::forward_backward(&state.policy, &batch)
                 .unwrap_or_else(|| batch.forward_backward(&state.policy)),
             Precision::F64 => batch.forward_backward(&state.policy),
         };
@@ -271,7 +187,7 @@ impl BcBench {
     /// rayon pool.
     pub fn time_epoch(&self, shards: usize) -> f64 {
         let mut policy = self.policy.clone();
-        let bc = crate::config::BcConfig {
+        let bc = magail_learner::config::BcConfig {
             shards,
             ..self.cfg.bc.clone()
         };
@@ -290,45 +206,16 @@ impl BcBench {
         let t = Instant::now();
         for chunk in idx.chunks(self.cfg.bc.batch_episodes.max(1)) {
             let codes = vec![0; chunk.len()];
-            let (sb, act) = crate::bc::episode_batch(&self.data, chunk, code_dim, &codes);
+            let (sb, act) = magail_learner::bc::episode_batch(&self.data, chunk, code_dim, &codes);
             std::hint::black_box(magail_model::policy::bc_nll(&mut policy, &sb, &act));
         }
         t.elapsed().as_secs_f64()
     }
 }
 
-/// Runs `f` on a rayon pool of `threads` threads (the learner's parallel work follows it).
-pub fn with_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> Result<R, String> {
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(threads.max(1))
-        .build()
-        .map(|pool| pool.install(f))
-        .map_err(|e| format!("cannot start a pool of {threads} threads: {e}"))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn synthetic_batches_have_the_requested_sizes_and_are_seeded() {
-        let t = synthetic_trajectories(5, 23, 10, 1);
-        assert_eq!(
-            t.iter().map(|x| x.frames()).collect::<Vec<_>>(),
-            [10, 10, 3]
-        );
-        assert!(t.iter().all(|x| x.obs.len() == 5 * x.frames()));
-        assert!(t.iter().all(|x| x.actions.len() == 3 * x.frames()));
-        assert_eq!(t, synthetic_trajectories(5, 23, 10, 1));
-        assert_ne!(t[0].obs, synthetic_trajectories(5, 23, 10, 2)[0].obs);
-        let d = synthetic_expert_data(5, 4, 7, 1);
-        assert_eq!(d.episodes.len(), 4);
-        assert!(d.episodes.iter().all(|e| e.obs.shape() == (5, 7)));
-        assert!(d.episodes.iter().all(|e| {
-            e.actions.row(0).iter().all(|a| (-1.0..=1.0).contains(a))
-                && e.actions.rows(1, 2).iter().all(|a| (0.0..=1.0).contains(a))
-        }));
-    }
 
     #[test]
     fn the_bc_epoch_bench_runs_the_real_epoch_at_the_presets_sizes() {
@@ -339,23 +226,6 @@ mod tests {
         assert!(bench.data.episodes.iter().all(|e| e.obs.ncols() == frames));
         assert!(bench.time_epoch(2) > 0.0 && bench.time_forward_backward() > 0.0);
         assert!(BcBench::new(Algo::MaGail, "huge", 6).is_err());
-    }
-
-    #[test]
-    fn mlp_only_work_matches_the_peer_configuration() {
-        let cfg = mlp_only_config();
-        let p = Policy::<f64>::new(&cfg.model);
-        // 73·64 + 64 + 64·64 + 64 + 64·3 + 3 weights and biases, + 3 log-std.
-        assert_eq!(p.num_params(), 73 * 64 + 64 + 64 * 64 + 64 + 64 * 3 + 3 + 3);
-        assert_eq!(cfg.model.value_hidden, [64, 64]);
-        assert_eq!(cfg.model.act, Act::Tanh);
-        assert_eq!((cfg.trpo.cg_iters, cfg.gail.value_epochs), (10, 10));
-        assert_eq!(
-            cfg.gail.value_batch, 0,
-            "full-batch value steps, as sb3 with batch_size = n_steps"
-        );
-        assert_eq!((cfg.trpo.damping, cfg.trpo.max_kl), (0.1, 0.01));
-        assert_eq!(cfg.gail.fvp_fraction, 1.0);
     }
 
     #[test]
