@@ -249,3 +249,33 @@ fn no_product_code_outside_the_registry_names_a_baseline() {
     }
     assert!(found.is_empty(), "{}", found.join("\n"));
 }
+
+#[test]
+fn the_learner_knows_nothing_of_grpc() {
+    // The training code is driven through its RolloutSource; transport lives in the service
+    // crate. A dependency on any of these would let gRPC types leak into the algorithms.
+    let manifest = std::fs::read_to_string(repo_root().join("learner/Cargo.toml"))
+        .expect("learner/Cargo.toml");
+    let deps: Vec<&str> = manifest
+        .lines()
+        .skip_while(|l| l.trim() != "[dependencies]")
+        .skip(1)
+        .take_while(|l| !l.starts_with("[dev-dependencies]"))
+        .filter_map(|l| l.split(['.', ' ', '=']).next())
+        .filter(|n| !n.is_empty() && !n.starts_with('#') && !n.starts_with('['))
+        .collect();
+    assert!(deps.contains(&"magail-model"), "parsed {deps:?}");
+    for banned in [
+        "tokio",
+        "tokio-stream",
+        "tonic",
+        "prost",
+        "magail-proto",
+        "magail-client",
+    ] {
+        assert!(
+            !deps.contains(&banned),
+            "the learner depends on {banned}: {deps:?}"
+        );
+    }
+}
