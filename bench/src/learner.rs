@@ -33,6 +33,8 @@ pub enum LearnerWork {
     /// A whole MA-GAIL iteration at the `quick` preset (`gail_update`): WGAN critic steps,
     /// rewards with the memory-smoothness term, value fit, CG and line search.
     MagailQuick,
+    /// The same for GAIL-GRU at the `quick` preset (no smoothness term).
+    GruQuick,
 }
 
 impl LearnerWork {
@@ -40,6 +42,7 @@ impl LearnerWork {
         match self {
             LearnerWork::MlpOnly => "mlp-only",
             LearnerWork::MagailQuick => "ma-gail-quick",
+            LearnerWork::GruQuick => "gail-gru-quick",
         }
     }
 }
@@ -64,6 +67,12 @@ impl LearnerBench {
         let cfg = match work {
             LearnerWork::MlpOnly => mlp_only_config(),
             LearnerWork::MagailQuick => magail_quick_config(),
+            LearnerWork::GruQuick => TrainConfig::preset("quick").unwrap_or_default().for_algo(
+                Algo::GailGru,
+                false,
+                false,
+                false,
+            ),
         };
         let frames = cfg.sim.episode_frames;
         let obs_dim = cfg.model.obs_dim();
@@ -113,6 +122,7 @@ impl LearnerBench {
         let t = Instant::now();
         let loglik = match self.cfg.learner.precision {
             Precision::F32 => magail_learner::mlp32::forward_backward(&state.policy, &batch)
+                .or_else(|| magail_learner::shards32::forward_backward(&state.policy, &batch))
                 .unwrap_or_else(|| batch.forward_backward(&state.policy)),
             Precision::F64 => batch.forward_backward(&state.policy),
         };
@@ -124,7 +134,7 @@ impl LearnerBench {
                 let batch = PolicyBatch::for_update(&state.policy, &self.trajs, &self.cfg);
                 policy_update(&mut state, &self.cfg, &batch, &self.rewards).trpo
             }
-            LearnerWork::MagailQuick => {
+            LearnerWork::MagailQuick | LearnerWork::GruQuick => {
                 gail_update(&mut state, &self.data, &self.cfg, &self.trajs).trpo
             }
         };

@@ -70,7 +70,7 @@ pub enum BenchCommand {
         /// Threads of the learner's rayon pool.
         #[arg(long, default_value_t = 1)]
         threads: usize,
-        /// `[learner] precision` of the MLP-only work: f64, f32 or both (MA-GAIL is f64 only).
+        /// `[learner] precision` of every work: f64, f32 or both.
         #[arg(long, default_value = "both")]
         precision: String,
         /// Also write the results as JSON.
@@ -255,20 +255,27 @@ fn bench_learner(
     if samples == 0 || repeats == 0 || threads == 0 {
         anyhow::bail!("--samples, --repeats and --threads must be positive");
     }
-    // The MLP-only work at both precisions (f32 is the `[learner] precision = "f32"` path);
-    // MA-GAIL has an f64 path only.
-    let mut works = match precision {
-        "both" => vec![
-            (LearnerWork::MlpOnly, Precision::F64),
-            (LearnerWork::MlpOnly, Precision::F32),
-        ],
-        "f64" => vec![(LearnerWork::MlpOnly, Precision::F64)],
-        "f32" => vec![(LearnerWork::MlpOnly, Precision::F32)],
+    // Every work at the requested precisions (f32 is the `[learner] precision = "f32"` path:
+    // the kernels crate's engines for the MLP, the model's passes at f32 for GRU and MA-GAIL).
+    let precisions = match precision {
+        "both" => vec![Precision::F64, Precision::F32],
+        "f64" => vec![Precision::F64],
+        "f32" => vec![Precision::F32],
         other => anyhow::bail!("--precision must be f64, f32 or both (got {other:?})"),
     };
-    if !mlp_only {
-        works.push((LearnerWork::MagailQuick, Precision::F64));
-    }
+    let kinds: &[LearnerWork] = if mlp_only {
+        &[LearnerWork::MlpOnly]
+    } else {
+        &[
+            LearnerWork::MlpOnly,
+            LearnerWork::MagailQuick,
+            LearnerWork::GruQuick,
+        ]
+    };
+    let works: Vec<(LearnerWork, Precision)> = kinds
+        .iter()
+        .flat_map(|&w| precisions.iter().map(move |&p| (w, p)))
+        .collect();
     let mut out = Vec::new();
     for (work, precision) in works {
         let bench = LearnerBench::new(work, samples).with_precision(precision);
@@ -597,15 +604,17 @@ fn print_learner(report: &LearnerReport) {
             );
         }
     }
-    let rate = |p: &str| {
+    let rate = |work: &str, p: &str| {
         report
             .works
             .iter()
-            .find(|w| w.work == "mlp-only" && w.precision == p)
+            .find(|w| w.work == work && w.precision == p)
             .map(|w| w.samples_per_sec.median)
     };
-    if let (Some(a), Some(b)) = (rate("f32"), rate("f64")) {
-        println!("  mlp-only samples/s f32 / f64 (same run): {:.2}", a / b);
+    for work in ["mlp-only", "ma-gail-quick", "gail-gru-quick"] {
+        if let (Some(a), Some(b)) = (rate(work, "f32"), rate(work, "f64")) {
+            println!("  {work} samples/s f32 / f64 (same run): {:.2}", a / b);
+        }
     }
 }
 

@@ -47,7 +47,7 @@ pub struct ReportArgs {
     /// (method, seed).
     #[arg(long, value_delimiter = ',')]
     pub seeds: Vec<u64>,
-    /// Methods to include, comma-separated (default: all fifteen). The paper's assignment of
+    /// Methods to include, comma-separated (default: all, fifteen today). The paper's assignment of
     /// inputs: sg, mr, gail-gru on features; bc-camera, info-gail-camera, ma-gail-camera and
     /// ma-gail-no-{local,global,ra}-camera on the camera; and every neural method also on
     /// features: bc, info-gail, ma-gail, ma-gail-no-local, ma-gail-no-global, ma-gail-no-ra.

@@ -370,8 +370,9 @@ pub enum Precision {
     /// Everything in f64 (the default; the reference numerics).
     #[default]
     F64,
-    /// The value fit and the policy's TRPO passes in f32 (MLP policies only; CG, Adam and
-    /// reductions stay f64): see `mlp32`.
+    /// The value fit and the policy's TRPO passes in f32 (CG, Adam, the line search and every
+    /// cross-shard sum stay f64): the kernels crate's engines for MLP policies (`mlp32`), the
+    /// model's generic passes at f32 for the GRU and MA-GAIL policies (`shards32`).
     F32,
 }
 
@@ -618,13 +619,6 @@ impl TrainConfig {
     /// Checks what only the resolved config (after [`TrainConfig::for_algo`]) can tell.
     pub fn validate_resolved(&self) -> Result<(), String> {
         self.validate()?;
-        if self.learner.precision == Precision::F32 && self.model.kind != PolicyKind::Mlp {
-            return Err(format!(
-                "learner.precision = \"f32\" is implemented for MLP policies only (info-gail); \
-                 this run's policy is {:?}",
-                self.model.kind
-            ));
-        }
         Ok(())
     }
 
@@ -746,7 +740,7 @@ mod tests {
     }
 
     #[test]
-    fn precision_defaults_to_f64_and_f32_needs_an_mlp_policy() {
+    fn precision_defaults_to_f64_and_f32_serves_every_policy() {
         let cfg = TrainConfig::preset("tiny").expect("preset");
         assert_eq!(cfg.learner.precision, Precision::F64);
         // A config written before the key existed still reads, as f64.
@@ -774,14 +768,9 @@ mod tests {
             serde_json::from_value::<LearnerConfig>(serde_json::json!({ "precision": "f16" }))
                 .is_err()
         );
-        let mlp = f32_cfg
-            .clone()
-            .for_algo(Algo::InfoGail, false, false, false);
-        assert_eq!(mlp.validate_resolved(), Ok(()));
-        let e = f32_cfg
-            .for_algo(Algo::MaGail, false, false, false)
-            .validate_resolved()
-            .expect_err("MA-GAIL has no f32 path");
-        assert!(e.contains("learner.precision"), "{e}");
+        for algo in [Algo::InfoGail, Algo::GailGru, Algo::MaGail] {
+            let resolved = f32_cfg.clone().for_algo(algo, false, false, false);
+            assert_eq!(resolved.validate_resolved(), Ok(()), "{}", algo.name());
+        }
     }
 }

@@ -7,7 +7,7 @@
 use crate::backend::{TrpoObjective, ValueFit};
 use crate::batch::{Group, PolicyBatch, f32_update};
 use crate::bc::select_columns;
-use crate::config::TrainConfig;
+use crate::config::{Precision, TrainConfig};
 use crate::data::shuffle;
 use crate::gae::{gae, standardise};
 use crate::state::GailState;
@@ -198,12 +198,17 @@ pub enum Kernels {
     F64,
     /// MLP policies: [`crate::mlp32`]'s f32 blocks with f64 accumulations.
     F32,
+    /// GRU and MA-GAIL policies: the model's passes at f32, shard by shard
+    /// ([`crate::shards32`]), with f64 sums and line search.
+    F32Shards,
 }
 
 impl Kernels {
     pub fn for_update(cfg: &TrainConfig, policy: &Policy<f64>) -> Kernels {
         if f32_update(cfg, policy) {
             Kernels::F32
+        } else if cfg.learner.precision == Precision::F32 {
+            Kernels::F32Shards
         } else {
             Kernels::F64
         }
@@ -218,7 +223,10 @@ impl Kernels {
             Kernels::F64 => Box::new(F64ValueFit {
                 states: &batch.states,
             }),
-            Kernels::F32 => Box::new(crate::mlp32::F32ValueFit::new(value, &batch.states)),
+            // The value net is an MLP over the critic's states whatever the policy.
+            Kernels::F32 | Kernels::F32Shards => {
+                Box::new(crate::mlp32::F32ValueFit::new(value, &batch.states))
+            }
         }
     }
 
@@ -233,6 +241,11 @@ impl Kernels {
             && let Some(eng) = crate::mlp32::policy_engine(policy, batch, advantages, fvp_shards)
         {
             return Box::new(eng);
+        }
+        if self == Kernels::F32Shards
+            && let Some(obj) = crate::shards32::Shards32::new(policy, batch, advantages, fvp_shards)
+        {
+            return Box::new(obj);
         }
         assert!(
             !batch.inputs_only,
@@ -403,7 +416,6 @@ impl TrpoObjective for F64Objective<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::Precision;
     use crate::mlp32::policy_engine;
     use magail_actor::Trajectory;
     use magail_kernels::mlp32::ValueEngine;
@@ -631,6 +643,77 @@ mod tests {
         let (two, _, _) = crate::fixtures::with_threads(2, || run(&cfg)).expect("pool");
         assert!(rel(&delta(&two, &policy), &d32) < 1e-4);
     }
+    /// The recurrent policies' f32 backend (`shards32`) against the f64 path on one seeded
+    /// batch: the same TRPO decisions (accepted, CG iterations, backtracks), the KL, the
+    /// value loss and both steps to 1e-3 relative, and the same bits on a rerun and with
+    /// two threads.
+    #[test]
+    fn the_recurrent_f32_update_matches_the_f64_update() {
+        use crate::config::Algo;
+        for algo in [Algo::GailGru, Algo::MaGail] {
+            let mut cfg = TrainConfig::preset("tiny")
+                .expect("tiny")
+                .for_algo(algo, false, false, false);
+            cfg.gail.fvp_fraction = 0.5;
+            let frames = cfg.sim.episode_frames;
+            let obs_dim = cfg.model.obs_dim();
+            let samples = 6 * frames;
+            let trajs = crate::fixtures::synthetic_trajectories(obs_dim, samples, frames, 5);
+            let mut policy = Policy::<f64>::new(&cfg.model);
+            if algo == Algo::MaGail && cfg.model.use_global {
+                let data = crate::fixtures::synthetic_expert_data(obs_dim, 6, frames, 8);
+                let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut Rng::new(3));
+                policy.rebuild_global(&gobs, n);
+            }
+            let start = GailState::new(policy, &cfg);
+            let mut rng = Rng::new(21);
+            let rewards: Vec<f64> = (0..samples).map(|_| rng.normal()).collect();
+            let run = |cfg: &TrainConfig| {
+                let mut s = start.clone();
+                let batch = PolicyBatch::for_update(&s.policy, &trajs, cfg);
+                let u = policy_update(&mut s, cfg, &batch, &rewards);
+                (s, u)
+            };
+            let (s64, u64) = run(&cfg);
+            cfg.learner.precision = Precision::F32;
+            assert_eq!(Kernels::for_update(&cfg, &start.policy), Kernels::F32Shards);
+            let (s32, u32) = run(&cfg);
+            let name = algo.name();
+            assert!(u64.trpo.accepted && u32.trpo.accepted, "{name}");
+            assert_eq!(u32.trpo.cg_iterations, u64.trpo.cg_iterations, "{name}");
+            assert_eq!(u32.trpo.backtracks, u64.trpo.backtracks, "{name}");
+            assert!(
+                (u32.trpo.kl - u64.trpo.kl).abs() < 1e-3 * u64.trpo.kl,
+                "{name}: KL {} vs {}",
+                u32.trpo.kl,
+                u64.trpo.kl
+            );
+            assert!((u32.value_loss - u64.value_loss).abs() < 1e-4 * u64.value_loss);
+            let delta = |s: &GailState| {
+                s.policy
+                    .flat_params()
+                    .iter()
+                    .zip(start.policy.flat_params())
+                    .map(|(a, b)| a - b)
+                    .collect::<Vec<_>>()
+            };
+            let (d32, d64) = (delta(&s32), delta(&s64));
+            assert!(
+                rel(&d32, &d64) < 1e-3,
+                "{name}: policy step rel. error {}",
+                rel(&d32, &d64)
+            );
+            let (again, _) = run(&cfg);
+            assert_eq!(
+                again.policy.flat_params(),
+                s32.policy.flat_params(),
+                "{name}"
+            );
+            let (two, _) = crate::fixtures::with_threads(2, || run(&cfg)).expect("pool");
+            assert_eq!(two.policy.flat_params(), s32.policy.flat_params(), "{name}");
+        }
+    }
+
     /// The policy half on its own: with reward = the sampled steering action and no
     /// discounting, the TRPO step moves the mean steering up, inside the trust region.
     #[test]
