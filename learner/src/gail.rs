@@ -13,12 +13,13 @@ pub use crate::state::{GailState, critic_state_dim};
 use crate::trpo::TrpoStats;
 use crate::update::policy_update;
 use magail_actor::{RolloutOptions, Trajectory};
+use magail_model::Real;
 use magail_model::Rng;
 use magail_model::config::PolicyKind;
-use magail_model::nets::Critic;
+use magail_model::nets::{Critic, Policy};
 use magail_model::optim::{RmsProp, clip_weights};
 use magail_model::params::ModuleExt;
-use magail_model::policy::GaussianPolicy;
+use magail_model::policy::{GaussianPolicy, SeqBatch};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -232,29 +233,64 @@ pub fn gail_update(
 /// `gail.bc_steps` Adam steps of the BC loss on random minibatches of expert episodes (a fresh
 /// Adam at `gail.bc_lr`); log σ is left as TRPO set it. Returns the mean NLL of the steps.
 fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig) -> f64 {
-    let code_dim = state.policy.config().code_dim;
-    let act_dim = state.policy.act_dim();
-    let mut opt = magail_model::optim::Adam::new(state.policy.num_params(), cfg.gail.bc_lr);
+    let mut theta = state.policy.flat_params();
+    // Under `[learner] precision = "f32"` a recurrent policy's BC passes run at f32 too (Adam
+    // and θ stay f64); MLP policies keep the f64 passes.
+    let f32_passes = cfg.learner.precision == crate::config::Precision::F32
+        && !matches!(state.policy, Policy::Mlp(_));
+    let nll = match crate::shards32::policy_f32(&state.policy).filter(|_| f32_passes) {
+        Some(mut p32) => bc_steps(&mut p32, &mut theta, &mut state.rng, data, cfg),
+        None => bc_steps(&mut state.policy, &mut theta, &mut state.rng, data, cfg),
+    };
+    let _ = state.policy.set_flat_params(&theta);
+    nll
+}
+
+/// `gail.bc_steps` Adam steps of the BC loss on `theta` (f64), each gradient computed by
+/// `policy` (in its own precision) at the current θ; log σ is left alone.
+fn bc_steps<T: Real>(
+    policy: &mut Policy<T>,
+    theta: &mut [f64],
+    rng: &mut Rng,
+    data: &ExpertData,
+    cfg: &TrainConfig,
+) -> f64 {
+    let code_dim = policy.config().code_dim;
+    let act_dim = policy.act_dim();
+    let mut opt = magail_model::optim::Adam::new(theta.len(), cfg.gail.bc_lr);
     let per = cfg.bc.batch_episodes.clamp(1, data.episodes.len().max(1));
+    let cast = |m: &DMatrix<f64>| m.map(T::c);
     let mut total = 0.0;
     for _ in 0..cfg.gail.bc_steps {
         let mut idx: Vec<usize> = (0..data.episodes.len()).collect();
-        shuffle(&mut idx, &mut state.rng);
+        shuffle(&mut idx, rng);
         idx.truncate(per);
-        let codes = crate::bc::random_codes(idx.len(), code_dim, &mut state.rng);
+        let codes = crate::bc::random_codes(idx.len(), code_dim, rng);
         let shards = crate::bc::sharded(&idx, &codes, cfg.bc.shards, |e, c| {
             crate::bc::episode_batch(data, e, code_dim, c)
         });
-        let (nll, mut grad) = magail_model::policy::bc_nll_sharded(&mut state.policy, &shards);
+        let shards: Vec<(SeqBatch<T>, DMatrix<T>)> = shards
+            .iter()
+            .map(|(b, a)| {
+                let mut sb = SeqBatch::new(cast(&b.obs), b.steps, b.batch);
+                if let Some(code) = &b.code {
+                    sb = sb.with_code(cast(code));
+                }
+                (sb, cast(a))
+            })
+            .collect();
+        let (nll, grad) = magail_model::policy::bc_nll_sharded(policy, &shards);
+        let nll = nll.f();
         if !nll.is_finite() {
             continue;
         }
+        let mut grad: Vec<f64> = grad.iter().map(|g| g.f()).collect();
         let tail = grad.len() - act_dim;
         grad[tail..].iter_mut().for_each(|v| *v = 0.0);
         magail_model::optim::clip_grad_norm(&mut grad, cfg.bc.grad_clip);
-        let mut theta = state.policy.flat_params();
-        opt.step(&mut theta, &grad);
-        let _ = state.policy.set_flat_params(&theta);
+        opt.step(theta, &grad);
+        let at: Vec<T> = theta.iter().map(|&v| T::c(v)).collect();
+        let _ = policy.set_flat_params(&at);
         total += nll;
     }
     total / cfg.gail.bc_steps.max(1) as f64
@@ -446,6 +482,52 @@ mod tests {
                 .expect("json")
                 .contains("\"bc_nll\"")
         );
+    }
+
+    /// Under `precision = "f32"` a recurrent policy's BC steps run at f32: they lower the
+    /// expert NLL as much as the f64 steps do (to 1e-3) and move θ the same way (cosine of the
+    /// two steps > 0.99; Adam's early steps are sign-like, so entries whose gradient is near 0
+    /// may differ), and log σ stays untouched.
+    #[test]
+    fn f32_bc_steps_match_the_f64_steps() {
+        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+        cfg = cfg.for_algo(crate::config::Algo::GailGru, false, false, false);
+        cfg.gail.bc_steps = 5;
+        cfg.gail.bc_lr = 3e-3;
+        let frames = cfg.sim.episode_frames;
+        let dim = cfg.model.obs_dim();
+        let data = crate::fixtures::synthetic_expert_data(dim, 8, frames, 3);
+        let start = GailState::new(Policy::<f64>::new(&cfg.model), &cfg);
+        let run = |cfg: &TrainConfig| {
+            let mut s = start.clone();
+            let nll = bc_regularisation(&mut s, &data, cfg);
+            (s, nll)
+        };
+        let (s64, n64) = run(&cfg);
+        cfg.learner.precision = crate::config::Precision::F32;
+        let (s32, n32) = run(&cfg);
+        assert!(
+            (n32 - n64).abs() < 1e-3 * n64.abs().max(1.0),
+            "{n32} vs {n64}"
+        );
+        let step = |s: &GailState| {
+            s.policy
+                .flat_params()
+                .iter()
+                .zip(start.policy.flat_params())
+                .map(|(a, b)| a - b)
+                .collect::<Vec<f64>>()
+        };
+        let (a, b) = (step(&s32), step(&s64));
+        let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>();
+        let cos = dot(&a, &b) / (dot(&a, &a) * dot(&b, &b)).sqrt();
+        assert!(cos > 0.99, "cosine of the f32 and f64 BC steps {cos}");
+        assert_ne!(
+            s32.policy.flat_params(),
+            s64.policy.flat_params(),
+            "f32 passes ran"
+        );
+        assert_eq!(s32.policy.log_std(), start.policy.log_std());
     }
 
     #[test]

@@ -55,7 +55,7 @@ fn to_f64(m: &DMatrix<f32>) -> DMatrix<f64> {
 
 /// `policy` in f32: parameters, normaliser and global memory rounded once (the snapshot
 /// conversion acting already uses, so learner and actors round alike).
-fn policy_f32(policy: &Policy<f64>) -> Option<Policy<f32>> {
+pub(crate) fn policy_f32(policy: &Policy<f64>) -> Option<Policy<f32>> {
     Snapshot::from_policy(policy, 0).load_policy::<f32>().ok()
 }
 
