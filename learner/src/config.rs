@@ -158,8 +158,9 @@ pub struct GailConfig {
     /// split in `bc.shards`), log σ left to TRPO. A BC term that keeps the adversarial stage
     /// near the demonstrations (as in Jena et al. 2020, "Augmenting GAIL with BC"), here
     /// interleaved rather than added to the surrogate so TRPO's trust region is unchanged.
-    /// Default 10 at 3e-4 by the 5-seed evidence in RESULTS.md (MA-GAIL's off-road frames
-    /// 45.1 → 14.4 against the same BC starts); 0 gives the plain GAIL update.
+    /// Default 20 at 1e-3 by the 5-seed evidence in RESULTS.md (fresh MA-GAIL runs: off-road
+    /// frames 13.8 → 5.5, collisions 0.19 → 0.06 against 10 at 3e-4; 45.1 without the steps);
+    /// 0 gives the plain GAIL update.
     pub bc_steps: usize,
     /// Step size of those BC steps (a fresh Adam every iteration, so no optimiser state
     /// crosses a checkpoint).
@@ -223,8 +224,8 @@ impl Default for GailConfig {
             batch_episodes: 8,
             n_critic: 20,
             critic_warmup: 0,
-            bc_steps: 10,
-            bc_lr: 3e-4,
+            bc_steps: 20,
+            bc_lr: 1e-3,
             critic_actions: CriticActions::Executed,
             critic_lr: 5e-5,
             critic_batch: 512,
