@@ -158,13 +158,15 @@ pub struct GailConfig {
     /// split in `bc.shards`), log σ left to TRPO. A BC term that keeps the adversarial stage
     /// near the demonstrations (as in Jena et al. 2020, "Augmenting GAIL with BC"), here
     /// interleaved rather than added to the surrogate so TRPO's trust region is unchanged.
-    /// Default 20 at 1e-3 by the 5-seed evidence in RESULTS.md (fresh MA-GAIL runs: off-road
-    /// frames 13.8 → 5.5, collisions 0.19 → 0.06 against 10 at 3e-4; 45.1 without the steps);
+    /// Unset, each method takes its own default ([`GailConfig::bc_defaults`], applied by
+    /// [`TrainConfig::for_algo`]): chosen per method by the 5-seed evidence in RESULTS.md.
     /// 0 gives the plain GAIL update.
-    pub bc_steps: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bc_steps: Option<usize>,
     /// Step size of those BC steps (a fresh Adam every iteration, so no optimiser state
-    /// crosses a checkpoint).
-    pub bc_lr: f64,
+    /// crosses a checkpoint). Unset: the method's default, as `bc_steps`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bc_lr: Option<f64>,
     /// Which policy actions the critic compares with the experts' recorded commands.
     pub critic_actions: CriticActions,
     pub critic_lr: f64,
@@ -217,6 +219,29 @@ pub struct GailConfig {
     pub fvp_fraction: f64,
 }
 
+impl GailConfig {
+    /// Each method's BC steps per iteration and their step size, when the config sets none:
+    /// 20 at 1e-3 for MA-GAIL, 10 at 3e-4 for the others. Chosen over 5 seeds each
+    /// (RESULTS.md, session 9): the stronger setting took MA-GAIL from 13.8 to 5.5 off-road
+    /// frames per trajectory but InfoGAIL from 7.5 to 30.1 and GAIL-GRU from 5.7 to 15.0.
+    pub fn bc_defaults(algo: Algo) -> (usize, f64) {
+        match algo {
+            Algo::MaGail => (20, 1e-3),
+            _ => (10, 3e-4),
+        }
+    }
+
+    /// BC steps per iteration (unset: the non-MA-GAIL default; resolved configs always set it).
+    pub fn bc_steps(&self) -> usize {
+        self.bc_steps.unwrap_or(GailConfig::bc_defaults(Algo::Bc).0)
+    }
+
+    /// Step size of the BC steps (unset: as [`GailConfig::bc_steps`]).
+    pub fn bc_lr(&self) -> f64 {
+        self.bc_lr.unwrap_or(GailConfig::bc_defaults(Algo::Bc).1)
+    }
+}
+
 impl Default for GailConfig {
     fn default() -> Self {
         GailConfig {
@@ -224,8 +249,8 @@ impl Default for GailConfig {
             batch_episodes: 8,
             n_critic: 20,
             critic_warmup: 0,
-            bc_steps: 20,
-            bc_lr: 1e-3,
+            bc_steps: None,
+            bc_lr: None,
             critic_actions: CriticActions::Executed,
             critic_lr: 5e-5,
             critic_batch: 512,
@@ -595,6 +620,9 @@ impl TrainConfig {
         if algo != Algo::InfoGail {
             self.gail.lambda_info = 0.0;
         }
+        let (steps, lr) = GailConfig::bc_defaults(algo);
+        self.gail.bc_steps.get_or_insert(steps);
+        self.gail.bc_lr.get_or_insert(lr);
         self.model.use_local = !no_local;
         self.model.use_global = !no_global;
         if let (Some(cam), Some(_)) = (&self.camera, algo.policy_kind()) {
@@ -664,8 +692,10 @@ impl TrainConfig {
                 g.gamma, g.gae_lambda
             ));
         }
-        if g.bc_steps > 0 && !(g.bc_lr > 0.0 && g.bc_lr.is_finite()) {
-            return Err(format!("gail.bc_lr must be positive (got {})", g.bc_lr));
+        if let Some(lr) = g.bc_lr
+            && !(lr > 0.0 && lr.is_finite())
+        {
+            return Err(format!("gail.bc_lr must be positive (got {lr})"));
         }
         if !(g.exploration_scale > 0.0 && g.exploration_scale.is_finite()) {
             return Err(format!(
@@ -738,6 +768,38 @@ mod tests {
                 .expect("json")
                 .contains("hide_features")
         );
+    }
+
+    #[test]
+    fn bc_steps_default_per_method_and_an_explicit_setting_wins() {
+        let cfg = TrainConfig::preset("quick").expect("quick");
+        assert_eq!((cfg.gail.bc_steps, cfg.gail.bc_lr), (None, None));
+        let ma = cfg.clone().for_algo(Algo::MaGail, false, false, false);
+        assert_eq!((ma.gail.bc_steps, ma.gail.bc_lr), (Some(20), Some(1e-3)));
+        for algo in [Algo::GailGru, Algo::InfoGail] {
+            let r = cfg.clone().for_algo(algo, false, false, false);
+            assert_eq!(
+                (r.gail.bc_steps(), r.gail.bc_lr()),
+                (10, 3e-4),
+                "{}",
+                algo.name()
+            );
+        }
+        // A config's own value is kept, for every method; the resolved config records it.
+        let mut mine = cfg.clone();
+        mine.gail.bc_steps = Some(0);
+        let r = mine.for_algo(Algo::MaGail, false, false, false);
+        assert_eq!((r.gail.bc_steps(), r.gail.bc_lr()), (0, 1e-3));
+        let json = serde_json::to_value(&r).expect("json");
+        assert_eq!(json["gail"]["bc_steps"], 0);
+        // An unresolved config writes no key, and reads back unset.
+        let unresolved = serde_json::to_value(&cfg).expect("json");
+        assert!(unresolved["gail"].get("bc_steps").is_none());
+        let back: TrainConfig = serde_json::from_value(unresolved).expect("back");
+        assert_eq!(back.gail.bc_steps, None);
+        let mut bad = cfg;
+        bad.gail.bc_lr = Some(-1.0);
+        assert!(bad.validate().expect_err("negative").contains("gail.bc_lr"));
     }
 
     #[test]

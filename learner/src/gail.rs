@@ -209,7 +209,7 @@ pub fn gail_update(
     let update = policy_update(state, cfg, &batch, &rewards);
     stats.value_loss = update.value_loss;
     stats.trpo = update.trpo;
-    if g.bc_steps > 0 {
+    if g.bc_steps() > 0 {
         stats.bc_nll = Some(bc_regularisation(state, data, cfg));
     }
     stats.policy_seconds = t2.elapsed().as_secs_f64();
@@ -257,11 +257,11 @@ fn bc_steps<T: Real>(
 ) -> f64 {
     let code_dim = policy.config().code_dim;
     let act_dim = policy.act_dim();
-    let mut opt = magail_model::optim::Adam::new(theta.len(), cfg.gail.bc_lr);
+    let mut opt = magail_model::optim::Adam::new(theta.len(), cfg.gail.bc_lr());
     let per = cfg.bc.batch_episodes.clamp(1, data.episodes.len().max(1));
     let cast = |m: &DMatrix<f64>| m.map(T::c);
     let mut total = 0.0;
-    for _ in 0..cfg.gail.bc_steps {
+    for _ in 0..cfg.gail.bc_steps() {
         let mut idx: Vec<usize> = (0..data.episodes.len()).collect();
         shuffle(&mut idx, rng);
         idx.truncate(per);
@@ -293,7 +293,7 @@ fn bc_steps<T: Real>(
         let _ = policy.set_flat_params(&at);
         total += nll;
     }
-    total / cfg.gail.bc_steps.max(1) as f64
+    total / cfg.gail.bc_steps().max(1) as f64
 }
 
 /// `steps` RMSprop steps of the WGAN critic on random minibatches of policy and expert
@@ -459,10 +459,10 @@ mod tests {
             magail_model::policy::bc_nll(p, &sb, &act).0
         };
         let (mut plain, mut with_bc) = (start.clone(), start.clone());
-        cfg.gail.bc_steps = 0;
+        cfg.gail.bc_steps = Some(0);
         let a = gail_update(&mut plain, &data, &cfg, &trajs);
-        cfg.gail.bc_steps = 10;
-        cfg.gail.bc_lr = 3e-3;
+        cfg.gail.bc_steps = Some(10);
+        cfg.gail.bc_lr = Some(3e-3);
         let b = gail_update(&mut with_bc, &data, &cfg, &trajs);
         assert_eq!(a.trpo, b.trpo, "the same TRPO step");
         assert!(a.bc_nll.is_none() && b.bc_nll.is_some_and(f64::is_finite));
@@ -492,8 +492,8 @@ mod tests {
     fn f32_bc_steps_match_the_f64_steps() {
         let mut cfg = TrainConfig::preset("tiny").expect("tiny");
         cfg = cfg.for_algo(crate::config::Algo::GailGru, false, false, false);
-        cfg.gail.bc_steps = 5;
-        cfg.gail.bc_lr = 3e-3;
+        cfg.gail.bc_steps = Some(5);
+        cfg.gail.bc_lr = Some(3e-3);
         let frames = cfg.sim.episode_frames;
         let dim = cfg.model.obs_dim();
         let data = crate::fixtures::synthetic_expert_data(dim, 8, frames, 3);
