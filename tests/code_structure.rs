@@ -279,3 +279,29 @@ fn the_learner_knows_nothing_of_grpc() {
         );
     }
 }
+
+#[test]
+fn the_worked_example_adds_a_baseline_in_three_files_and_still_applies() {
+    // docs/examples/adding-a-baseline.patch is the ridge-regression baseline of ARCHITECTURE.md
+    // ("Adding a baseline"): its file, its registry line, its report row. If the registry's
+    // shape changes, the example must be redone rather than silently go stale.
+    let root = repo_root();
+    let patch = root.join("docs/examples/adding-a-baseline.patch");
+    let text = std::fs::read_to_string(&patch).expect("the worked example");
+    let files: Vec<&str> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("diff --git a/"))
+        .collect();
+    assert_eq!(files.len(), 3, "{files:?}");
+    let out = std::process::Command::new("git")
+        .args(["apply", "--check"])
+        .arg(&patch)
+        .current_dir(&root)
+        .output()
+        .expect("git runs (the tests need it to check the worked example)");
+    assert!(
+        out.status.success(),
+        "the worked example no longer applies:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

@@ -1,4 +1,4 @@
-"""The evaluation protocol of DESIGN.md §7, by the Rust code `magail eval` runs
+"""The evaluation protocol of docs/design.md §7, by the Rust code `magail eval` runs
 (`magail_sim::metrics::score`): KL(expert ‖ policy) of pooled per-frame speed, acceleration,
 turn rate, jerk and inverse TTC (100 bins, add-one prior), and emergent metrics per trajectory
 (lane changes, off-road frames, collisions, hard brakes, distance in km), averaged.
