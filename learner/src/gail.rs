@@ -269,16 +269,8 @@ fn bc_steps<T: Real>(
         let shards = crate::bc::sharded(&idx, &codes, cfg.bc.shards, |e, c| {
             crate::bc::episode_batch(data, e, code_dim, c)
         });
-        let shards: Vec<(SeqBatch<T>, DMatrix<T>)> = shards
-            .iter()
-            .map(|(b, a)| {
-                let mut sb = SeqBatch::new(cast(&b.obs), b.steps, b.batch);
-                if let Some(code) = &b.code {
-                    sb = sb.with_code(cast(code));
-                }
-                (sb, cast(a))
-            })
-            .collect();
+        let shards: Vec<(SeqBatch<T>, DMatrix<T>)> =
+            shards.iter().map(|(b, a)| (b.cast(), cast(a))).collect();
         let (nll, grad) = magail_model::policy::bc_nll_sharded(policy, &shards);
         let nll = nll.f();
         if !nll.is_finite() {

@@ -90,10 +90,7 @@ impl<'a> Shards32<'a> {
             .par_iter()
             .zip(plan.par_iter())
             .map(|(gr, &(offset, weight, fvp))| {
-                let mut sb = SeqBatch::new(to_f32(&gr.batch.obs), gr.batch.steps, gr.batch.batch);
-                if let Some(code) = &gr.batch.code {
-                    sb = sb.with_code(to_f32(code));
-                }
+                let sb: SeqBatch<f32> = gr.batch.cast();
                 let actions = to_f32(&gr.actions);
                 let (means, cache) = base.forward(&sb);
                 let old_logp = gaussian::log_prob(&means, base.log_std(), &actions);
@@ -230,10 +227,7 @@ pub fn forward_backward(policy: &Policy<f64>, batch: &PolicyBatch) -> Option<f64
         .par_iter()
         .map(|gr| {
             let mut p = base.clone();
-            let mut sb = SeqBatch::new(to_f32(&gr.batch.obs), gr.batch.steps, gr.batch.batch);
-            if let Some(code) = &gr.batch.code {
-                sb = sb.with_code(to_f32(code));
-            }
+            let sb: SeqBatch<f32> = gr.batch.cast();
             let w = vec![1.0 / n as f32; sb.len()];
             let (lp, _) = weighted_log_prob_grad(&mut p, &sb, &to_f32(&gr.actions), &w);
             lp.iter().map(|&v| f64::from(v)).sum::<f64>()

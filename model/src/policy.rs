@@ -42,6 +42,17 @@ impl<T: Real> SeqBatch<T> {
         }
     }
     /// Attach a per-sequence code.
+    /// The same batch in another precision (each value through `U::c` of its f64 value).
+    pub fn cast<U: Real>(&self) -> SeqBatch<U> {
+        let to = |m: &DMatrix<T>| m.map(|v| U::c(v.f()));
+        SeqBatch {
+            obs: to(&self.obs),
+            steps: self.steps,
+            batch: self.batch,
+            code: self.code.as_ref().map(to),
+        }
+    }
+
     pub fn with_code(mut self, code: DMatrix<T>) -> Self {
         self.code = Some(code);
         self
