@@ -193,16 +193,16 @@ impl BcBench {
         Ok(BcBench { cfg, policy, data })
     }
 
-    /// Seconds of one epoch with each minibatch split into `shards` parts, on the current
-    /// rayon pool.
-    pub fn time_epoch(&self, shards: usize) -> f64 {
+    /// Seconds of one epoch with each minibatch split into `shards` parts at `precision`, on
+    /// the current rayon pool.
+    pub fn time_epoch(&self, shards: usize, precision: Precision) -> f64 {
         let mut policy = self.policy.clone();
         let bc = magail_learner::config::BcConfig {
             shards,
             ..self.cfg.bc.clone()
         };
         let t = Instant::now();
-        let report = behavioural_cloning(&mut policy, &self.data, &bc, 1, |_| {});
+        let report = behavioural_cloning(&mut policy, &self.data, &bc, precision, 1, |_| {});
         std::hint::black_box(report);
         t.elapsed().as_secs_f64()
     }
@@ -234,7 +234,7 @@ mod tests {
         assert_eq!(bench.cfg.bc.epochs, 1);
         let frames = bench.cfg.sim.episode_frames;
         assert!(bench.data.episodes.iter().all(|e| e.obs.ncols() == frames));
-        assert!(bench.time_epoch(2) > 0.0 && bench.time_forward_backward() > 0.0);
+        assert!(bench.time_epoch(2, Precision::F32) > 0.0 && bench.time_forward_backward() > 0.0);
         assert!(BcBench::new(Algo::MaGail, "huge", 6).is_err());
     }
 

@@ -100,6 +100,10 @@ pub enum BenchCommand {
         /// Timed repeats per figure (the median is reported).
         #[arg(long, default_value_t = 3)]
         repeats: usize,
+        /// `[learner] precision` of the sharded runs: f64, f32 or both (f32 is measured for
+        /// recurrent policies only; MLP BC stays f64).
+        #[arg(long, default_value = "both")]
+        precision: String,
         /// Also write the results as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -257,12 +261,7 @@ fn bench_learner(
     }
     // Every work at the requested precisions (f32 is the `[learner] precision = "f32"` path:
     // the kernels crate's engines for the MLP, the model's passes at f32 for GRU and MA-GAIL).
-    let precisions = match precision {
-        "both" => vec![Precision::F64, Precision::F32],
-        "f64" => vec![Precision::F64],
-        "f32" => vec![Precision::F32],
-        other => anyhow::bail!("--precision must be f64, f32 or both (got {other:?})"),
-    };
+    let precisions = parse_precisions(precision)?;
     let kinds: &[LearnerWork] = if mlp_only {
         &[LearnerWork::MlpOnly]
     } else {
@@ -334,11 +333,23 @@ struct BcBenchReport {
 struct BcRun {
     threads: usize,
     shards: usize,
+    precision: &'static str,
     epoch_seconds: Figure,
     /// Median epoch time of (1 thread, 1 shard) / this run's, per repeat.
     speedup: Figure,
     /// Epoch / one forward+backward pass, per repeat.
     ratio: Figure,
+}
+
+/// `--precision`: f64, f32 or both.
+fn parse_precisions(precision: &str) -> Result<Vec<magail_learner::config::Precision>> {
+    use magail_learner::config::Precision;
+    Ok(match precision {
+        "both" => vec![Precision::F64, Precision::F32],
+        "f64" => vec![Precision::F64],
+        "f32" => vec![Precision::F32],
+        other => anyhow::bail!("--precision must be f64, f32 or both (got {other:?})"),
+    })
 }
 
 fn bench_bc(
@@ -348,11 +359,14 @@ fn bench_bc(
     shards: usize,
     threads: &[usize],
     repeats: usize,
+    precision: &str,
 ) -> Result<BcBenchReport> {
     use magail_bench::learner::{BcBench, with_threads};
+    use magail_learner::config::Precision;
     if demos < 2 || repeats == 0 || shards == 0 || threads.contains(&0) {
         anyhow::bail!("--demos must be at least 2 and --repeats, --shards, --threads positive");
     }
+    let precisions = parse_precisions(precision)?;
     let algo: magail_learner::config::Algo = algo.parse().map_err(anyhow::Error::msg)?;
     let bench = BcBench::new(algo, preset, demos).map_err(anyhow::Error::msg)?;
     let one = |threads: usize, f: &(dyn Fn() -> f64 + Sync)| -> Result<Vec<f64>> {
@@ -364,13 +378,15 @@ fn bench_bc(
     };
     let unit = one(1, &|| bench.time_forward_backward())?;
     let unit_median = Figure::from_samples("", "s", unit.clone()).median;
-    let mut configs = vec![(1, 1)];
-    configs.extend(threads.iter().map(|&t| (t, shards)));
+    let mut configs = vec![(1, 1, Precision::F64)];
+    for &t in threads {
+        configs.extend(precisions.iter().map(|&p| (t, shards, p)));
+    }
     configs.dedup();
     let mut runs = Vec::new();
     let mut base = f64::NAN;
-    for (t, s) in configs {
-        let secs = one(t, &|| bench.time_epoch(s))?;
+    for (t, s, p) in configs {
+        let secs = one(t, &|| bench.time_epoch(s, p))?;
         let median = Figure::from_samples("", "s", secs.clone()).median;
         if runs.is_empty() {
             base = median;
@@ -378,6 +394,7 @@ fn bench_bc(
         runs.push(BcRun {
             threads: t,
             shards: s,
+            precision: p.name(),
             speedup: Figure::from_samples(
                 "speed-up over 1 thread, 1 shard",
                 "×",
@@ -422,7 +439,10 @@ fn print_bc(r: &BcBenchReport) {
         "forward+backward, 1 thread", f.median, f.unit, f.min, f.max, f.repeats
     );
     for run in &r.runs {
-        let label = format!("{} thread(s), {} shard(s)", run.threads, run.shards);
+        let label = format!(
+            "{} thread(s), {} shard(s), {}",
+            run.threads, run.shards, run.precision
+        );
         println!(
             "  {:<36} {:>10.3} s (min {:.3}, max {:.3}); speed-up {:.2}× (min {:.2}, max {:.2}); epoch / fwd+bwd {:.2}",
             label,
@@ -734,9 +754,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             shards,
             threads,
             repeats,
+            precision,
             json,
         } => {
-            let report = bench_bc(&preset, &algo, demos, shards, &threads, repeats)?;
+            let report = bench_bc(&preset, &algo, demos, shards, &threads, repeats, &precision)?;
             print_bc(&report);
             write_json(json, &report)
         }

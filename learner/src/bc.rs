@@ -1,12 +1,13 @@
 //! Behavioural cloning with a held-out validation split and early stopping.
 
-use crate::config::BcConfig;
+use crate::config::{BcConfig, Precision};
 use crate::data::{ExpertData, shuffle};
 use magail_model::Rng;
 use magail_model::nets::Policy;
 use magail_model::optim::{Adam, clip_grad_norm};
 use magail_model::params::ModuleExt;
 use magail_model::policy::{GaussianPolicy, SeqBatch, bc_nll_sharded};
+use magail_model::real::Real;
 use nalgebra::DMatrix;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -221,6 +222,7 @@ pub fn behavioural_cloning(
     policy: &mut Policy<f64>,
     data: &ExpertData,
     cfg: &BcConfig,
+    precision: Precision,
     seed: u64,
     mut on_event: impl FnMut(BcEvent),
 ) -> BcReport {
@@ -239,6 +241,11 @@ pub fn behavioural_cloning(
     let global = policy.config().use_global
         && policy.config().kind == magail_model::config::PolicyKind::Magail;
     let feed_forward = policy.config().kind == magail_model::config::PolicyKind::Mlp;
+    // Under `[learner] precision = "f32"` a recurrent policy's passes run at f32, as its
+    // TRPO passes and GAIL-stage BC steps do; MLP policies keep f64 (their BC is cheap).
+    let mut passes32 = (precision == Precision::F32 && !feed_forward)
+        .then(|| crate::shards32::policy_f32(policy))
+        .flatten();
     for epoch in 0..cfg.epochs {
         shuffle(&mut order, &mut rng);
         let mut epoch_loss = 0.0;
@@ -280,15 +287,22 @@ pub fn behavioural_cloning(
                 step,
                 steps,
             });
-            let (loss, mut grad) = match (global, &mut *policy) {
-                (true, Policy::Magail(p)) => {
-                    // Train the global write controller too: rebuild M^G with gradient over a
-                    // truncated window of its last writes.
-                    let (gobs, n) = data.global_batch(p.cfg.global_slots, &mut rng);
-                    let window = p.cfg.bptt_window.min(8);
-                    p.bc_nll_with_build_sharded(&parts, &gobs, n, window)
+            let (loss, mut grad) = match &mut passes32 {
+                Some(p32) => {
+                    // θ (Adam's and the log σ refit's) is f64; the f32 copy follows it.
+                    let theta: Vec<f32> = policy.flat_params().iter().map(|&v| v as f32).collect();
+                    let _ = p32.set_flat_params(&theta);
+                    let parts: Vec<(SeqBatch<f32>, DMatrix<f32>)> = parts
+                        .iter()
+                        .map(|(sb, a)| (sb.cast(), a.map(|v| v as f32)))
+                        .collect();
+                    let (loss, grad) = minibatch_nll_grad(p32, &parts, global, data, &mut rng);
+                    (
+                        f64::from(loss),
+                        grad.iter().map(|&g| f64::from(g)).collect(),
+                    )
                 }
-                (_, p) => bc_nll_sharded(p, &parts),
+                None => minibatch_nll_grad(policy, &parts, global, data, &mut rng),
             };
             if !loss.is_finite() {
                 continue;
@@ -339,6 +353,28 @@ pub fn behavioural_cloning(
     report.best_epoch = best.2;
     report.seconds = started.elapsed().as_secs_f64();
     report
+}
+
+/// One minibatch's mean NLL and its gradient by `policy`, in the policy's own precision.
+/// MA-GAIL with a global memory also trains the global write controller: M^G is rebuilt with
+/// gradient over a truncated window of its last writes (the expert episodes for the build are
+/// drawn from `rng` in either precision alike).
+fn minibatch_nll_grad<T: Real>(
+    policy: &mut Policy<T>,
+    parts: &[(SeqBatch<T>, DMatrix<T>)],
+    global: bool,
+    data: &ExpertData,
+    rng: &mut Rng,
+) -> (T, Vec<T>) {
+    match (global, policy) {
+        (true, Policy::Magail(p)) => {
+            let (gobs, n) = data.global_batch(p.cfg.global_slots, rng);
+            let gobs = gobs.map(T::c);
+            let window = p.cfg.bptt_window.min(8);
+            p.bc_nll_with_build_sharded(parts, &gobs, n, window)
+        }
+        (_, p) => bc_nll_sharded(p, parts),
+    }
 }
 
 /// Columns of `m` at `idx`.
@@ -399,7 +435,7 @@ mod tests {
             refit_log_std: false,
             shards: 2,
         };
-        let report = behavioural_cloning(&mut policy, &data, &bc, 5, |_| {});
+        let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 5, |_| {});
         assert!(
             report.best_epoch + 1 < report.epochs,
             "the test needs a best epoch before the last: {:?}",
@@ -446,7 +482,7 @@ mod tests {
                     ..BcConfig::default()
                 };
                 let report = crate::fixtures::with_threads(threads, || {
-                    behavioural_cloning(&mut policy, &data, &bc, 9, |_| {})
+                    behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 9, |_| {})
                 })
                 .expect("a pool");
                 (policy, report)
@@ -475,6 +511,81 @@ mod tests {
                 .fold(0.0, f64::max);
             assert!(d < 1e-8, "{kind:?}: unsharded vs sharded θ differ by {d:e}");
             assert_ne!(p0.flat_params(), Policy::<f64>::new(&cfg).flat_params());
+        }
+    }
+
+    /// Under `precision = "f32"` a recurrent policy's BC passes run at f32 (θ and Adam stay
+    /// f64): the epochs' losses follow the f64 run to f32 rounding and θ moves the same way,
+    /// for GAIL-GRU with a code and for MA-GAIL through its global build; the f32 run is not
+    /// the f64 run (the passes really ran at f32) and repeats itself bit for bit on 1 and 2
+    /// threads. MLP policies keep their f64 BC.
+    #[test]
+    fn f32_bc_follows_the_f64_run_for_recurrent_policies() {
+        let mut rng = Rng::new(8);
+        for (kind, code_dim) in [
+            (PolicyKind::Gru, 2),
+            (PolicyKind::Magail, 0),
+            (PolicyKind::Mlp, 0),
+        ] {
+            let mut cfg = ModelConfig::tiny();
+            cfg.kind = kind;
+            cfg.code_dim = code_dim;
+            let dim = cfg.obs.dim();
+            let data = linear_episodes(dim, 20, 10, &mut rng);
+            let start = {
+                let mut p = Policy::<f64>::new(&cfg);
+                p.set_normalizer(Normalizer::identity(dim));
+                p
+            };
+            let run = |precision: Precision, threads: usize| {
+                let mut policy = start.clone();
+                let bc = BcConfig {
+                    epochs: 3,
+                    lr: 3e-3,
+                    batch_episodes: 5,
+                    frame_batch: 32,
+                    val_fraction: 0.2,
+                    shards: 2,
+                    ..BcConfig::default()
+                };
+                let report = crate::fixtures::with_threads(threads, || {
+                    behavioural_cloning(&mut policy, &data, &bc, precision, 9, |_| {})
+                })
+                .expect("a pool");
+                (policy.flat_params(), report)
+            };
+            let (t64, r64) = run(Precision::F64, 2);
+            let (t32, r32) = run(Precision::F32, 2);
+            if kind == PolicyKind::Mlp {
+                assert_eq!(t64, t32, "MLP BC stays f64");
+                continue;
+            }
+            assert_ne!(t64, t32, "{kind:?}: the f32 run used the f64 passes");
+            for (a, b) in r64.train_nll.iter().zip(&r32.train_nll) {
+                assert!(
+                    (a - b).abs() < 1e-3 * a.abs().max(1.0),
+                    "{kind:?}: {a} vs {b}"
+                );
+            }
+            for (a, b) in r64.val_nll.iter().zip(&r32.val_nll) {
+                assert!(
+                    (a - b).abs() < 1e-3 * a.abs().max(1.0),
+                    "{kind:?}: {a} vs {b}"
+                );
+            }
+            let s0 = start.flat_params();
+            let (mut dot, mut n64, mut n32, mut diff) = (0.0, 0.0, 0.0, 0.0_f64);
+            for ((a, b), o) in t64.iter().zip(&t32).zip(&s0) {
+                dot += (a - o) * (b - o);
+                n64 += (a - o) * (a - o);
+                n32 += (b - o) * (b - o);
+                diff = diff.max((a - b).abs());
+            }
+            let cosine = dot / (n64 * n32).sqrt();
+            assert!(cosine > 0.999, "{kind:?}: steps' cosine {cosine}");
+            assert!(diff < 1e-3, "{kind:?}: θ differs by {diff:e}");
+            let (again, _) = run(Precision::F32, 1);
+            assert_eq!(again, t32, "{kind:?}: f32 BC depends on the thread count");
         }
     }
 
@@ -573,7 +684,7 @@ mod tests {
             refit_log_std: true,
             shards: 2,
         };
-        let report = behavioural_cloning(&mut policy, &data, &bc, 3, |_| {});
+        let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 3, |_| {});
         let best = report.val_nll[report.best_epoch];
         assert!(
             best < report.val_nll[0] - 3.0,

@@ -257,32 +257,39 @@ pub fn pretrain(
     let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut rng);
     policy.rebuild_global(&gobs, n);
     progress(Progress::Stage("behavioural cloning"));
-    let report = behavioural_cloning(&mut policy, data, &cfg.bc, cfg.seed, |e| {
-        progress(match e {
-            BcEvent::Minibatch {
-                epoch,
-                epochs,
-                step,
-                steps,
-            } => Progress::BcStep {
-                epoch,
-                epochs,
-                step,
-                steps,
-            },
-            BcEvent::Epoch {
-                epoch,
-                epochs,
-                train_nll,
-                val_nll,
-            } => Progress::BcEpoch {
-                epoch,
-                epochs,
-                train_nll,
-                val_nll,
-            },
-        })
-    });
+    let report = behavioural_cloning(
+        &mut policy,
+        data,
+        &cfg.bc,
+        cfg.learner.precision,
+        cfg.seed,
+        |e| {
+            progress(match e {
+                BcEvent::Minibatch {
+                    epoch,
+                    epochs,
+                    step,
+                    steps,
+                } => Progress::BcStep {
+                    epoch,
+                    epochs,
+                    step,
+                    steps,
+                },
+                BcEvent::Epoch {
+                    epoch,
+                    epochs,
+                    train_nll,
+                    val_nll,
+                } => Progress::BcEpoch {
+                    epoch,
+                    epochs,
+                    train_nll,
+                    val_nll,
+                },
+            })
+        },
+    );
     write_atomic(
         &run_dir.join("bc.json"),
         &serde_json::to_vec_pretty(&report).unwrap_or_default(),

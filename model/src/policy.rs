@@ -41,7 +41,6 @@ impl<T: Real> SeqBatch<T> {
             code: None,
         }
     }
-    /// Attach a per-sequence code.
     /// The same batch in another precision (each value through `U::c` of its f64 value).
     pub fn cast<U: Real>(&self) -> SeqBatch<U> {
         let to = |m: &DMatrix<T>| m.map(|v| U::c(v.f()));
@@ -53,6 +52,7 @@ impl<T: Real> SeqBatch<T> {
         }
     }
 
+    /// Attach a per-sequence code.
     pub fn with_code(mut self, code: DMatrix<T>) -> Self {
         self.code = Some(code);
         self
