@@ -32,7 +32,7 @@ use magail_proto::{
     ACTION_DIM, Ending, INFO_DIM, OBS_CAMERA_TRUNK, OBS_FEATURES, SnapshotAssembler,
     TrajectoryHeader, trajectory_message,
 };
-use magail_sim::{FrameInfo, N_FEATURES, SimConfig, Track};
+use magail_sim::{FrameInfo, N_FEATURES, SimConfig, Tracks};
 use prost::Message as _;
 use thiserror::Error;
 use tokio::sync::{Semaphore, mpsc, watch};
@@ -542,7 +542,7 @@ struct RunShape {
     seed_base: u64,
     max_message_bytes: usize,
     sim: SimConfig,
-    track: Arc<Track>,
+    track: Arc<Tracks>,
 }
 
 fn shape_of(join: &v1::JoinResponse) -> Result<RunShape, SessionError> {
@@ -598,7 +598,7 @@ fn shape_of(join: &v1::JoinResponse) -> Result<RunShape, SessionError> {
             ro.episode_frames, sim.episode_frames
         )));
     }
-    let track = Arc::new(sim.build_track().map_err(|e| bad(format!("track: {e}")))?);
+    let track = Arc::new(sim.build_tracks().map_err(|e| bad(format!("track: {e}")))?);
     Ok(RunShape {
         actor_id: join.actor_id,
         obs_dim: spec.obs_dim as usize,

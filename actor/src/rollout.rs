@@ -10,7 +10,7 @@ use magail_model::baselines::FrameBaseline;
 use magail_model::config::ObsSpec;
 use magail_model::nets::Policy;
 use magail_model::{Real, Rng};
-use magail_sim::{Action, Env, FrameInfo, N_FEATURES, SimConfig, SimError, Track};
+use magail_sim::{Action, Env, FrameInfo, N_FEATURES, SimConfig, SimError, Tracks};
 use nalgebra::DMatrix;
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -148,7 +148,7 @@ struct Slot {
 pub fn rollout<T: Real>(
     agent: Agent<'_, T>,
     sim: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     seeds: &[u64],
     opts: &RolloutOptions,
 ) -> Result<Vec<Trajectory>, RolloutError> {
@@ -156,7 +156,7 @@ pub fn rollout<T: Real>(
         return Ok(Vec::new());
     }
     let lanes = opts.lockstep.clamp(1, seeds.len());
-    let probe = Env::with_track(sim.clone(), Arc::clone(track), seeds[0])?;
+    let probe = Env::with_tracks(sim.clone(), Arc::clone(track), seeds[0])?;
     let (dim, camera) = obs_width(&agent, &probe)?;
     let mut act_state = match agent {
         Agent::Policy(p) => Some(p.act_state(lanes)),
@@ -175,7 +175,7 @@ pub fn rollout<T: Real>(
         let code = (codes > 0).then(|| rng.below(codes));
         let frames = sim.episode_frames;
         Ok(Slot {
-            env: Env::with_track(sim.clone(), Arc::clone(track), seed)?,
+            env: Env::with_tracks(sim.clone(), Arc::clone(track), seed)?,
             rng,
             traj: Trajectory {
                 seed,
@@ -369,7 +369,7 @@ fn set_code<T: Real>(
 pub fn rollout_parallel<T: Real>(
     agent: Agent<'_, T>,
     sim: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     seeds: &[u64],
     opts: &RolloutOptions,
 ) -> Result<Vec<Trajectory>, RolloutError> {
@@ -391,14 +391,14 @@ mod tests {
     use magail_model::config::{ModelConfig, PolicyKind};
     use magail_model::policy::{GaussianPolicy, SeqBatch};
 
-    fn setup(kind: PolicyKind) -> (Policy<f64>, SimConfig, Arc<Track>) {
+    fn setup(kind: PolicyKind) -> (Policy<f64>, SimConfig, Arc<Tracks>) {
         let mut cfg = ModelConfig::tiny();
         cfg.kind = kind;
         let sim = SimConfig {
             episode_frames: cfg.local_slots,
             ..SimConfig::default()
         };
-        let track = Arc::new(sim.build_track().expect("track"));
+        let track = Arc::new(sim.build_tracks().expect("track"));
         (Policy::new(&cfg), sim, track)
     }
 

@@ -790,11 +790,11 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
 /// Drives one episode with a scripted expert and returns the actions it executed.
 fn executed_actions(
     cfg: &SimConfig,
-    track: &Arc<magail_sim::Track>,
+    track: &Arc<magail_sim::Tracks>,
     style: Style,
     seed: u64,
 ) -> Result<Vec<Action>> {
-    let mut env = Env::with_track(cfg.clone(), Arc::clone(track), seed)?;
+    let mut env = Env::with_tracks(cfg.clone(), Arc::clone(track), seed)?;
     let mut expert = Expert::new(style, &env, seed);
     let mut actions = Vec::with_capacity(cfg.episode_frames);
     while !env.done() {
@@ -812,7 +812,7 @@ fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Resu
         layout: layout.into(),
         ..SimConfig::default()
     };
-    let track = Arc::new(cfg.build_track()?);
+    let track = Arc::new(cfg.build_tracks()?);
     // The actions the experts executed (their commands plus the perturbations they drive
     // with), replayed so the timing measures the simulator alone: replaying the executed
     // actions from the same seed reproduces the same states.
@@ -825,7 +825,7 @@ fn bench_sim(cars: usize, repeats: usize, episodes: usize, layout: &str) -> Resu
         ));
     }
     let frames: usize = scripts.iter().map(|s| s.1.len()).sum();
-    let mut env = Env::with_track(cfg.clone(), Arc::clone(&track), 0)?;
+    let mut env = Env::with_tracks(cfg.clone(), Arc::clone(&track), 0)?;
     let mut features = [0.0f32; N_FEATURES];
     let mut camera = vec![0.0f32; env.camera_len()];
     let mut sink = 0.0f32;
@@ -926,11 +926,11 @@ mod tests {
     #[test]
     fn replaying_the_executed_expert_actions_reproduces_the_episode() {
         let cfg = SimConfig::default();
-        let track = Arc::new(cfg.build_track().unwrap());
+        let track = Arc::new(cfg.build_tracks().unwrap());
         let actions = executed_actions(&cfg, &track, Style::Aggressive, 1_001).unwrap();
         let recorded = record_episode(&cfg, &track, Style::Aggressive, 1_001).unwrap();
         assert_eq!(actions.len(), recorded.frames());
-        let mut env = Env::with_track(cfg.clone(), Arc::clone(&track), 0).unwrap();
+        let mut env = Env::with_tracks(cfg.clone(), Arc::clone(&track), 0).unwrap();
         env.reset(1_001);
         let replayed: Vec<_> = actions.iter().map(|&a| *env.step(a).unwrap()).collect();
         assert!(env.done());

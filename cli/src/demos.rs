@@ -61,7 +61,7 @@ pub fn run(cmd: DemosCommand) -> Result<()> {
                 cfg.sim.episode_frames = n;
             }
             if let Some(l) = layout {
-                cfg.sim.layout = l;
+                cfg.sim.set_layout(&l);
             }
             cfg.sim.validate()?;
             generate_to(&cfg, seed, &out)
@@ -113,7 +113,7 @@ pub fn print_stats(set: &DemoSet, file: &Path) {
         "{}: {} demos, layout {}, {} lanes, {} traffic cars, {} frames per demo at 10 Hz",
         file.display(),
         set.episodes.len(),
-        sim.layout,
+        sim.all_layouts().collect::<Vec<_>>().join(" + "),
         sim.lanes,
         sim.traffic_cars,
         sim.episode_frames

@@ -180,7 +180,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         .with_context(|| format!("{} is not a valid checkpoint", ckpt.display()))?;
     let model = LoadedAgent::from_snapshot(&snap)
         .with_context(|| format!("{}: cannot load its {}", ckpt.display(), snap.kind))?;
-    let track = Arc::new(sim.build_track()?);
+    let track = Arc::new(sim.build_tracks()?);
     let seeds = eval_seeds(args.seed, args.episodes);
     tracing::info!(checkpoint = %ckpt.display(), scenario = %args.scenario, episodes = args.episodes, "evaluating {} version {}", snap.kind, snap.version);
     let reference = expert_frames(&sim, &track, &seeds)?;

@@ -6,7 +6,7 @@ use anyhow::{Result, anyhow};
 use magail_learner::eval::EvalEpisode;
 use magail_sim::env::FRAME_DT;
 use magail_sim::metrics::{Histogram, Quantity, Series};
-use magail_sim::{Action, Env, SimConfig, Style, Track};
+use magail_sim::{Action, Env, SimConfig, Style, Track, Tracks};
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use std::path::Path;
@@ -43,7 +43,7 @@ pub fn draw_all(
     results: &[MethodResult],
     experts: &[(Style, EvalEpisode)],
     sim: &SimConfig,
-    track: &Arc<Track>,
+    tracks: &Arc<Tracks>,
 ) -> Result<Vec<(String, String)>> {
     ensure_font()?;
     let mut figs = Vec::new();
@@ -93,7 +93,12 @@ pub fn draw_all(
             ),
             r,
         )?;
-        let r = trajectory(&dir.join("trajectory.png"), track, expert, &traced);
+        let r = trajectory(
+            &dir.join("trajectory.png"),
+            tracks.for_episode(expert.seed),
+            expert,
+            &traced,
+        );
         emit(
             "trajectory.png".into(),
             format!(
@@ -114,7 +119,7 @@ pub fn draw_all(
         let r = camera_strip(
             &dir.join("camera-strip.png"),
             sim,
-            track,
+            tracks,
             ep,
             m.method.label,
         );
@@ -252,7 +257,7 @@ fn histogram(
 fn camera_strip(
     path: &Path,
     sim: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     ep: &EvalEpisode,
     label: &str,
 ) -> DrawResult<()> {
@@ -262,7 +267,7 @@ fn camera_strip(
         return Err("the episode has no frames".into());
     }
     let picks: Vec<usize> = (0..SHOWN).map(|k| k * (n - 1) / (SHOWN - 1)).collect();
-    let mut env = Env::with_track(sim.clone(), Arc::clone(track), ep.seed)?;
+    let mut env = Env::with_tracks(sim.clone(), Arc::clone(track), ep.seed)?;
     let mut cam = vec![0.0f32; env.camera_len()];
     let mut frames: Vec<(usize, Vec<f32>)> = Vec::with_capacity(SHOWN);
     for (t, a) in ep.actions.iter().enumerate() {

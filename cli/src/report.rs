@@ -144,7 +144,7 @@ fn report_one(
         );
         results.push(train_or_reuse(m, &m.config(cfg, preset), &out, &demos)?);
     }
-    let track = Arc::new(cfg.sim.build_track()?);
+    let track = Arc::new(cfg.sim.build_tracks()?);
     let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
     // The experts' own episodes on the evaluation seeds, for the histograms and traces.
     let mut expert_episodes = Vec::with_capacity(seeds.len() * 3);

@@ -315,7 +315,7 @@ fn check_learner(
         },
         c.gail.iterations,
         c.gail.batch_episodes,
-        c.sim.layout,
+        c.sim.all_layouts().collect::<Vec<_>>().join(" + "),
         opts.listen,
         match (&opts.auth_token, opts.insecure) {
             (Some(_), _) => "required",

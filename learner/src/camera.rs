@@ -16,7 +16,7 @@ use magail_model::params::{Module, ModuleExt, Param, visit_child, visit_child_mu
 use magail_model::trunk::{Trunk, TrunkSpec};
 use magail_model::{Rng, normalizer::Normalizer};
 use magail_sim::demo::{DemoSet, replay_with_camera};
-use magail_sim::{N_FEATURES, SimConfig, Track};
+use magail_sim::{N_FEATURES, SimConfig, Tracks};
 use nalgebra::DMatrix;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -97,7 +97,7 @@ fn select(f: &Frames, idx: &[usize]) -> Frames {
 /// Every `stride`-th frame of every demo (global frame order), rendered by replay.
 fn collect_frames(
     sim: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     demos: &DemoSet,
     spec: &TrunkSpec,
     budget: usize,
@@ -148,7 +148,7 @@ pub fn pretrain_trunk(
     cam_cfg: &CameraConfig,
     spec: &TrunkSpec,
     sim: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     demos: &DemoSet,
     seed: u64,
 ) -> Result<(Trunk<f64>, TrunkReport), TrainError> {
@@ -253,7 +253,7 @@ pub fn pretrain_trunk(
 pub fn cached_expert_data(
     trunk: &Trunk<f64>,
     sim: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     demos: &DemoSet,
 ) -> Result<ExpertData, TrainError> {
     let spec = &trunk.spec;

@@ -5,7 +5,7 @@ pub use crate::config::EvalActions;
 use magail_actor::{Agent, RolloutError, RolloutOptions, rollout_parallel};
 use magail_model::Real;
 use magail_sim::metrics::Emergent;
-use magail_sim::{FrameInfo, SimConfig, Track};
+use magail_sim::{FrameInfo, SimConfig, Tracks};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -74,7 +74,7 @@ pub fn evaluate<T: Real>(
     agent: Agent<'_, T>,
     actions: EvalActions,
     sim: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     seeds: &[u64],
     expert: &[Vec<FrameInfo>],
 ) -> Result<EvalReport, RolloutError> {
@@ -87,7 +87,7 @@ pub fn evaluate_counted<T: Real>(
     agent: Agent<'_, T>,
     actions: EvalActions,
     sim: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     seeds: &[u64],
     expert: &[Vec<FrameInfo>],
 ) -> Result<(EvalReport, u64), RolloutError> {
@@ -103,7 +103,7 @@ pub fn evaluate_episodes<T: Real>(
     agent: Agent<'_, T>,
     actions: EvalActions,
     sim: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     seeds: &[u64],
     expert: &[Vec<FrameInfo>],
 ) -> Result<(EvalReport, Vec<EvalEpisode>), RolloutError> {
@@ -271,7 +271,7 @@ mod tests {
             episode_frames: 40,
             ..SimConfig::default()
         };
-        let track = Arc::new(sim.build_track().expect("track"));
+        let track = Arc::new(sim.build_tracks().expect("track"));
         let seeds = eval_seeds(1, 2);
         let reference = expert_frames(&sim, &track, &seeds).expect("reference");
         let actions_of = |agent: Agent<'_, f64>, mode: EvalActions| {

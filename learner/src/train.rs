@@ -130,7 +130,7 @@ pub fn run_name(opts: &TrainOptions, cfg: &TrainConfig) -> String {
 pub struct Setup {
     pub cfg: TrainConfig,
     pub data: ExpertData,
-    pub track: Arc<magail_sim::Track>,
+    pub track: Arc<magail_sim::Tracks>,
     /// Held-out evaluation seeds (disjoint from demo and training seeds).
     pub seeds: Vec<u64>,
     /// The experts' frames on `seeds` (all styles).
@@ -198,7 +198,7 @@ pub fn setup(
         }
         None => demos.save(&saved)?,
     }
-    let track = Arc::new(cfg.sim.build_track()?);
+    let track = Arc::new(cfg.sim.build_tracks()?);
     let (data, trunk) = match (&cfg.model.trunk, &cfg.camera) {
         (Some(spec), Some(cam)) => {
             progress(Progress::Stage("camera trunk pre-training"));

@@ -12,7 +12,7 @@
 use magail_sim::demo::{DemoSet, eval_seeds, expert_frames};
 use magail_sim::env::{FrameInfo, N_INFO};
 use magail_sim::metrics::score as score_frames;
-use magail_sim::{Action, Env, Expert, N_FEATURES, SimConfig, SimError, Track};
+use magail_sim::{Action, Env, Expert, N_FEATURES, SimConfig, SimError, Tracks};
 use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyByteArray, PyDict};
@@ -124,9 +124,9 @@ struct Stepped {
 }
 
 impl World {
-    fn new(cfg: SimConfig, track: Arc<Track>, camera: bool, seed: u64) -> Result<World, SimError> {
+    fn new(cfg: SimConfig, track: Arc<Tracks>, camera: bool, seed: u64) -> Result<World, SimError> {
         Ok(World {
-            env: Env::with_track(cfg, track, seed)?,
+            env: Env::with_tracks(cfg, track, seed)?,
             camera,
             features: [0.0; N_FEATURES],
         })
@@ -189,7 +189,7 @@ impl Sim {
     #[new]
     fn new(config_json: &str, camera: bool, seed: u64) -> PyResult<Sim> {
         let cfg = parse_config(config_json)?;
-        let track = Arc::new(cfg.build_track().map_err(sim_error)?);
+        let track = Arc::new(cfg.build_tracks().map_err(sim_error)?);
         let world = World::new(cfg, track, camera, seed).map_err(sim_error)?;
         let obs = vec![0.0; world.obs_len()];
         Ok(Sim { world, obs })
@@ -321,7 +321,7 @@ impl VecSim {
             )));
         }
         let cfg = parse_config(config_json)?;
-        let track = Arc::new(cfg.build_track().map_err(sim_error)?);
+        let track = Arc::new(cfg.build_tracks().map_err(sim_error)?);
         let worlds = (0..num_envs)
             .map(|i| World::new(cfg.clone(), Arc::clone(&track), camera, i as u64))
             .collect::<Result<Vec<_>, _>>()
@@ -600,7 +600,7 @@ fn demo_observations<'py>(
     let out = py.detach(|| -> Result<Vec<f32>, PyErr> {
         let set = DemoSet::load(&path).map_err(demo_error)?;
         let cfg = set.meta.sim.clone();
-        let track = Arc::new(cfg.build_track().map_err(sim_error)?);
+        let track = Arc::new(cfg.build_tracks().map_err(sim_error)?);
         let mut out = Vec::new();
         let mut world = World::new(cfg, track, camera, 0).map_err(sim_error)?;
         let mut row = vec![0f32; world.obs_len()];
@@ -686,7 +686,7 @@ fn py_expert_frames<'py>(
 ) -> PyResult<(Bound<'py, PyByteArray>, Vec<usize>)> {
     let cfg = parse_config(config_json)?;
     let eps = py.detach(|| -> Result<_, SimError> {
-        let track = Arc::new(cfg.build_track()?);
+        let track = Arc::new(cfg.build_tracks()?);
         expert_frames(&cfg, &track, &seeds)
     });
     let (flat, lengths) = flatten_info(&eps.map_err(sim_error)?);

@@ -367,11 +367,11 @@ impl LearnerService {
                 .world
                 .apply(&shared.cfg.sim)
                 .map_err(|e| Status::invalid_argument(format!("world: {e}")))?;
-            let track = if sim.layout == shared.cfg.sim.layout {
+            let track = if sim.all_layouts().eq(shared.cfg.sim.all_layouts()) {
                 Arc::clone(&shared.track)
             } else {
                 Arc::new(
-                    sim.build_track()
+                    sim.build_tracks()
                         .map_err(|e| Status::invalid_argument(format!("scenario: {e}")))?,
                 )
             };

@@ -207,7 +207,7 @@ pub struct BoundLearner {
 pub struct CheckedOptions {
     resolved: TrainConfig,
     auth: ServerAuth,
-    track: magail_sim::Track,
+    track: magail_sim::Tracks,
 }
 
 impl CheckedOptions {
@@ -283,7 +283,7 @@ pub fn check(cfg: &TrainConfig, opts: &ServiceOptions) -> Result<CheckedOptions,
     check_exposure(opts)?;
     let track = resolved
         .sim
-        .build_track()
+        .build_tracks()
         .map_err(|e| ServiceError::Train(TrainError::Sim(e)))?;
     // Refuse an unusable certificate or key before anything listens.
     server_builder(opts.tls.as_ref())?;

@@ -15,7 +15,7 @@ use magail_proto::{
     ACTION_DIM, ActorPredicate, Expectations, Rejection, ValidTrajectory, accepted_ack,
     validate_trajectory,
 };
-use magail_sim::Track;
+use magail_sim::Tracks;
 use tokio::sync::{Notify, watch};
 
 use magail_learner::checkpoint::ServiceCounters;
@@ -277,7 +277,7 @@ pub(crate) struct Shared {
     pub max_in_flight: u32,
     pub max_message_bytes: usize,
     pub max_eval_episodes: u32,
-    pub track: Arc<Track>,
+    pub track: Arc<Tracks>,
     pub actors: Mutex<HashMap<u64, ActorEntry>>,
     pub next_actor: AtomicU64,
     pub batch: Mutex<Batch>,

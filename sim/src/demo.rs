@@ -26,11 +26,11 @@
 //! truncated or corrupt file is an error naming the byte offset, never a panic or a huge
 //! allocation.
 
+use crate::env::Tracks;
 use crate::env::{Action, Env, FrameInfo, N_INFO, SimConfig};
 use crate::error::SimError;
 use crate::expert::{Expert, Style};
 use crate::obs::{FEATURE_NAMES, N_FEATURES};
-use crate::track::Track;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::sync::Arc;
@@ -127,7 +127,7 @@ pub fn eval_seeds(base: u64, n: usize) -> Vec<u64> {
 /// demonstrations' recovery perturbations), seed-major.
 pub fn expert_frames(
     sim: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     seeds: &[u64],
 ) -> Result<Vec<Vec<FrameInfo>>, SimError> {
     let mut out = Vec::with_capacity(seeds.len() * Style::ALL.len());
@@ -143,7 +143,7 @@ pub fn expert_frames(
 /// and records it.
 pub fn record_episode(
     cfg: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     style: Style,
     seed: u64,
 ) -> Result<Episode, SimError> {
@@ -154,7 +154,7 @@ pub fn record_episode(
 /// behaviour, against which every method is scored.
 pub fn reference_episode(
     cfg: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     style: Style,
     seed: u64,
 ) -> Result<Episode, SimError> {
@@ -163,12 +163,12 @@ pub fn reference_episode(
 
 fn drive_expert(
     cfg: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     style: Style,
     seed: u64,
     recovery: bool,
 ) -> Result<Episode, SimError> {
-    let mut env = Env::with_track(cfg.clone(), Arc::clone(track), seed)?;
+    let mut env = Env::with_tracks(cfg.clone(), Arc::clone(track), seed)?;
     let expert = Expert::new(style, &env, seed);
     let mut expert = if recovery {
         expert
@@ -204,11 +204,11 @@ fn drive_expert(
 /// [`DemoError::Replay`] names the first frame that differs (a demo file from another build).
 pub fn replay_with_camera(
     cfg: &SimConfig,
-    track: &Arc<Track>,
+    track: &Arc<Tracks>,
     ep: &Episode,
     mut each: impl FnMut(usize, &[f32; N_FEATURES], &[f32]),
 ) -> Result<(), DemoError> {
-    let mut env = Env::with_track(cfg.clone(), Arc::clone(track), ep.seed)?;
+    let mut env = Env::with_tracks(cfg.clone(), Arc::clone(track), ep.seed)?;
     let mut expert = Expert::new(ep.style, &env, ep.seed);
     let mut f = [0.0f32; N_FEATURES];
     let mut cam = vec![0.0f32; env.camera_len()];
@@ -244,7 +244,7 @@ pub fn generate(
     base_seed: u64,
     mut progress: impl FnMut(usize),
 ) -> Result<DemoSet, SimError> {
-    let track = Arc::new(cfg.build_track()?);
+    let track = Arc::new(cfg.build_tracks()?);
     let mut episodes = Vec::with_capacity(styles.len() * per_style);
     for &style in styles {
         for i in 0..per_style {
@@ -622,9 +622,9 @@ mod tests {
             episode_frames: 120,
             ..SimConfig::default()
         };
-        let track = Arc::new(cfg.build_track().expect("track"));
+        let track = Arc::new(cfg.build_tracks().expect("track"));
         let replay = |ep: &Episode| -> Vec<FrameInfo> {
-            let mut env = Env::with_track(cfg.clone(), Arc::clone(&track), ep.seed).expect("env");
+            let mut env = Env::with_tracks(cfg.clone(), Arc::clone(&track), ep.seed).expect("env");
             ep.actions
                 .chunks_exact(ACTION_DIM)
                 .map(|a| *env.step(Action::clamped(a).expect("finite")).expect("step"))
@@ -669,12 +669,12 @@ mod tests {
     fn replaying_a_demo_renders_the_camera_of_the_recorded_states() {
         let set = small_set(4);
         let cfg = &set.meta.sim;
-        let track = Arc::new(cfg.build_track().expect("track"));
+        let track = Arc::new(cfg.build_tracks().expect("track"));
         let ep = &set.episodes[1];
         let mut frames = 0;
         // Independent check of the camera: the recording's own environment, stepped with the
         // recorded expert and rendered at the same frames.
-        let mut env = Env::with_track(cfg.clone(), Arc::clone(&track), ep.seed).expect("env");
+        let mut env = Env::with_tracks(cfg.clone(), Arc::clone(&track), ep.seed).expect("env");
         let mut expert = Expert::new(ep.style, &env, ep.seed);
         let mut want = vec![0.0f32; env.camera_len()];
         replay_with_camera(cfg, &track, ep, |t, f, cam| {

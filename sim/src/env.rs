@@ -21,6 +21,10 @@ pub const FRAME_DT: f64 = 0.1;
 pub struct SimConfig {
     /// Track layout: `circuit`, `oval`, `technical` or `generated:SEED`.
     pub layout: String,
+    /// More layouts for the episodes to drive (a training mix): each episode drives one of
+    /// `layout` and these, chosen by its seed. Empty (the default): every episode drives
+    /// `layout`.
+    pub layouts: Vec<String>,
     pub lanes: usize,
     pub lane_width: f64,
     pub traffic_cars: usize,
@@ -62,6 +66,7 @@ impl Default for SimConfig {
     fn default() -> Self {
         SimConfig {
             layout: "circuit".into(),
+            layouts: Vec::new(),
             lanes: 3,
             lane_width: 4.0,
             traffic_cars: 20,
@@ -112,6 +117,15 @@ impl SimConfig {
                 self.episode_frames
             ));
         }
+        if self.layouts.len() > MAX_MIXED_LAYOUTS {
+            return bad(format!(
+                "layouts must list at most {MAX_MIXED_LAYOUTS} layouts (got {})",
+                self.layouts.len()
+            ));
+        }
+        for name in &self.layouts {
+            Track::check_layout(name).map_err(|e| SimError::BadConfig(format!("layouts: {e}")))?;
+        }
         let c = &self.camera;
         if c.width == 0
             || c.height == 0
@@ -133,10 +147,71 @@ impl SimConfig {
         Ok(())
     }
 
-    /// Builds the track this config names.
-    pub fn build_track(&self) -> Result<Track, SimError> {
+    /// Builds the tracks this config's episodes drive: `layout`, then `layouts`.
+    pub fn build_tracks(&self) -> Result<Tracks, SimError> {
         self.validate()?;
-        Track::named(&self.layout, self.lanes, self.lane_width)
+        let list = std::iter::once(&self.layout)
+            .chain(&self.layouts)
+            .map(|name| Track::named(name, self.lanes, self.lane_width).map(Arc::new))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Tracks { list })
+    }
+
+    /// Every episode drives `name` (a training mix, if any, is dropped).
+    pub fn set_layout(&mut self, name: &str) {
+        self.layout = name.to_string();
+        self.layouts.clear();
+    }
+
+    /// Every layout the episodes drive: `layout`, then `layouts`.
+    pub fn all_layouts(&self) -> impl Iterator<Item = &str> {
+        std::iter::once(self.layout.as_str()).chain(self.layouts.iter().map(String::as_str))
+    }
+}
+
+/// Most layouts a training mix may list.
+pub const MAX_MIXED_LAYOUTS: usize = 64;
+
+/// The tracks of a config (`SimConfig::build_tracks`), built once and shared by its worlds;
+/// each episode drives the one its seed picks.
+#[derive(Clone, Debug)]
+pub struct Tracks {
+    list: Vec<Arc<Track>>,
+}
+
+impl Tracks {
+    /// One track, driven by every episode.
+    pub fn single(track: Track) -> Tracks {
+        Tracks {
+            list: vec![Arc::new(track)],
+        }
+    }
+
+    /// The track the episode of `seed` drives. With one track no randomness is involved, so
+    /// a config without a mix drives exactly what it drove before mixes existed.
+    pub fn for_episode(&self, seed: u64) -> &Arc<Track> {
+        if self.list.len() == 1 {
+            return &self.list[0];
+        }
+        let pick = Rng::new(seed ^ 0x6c61_796f_7574_0000).below(self.list.len());
+        &self.list[pick]
+    }
+
+    /// The config's `layout` (the first track).
+    pub fn first(&self) -> &Arc<Track> {
+        &self.list[0]
+    }
+
+    pub fn len(&self) -> usize {
+        self.list.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.list.is_empty()
+    }
+
+    pub fn iter(&self) -> impl Iterator<Item = &Arc<Track>> {
+        self.list.iter()
     }
 }
 
@@ -339,6 +414,8 @@ pub const MERGE_YIELD_RANGE: f64 = 100.0;
 #[derive(Clone, Debug)]
 pub struct Env {
     pub(crate) cfg: SimConfig,
+    pub(crate) tracks: Arc<Tracks>,
+    /// The track of the current episode (one of `tracks`).
     pub(crate) track: Arc<Track>,
     pub(crate) car_params: CarParams,
     pub(crate) car: CarState,
@@ -360,13 +437,23 @@ pub struct Env {
 impl Env {
     /// A world for `cfg`, reset with `seed`.
     pub fn new(cfg: SimConfig, seed: u64) -> Result<Env, SimError> {
-        let track = Arc::new(cfg.build_track()?);
-        Env::with_track(cfg, track, seed)
+        let tracks = Arc::new(cfg.build_tracks()?);
+        Env::with_tracks(cfg, tracks, seed)
     }
 
-    /// Like [`Env::new`] but sharing an already built track.
-    pub fn with_track(cfg: SimConfig, track: Arc<Track>, seed: u64) -> Result<Env, SimError> {
+    /// Like [`Env::new`] but sharing already built tracks (`cfg.build_tracks()`).
+    pub fn with_tracks(cfg: SimConfig, tracks: Arc<Tracks>, seed: u64) -> Result<Env, SimError> {
         cfg.validate()?;
+        if tracks.len() != 1 + cfg.layouts.len() {
+            return Err(SimError::BadConfig(format!(
+                "{} tracks given for a config of {} layouts",
+                tracks.len(),
+                1 + cfg.layouts.len()
+            )));
+        }
+        let track = Arc::clone(tracks.for_episode(seed));
+        // Sized for the longest track so that no episode's step allocates.
+        let segments = tracks.iter().map(|t| t.segments.len()).max().unwrap_or(0);
         let placeholder = Traffic::spawn(
             &track,
             TrafficSpec {
@@ -380,8 +467,9 @@ impl Env {
         );
         let mut env = Env {
             proj: track.project(0.0, 0.0, 0),
-            near_segments: Vec::with_capacity(track.segments.len()),
+            near_segments: Vec::with_capacity(segments),
             cfg,
+            tracks,
             track,
             car_params: CarParams::default(),
             car: CarState::default(),
@@ -405,6 +493,7 @@ impl Env {
     /// episode drives through the merge and the turn after it.
     pub fn reset(&mut self, seed: u64) {
         let mut rng = Rng::new(seed);
+        self.track = Arc::clone(self.tracks.for_episode(seed));
         let track = Arc::clone(&self.track);
         let s0 = track.wrap(track.merge.start - rng.range(40.0, 80.0));
         let lane = rng.below_mul_shift(track.lanes) as i32;
@@ -446,6 +535,7 @@ impl Env {
     pub fn config(&self) -> &SimConfig {
         &self.cfg
     }
+    /// The track of the current episode.
     pub fn track(&self) -> &Arc<Track> {
         &self.track
     }
@@ -770,6 +860,20 @@ mod tests {
                 },
                 "nowhere",
             ),
+            (
+                SimConfig {
+                    layouts: vec!["oval".into(), "generated:x".into()],
+                    ..SimConfig::default()
+                },
+                "layouts: unknown track layout \"generated:x\"",
+            ),
+            (
+                SimConfig {
+                    layouts: vec!["oval".into(); MAX_MIXED_LAYOUTS + 1],
+                    ..SimConfig::default()
+                },
+                "layouts must list at most",
+            ),
         ] {
             let e = Env::new(cfg, 0).expect_err(what);
             assert!(e.to_string().contains(what), "{e} should mention {what}");
@@ -793,6 +897,55 @@ mod tests {
         let a = run(5);
         assert_eq!(a, run(5));
         assert_ne!(a, run(6));
+    }
+
+    /// A training mix: each episode drives the track its seed picks, the same one on every
+    /// reset with that seed and whichever world it is reset in; over seeds every layout is
+    /// driven; the first steps of an episode equal those of a single-layout world of the
+    /// picked track; the world's tracks must be the config's.
+    #[test]
+    fn a_layout_mix_drives_the_track_each_seed_picks() {
+        let mix = SimConfig {
+            layouts: vec!["oval".into(), "technical".into(), "generated:3".into()],
+            ..SimConfig::default()
+        };
+        let tracks = Arc::new(mix.build_tracks().expect("tracks"));
+        assert_eq!(tracks.len(), 4);
+        let mut env = Env::with_tracks(mix.clone(), Arc::clone(&tracks), 0).expect("env");
+        let mut seen = std::collections::BTreeMap::new();
+        for seed in 0..64u64 {
+            env.reset(seed);
+            let name = env.track().name.clone();
+            assert_eq!(name, tracks.for_episode(seed).name);
+            *seen.entry(name).or_insert(0) += 1;
+        }
+        let names: Vec<&str> = mix.all_layouts().collect();
+        assert_eq!(seen.len(), 4, "{seen:?}");
+        assert!(seen.keys().all(|k| names.contains(&k.as_str())));
+        assert!(seen.values().all(|&n| n >= 8), "{seen:?}");
+        let drive = |env: &mut Env| {
+            (0..50)
+                .map(|_| {
+                    env.step(Action::new(0.01, 0.3, 0.0).expect("a"))
+                        .expect("step")
+                        .to_array()
+                })
+                .collect::<Vec<_>>()
+        };
+        for seed in [1u64, 2, 7] {
+            let name = tracks.for_episode(seed).name.clone();
+            let mut mixed = Env::with_tracks(mix.clone(), Arc::clone(&tracks), seed).expect("m");
+            let mut alone = SimConfig::default();
+            alone.set_layout(&name);
+            let mut single = Env::new(alone, seed).expect("single");
+            assert_eq!(
+                drive(&mut mixed),
+                drive(&mut single),
+                "seed {seed} on {name}"
+            );
+        }
+        let one = Arc::new(SimConfig::default().build_tracks().expect("one"));
+        assert!(Env::with_tracks(mix, one, 0).is_err());
     }
 
     #[test]

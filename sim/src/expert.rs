@@ -529,7 +529,7 @@ mod tests {
     #[test]
     fn experts_are_deterministic_per_seed() {
         let cfg = SimConfig::default();
-        let track = Arc::new(cfg.build_track().expect("track"));
+        let track = Arc::new(cfg.build_tracks().expect("track"));
         let a = crate::demo::record_episode(&cfg, &track, Style::Normal, 42).expect("ep");
         let b = crate::demo::record_episode(&cfg, &track, Style::Normal, 42).expect("ep");
         let c = crate::demo::record_episode(&cfg, &track, Style::Normal, 43).expect("ep");

@@ -22,7 +22,7 @@ pub fn scenario(base: &SimConfig, name: &str) -> Result<SimConfig, String> {
     let mut s = base.clone();
     match name {
         "default" | "" => {}
-        "oval" | "technical" => s.layout = name.to_string(),
+        "oval" | "technical" => s.set_layout(name),
         "dense" => s.traffic_cars = 40,
         "fast-traffic" => {
             s.traffic_speed_min = 0.8;
@@ -59,7 +59,7 @@ impl World {
     pub fn apply(&self, base: &SimConfig) -> Result<SimConfig, String> {
         let mut s = scenario(base, self.scenario.as_deref().unwrap_or("default"))?;
         if let Some(layout) = &self.layout {
-            s.layout = layout.clone();
+            s.set_layout(layout);
         }
         if let Some(n) = self.traffic_cars {
             s.traffic_cars = n;
@@ -79,9 +79,16 @@ impl World {
 
 /// What world `sim` is, in a few words: layout, traffic and its speeds, the limit, the length.
 pub fn describe(sim: &SimConfig) -> String {
+    let layout = if sim.layouts.is_empty() {
+        format!("{} layout", sim.layout)
+    } else {
+        format!(
+            "layouts {} (one per episode)",
+            sim.all_layouts().collect::<Vec<_>>().join(", ")
+        )
+    };
     format!(
-        "{} layout, {} traffic cars at {:.0}-{:.0}% of the {:.1} m/s limit, {} frames",
-        sim.layout,
+        "{layout}, {} traffic cars at {:.0}-{:.0}% of the {:.1} m/s limit, {} frames",
         sim.traffic_cars,
         100.0 * sim.traffic_speed_min,
         100.0 * sim.traffic_speed_max,
@@ -123,6 +130,29 @@ mod tests {
         let d = describe(&sim);
         assert!(d.starts_with("generated:7 layout, 40 traffic cars"), "{d}");
         assert!(d.contains("20.0 m/s"), "{d}");
+        // A layout named for the world replaces a training mix; other scenarios keep it.
+        let mixed = SimConfig {
+            layouts: vec!["generated:1".into(), "oval".into()],
+            ..SimConfig::default()
+        };
+        let d = describe(&mixed);
+        assert!(
+            d.starts_with("layouts circuit, generated:1, oval (one per episode), 20 traffic"),
+            "{d}"
+        );
+        let technical = scenario(&mixed, "technical").expect("technical");
+        assert_eq!(
+            (technical.layout.as_str(), technical.layouts.len()),
+            ("technical", 0)
+        );
+        let generated = World {
+            layout: Some("generated:9".into()),
+            ..World::default()
+        };
+        let g = generated.apply(&mixed).expect("generated");
+        assert_eq!((g.layout.as_str(), g.layouts.len()), ("generated:9", 0));
+        assert!(describe(&g).starts_with("generated:9 layout"));
+        assert_eq!(scenario(&mixed, "dense").expect("dense").layouts.len(), 2);
         let few = World {
             traffic_cars: Some(0),
             ..World::default()
