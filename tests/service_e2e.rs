@@ -514,6 +514,26 @@ fn launch_tiny_with_two_actors_completes() {
     let _ = launch_tiny(&[]);
 }
 
+/// A training mix travels to the actors with the sim config: the learner and both actors
+/// drive `[sim] layouts`, the demos were recorded on the mix, and the run's evaluation names
+/// the mixed world it drove.
+#[test]
+fn launch_tiny_on_a_layout_mix_with_two_actors_completes() {
+    let (_dir, run) = launch_tiny(&["--config", "@MIX@"]);
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(
+        cfg["sim"]["layouts"],
+        serde_json::json!(["oval", "generated:4"]),
+        "{cfg}"
+    );
+    let eval = std::fs::read_to_string(run.join("eval.json")).unwrap();
+    assert!(
+        eval.contains("layouts circuit, oval, generated:4 (one per episode)"),
+        "{eval}"
+    );
+}
+
 /// The camera observation over the wire: actors encode the raster with the frozen trunk the
 /// snapshots carry, and the learner accepts their camera-trunk episodes.
 #[test]
@@ -530,6 +550,13 @@ fn launch_tiny_camera_with_two_actors_completes() {
 /// temporary directory (removed on drop) and the run directory inside it.
 fn launch_tiny(extra: &[&str]) -> (tempfile::TempDir, std::path::PathBuf) {
     let dir = tempfile::tempdir().unwrap();
+    let mix = dir.path().join("mix.toml");
+    std::fs::write(&mix, "[sim]\nlayouts = [\"oval\", \"generated:4\"]\n").unwrap();
+    let mix = mix.to_string_lossy().into_owned();
+    let extra: Vec<&str> = extra
+        .iter()
+        .map(|a| if *a == "@MIX@" { mix.as_str() } else { a })
+        .collect();
     let mut args = vec![
         "launch",
         "--preset",
@@ -539,7 +566,7 @@ fn launch_tiny(extra: &[&str]) -> (tempfile::TempDir, std::path::PathBuf) {
         "--run-dir",
         "run",
     ];
-    args.extend(extra);
+    args.extend(&extra);
     let mut p = Proc::spawn("launch", &args, dir.path(), None);
     let st = p.wait_exit(Duration::from_secs(50));
     std::thread::sleep(Duration::from_millis(200)); // let the reader threads drain

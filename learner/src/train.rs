@@ -82,6 +82,10 @@ pub struct TrainSummary {
     pub iterations: usize,
     pub eval: EvalReport,
     pub experts: EvalReport,
+    /// The world both were evaluated in (`magail_sim::scenario::describe`); empty in runs
+    /// written before it was recorded.
+    #[serde(default)]
+    pub world: String,
     pub seconds: f64,
 }
 
@@ -312,6 +316,7 @@ pub fn finish(
         iterations,
         eval,
         experts: setup.experts.clone(),
+        world: magail_sim::scenario::describe(&setup.cfg.sim),
         seconds: setup.started.elapsed().as_secs_f64(),
     };
     write_atomic(
