@@ -194,6 +194,7 @@ class DrivingEnv(gym.Env):
         info = info_dict(np.frombuffer(buf, _F32))
         info["frame"] = self._sim.frame
         info["seed"] = self._sim.seed
+        info["layout"] = self._sim.layout
         return info
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):

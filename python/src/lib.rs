@@ -248,6 +248,12 @@ impl Sim {
     fn seed(&self) -> u64 {
         self.world.env.seed()
     }
+
+    /// Layout of the current episode's track (one of a training mix's, by the seed).
+    #[getter]
+    fn layout(&self) -> String {
+        self.world.env.track().name.clone()
+    }
 }
 
 /// Seed of episode `k >= 1` of world `i` after a reset that gave it seed `base` (episode 0);

@@ -257,3 +257,21 @@ def test_call_order_and_seed_errors():
         magail.VecDrivingEnv(2).reset(seed=[1, 2, 3])
     with pytest.raises(ValueError, match="float32"):
         _magail.Sim(_magail.default_config(), False, 0).step(b"\x00" * 5, False)
+
+
+def test_a_layout_mix_drives_the_layout_each_seed_picks():
+    mix = {"layouts": ["oval", "generated:3"]}
+    env = magail.DrivingEnv(config=mix)
+    seen = {}
+    for seed in range(24):
+        _, info = env.reset(seed=seed)
+        seen.setdefault(info["layout"], []).append(seed)
+        _, _, _, _, info = env.step([0.0, 0.2, 0.0])
+        assert info["layout"] in ("circuit", "oval", "generated:3")
+    assert set(seen) == {"circuit", "oval", "generated:3"}, seen
+    # Same seed, same layout; a world without a mix always drives its layout.
+    seed = seen["oval"][0]
+    assert env.reset(seed=seed)[1]["layout"] == "oval"
+    assert magail.DrivingEnv().reset(seed=seed)[1]["layout"] == "circuit"
+    with pytest.raises(ValueError, match="layouts: unknown track layout"):
+        magail.DrivingEnv(config={"layouts": ["atlantis"]})
