@@ -30,19 +30,48 @@ pub enum LearnerWork {
     /// steps (full batch), surrogate gradient, 10 CG iterations on Fisher-vector products of
     /// the whole batch (damping 0.1), line search at max KL 0.01. No critic.
     MlpOnly,
-    /// A whole MA-GAIL iteration at the `quick` preset (`gail_update`): WGAN critic steps,
+    /// A whole MA-GAIL iteration at a size preset (`gail_update`): WGAN critic steps,
     /// rewards with the memory-smoothness term, value fit, CG and line search.
-    MagailQuick,
-    /// The same for GAIL-GRU at the `quick` preset (no smoothness term).
-    GruQuick,
+    Magail(Size),
+    /// The same for GAIL-GRU (no smoothness term).
+    Gru(Size),
+}
+
+/// The size preset of a memory-policy work.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Size {
+    Quick,
+    Paper,
+}
+
+impl Size {
+    pub fn preset(self) -> &'static str {
+        match self {
+            Size::Quick => "quick",
+            Size::Paper => "paper",
+        }
+    }
+
+    /// `quick` or `paper` (the sizes the benchmarks report; `tiny` is for tests).
+    pub fn parse(name: &str) -> Result<Size, String> {
+        match name {
+            "quick" => Ok(Size::Quick),
+            "paper" => Ok(Size::Paper),
+            other => Err(format!(
+                "unknown size preset {other:?}; expected quick or paper"
+            )),
+        }
+    }
 }
 
 impl LearnerWork {
     pub fn name(self) -> &'static str {
         match self {
             LearnerWork::MlpOnly => "mlp-only",
-            LearnerWork::MagailQuick => "ma-gail-quick",
-            LearnerWork::GruQuick => "gail-gru-quick",
+            LearnerWork::Magail(Size::Quick) => "ma-gail-quick",
+            LearnerWork::Magail(Size::Paper) => "ma-gail-paper",
+            LearnerWork::Gru(Size::Quick) => "gail-gru-quick",
+            LearnerWork::Gru(Size::Paper) => "gail-gru-paper",
         }
     }
 }
@@ -66,13 +95,9 @@ impl LearnerBench {
     pub fn new(work: LearnerWork, samples: usize) -> LearnerBench {
         let cfg = match work {
             LearnerWork::MlpOnly => mlp_only_config(),
-            LearnerWork::MagailQuick => magail_quick_config(),
-            LearnerWork::GruQuick => TrainConfig::preset("quick").unwrap_or_default().for_algo(
-                Algo::GailGru,
-                false,
-                false,
-                false,
-            ),
+            LearnerWork::Magail(Size::Quick) => magail_quick_config(),
+            LearnerWork::Magail(size) => preset_config(size, Algo::MaGail),
+            LearnerWork::Gru(size) => preset_config(size, Algo::GailGru),
         };
         let frames = cfg.sim.episode_frames;
         let obs_dim = cfg.model.obs_dim();
@@ -97,7 +122,7 @@ impl LearnerBench {
     }
 
     /// The same work at another `[learner] precision` (f32 runs the MLP-only work through
-    /// [`magail_learner::mlp32`]; MA-GAIL has no f32 path).
+    /// [`magail_learner::mlp32`], the memory policies through [`magail_learner::shards32`]).
     pub fn with_precision(mut self, precision: Precision) -> LearnerBench {
         self.cfg.learner.precision = precision;
         self
@@ -134,7 +159,7 @@ impl LearnerBench {
                 let batch = PolicyBatch::for_update(&state.policy, &self.trajs, &self.cfg);
                 policy_update(&mut state, &self.cfg, &batch, &self.rewards).trpo
             }
-            LearnerWork::MagailQuick | LearnerWork::GruQuick => {
+            LearnerWork::Magail(_) | LearnerWork::Gru(_) => {
                 gail_update(&mut state, &self.data, &self.cfg, &self.trajs).trpo
             }
         };
@@ -146,6 +171,13 @@ impl LearnerBench {
             trpo,
         }
     }
+}
+
+/// `algo` at the size preset's defaults.
+fn preset_config(size: Size, algo: Algo) -> TrainConfig {
+    TrainConfig::preset(size.preset())
+        .unwrap_or_default()
+        .for_algo(algo, false, false, false)
 }
 
 /// One timed repeat.
@@ -226,6 +258,25 @@ impl BcBench {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn memory_policy_works_come_in_both_sizes_with_their_presets_models() {
+        assert_eq!(Size::parse("paper"), Ok(Size::Paper));
+        assert!(Size::parse("tiny").is_err());
+        let names: std::collections::BTreeSet<_> = [
+            LearnerWork::MlpOnly,
+            LearnerWork::Magail(Size::Quick),
+            LearnerWork::Magail(Size::Paper),
+            LearnerWork::Gru(Size::Quick),
+            LearnerWork::Gru(Size::Paper),
+        ]
+        .map(LearnerWork::name)
+        .into();
+        assert_eq!(names.len(), 5);
+        let paper = preset_config(Size::Paper, Algo::GailGru);
+        assert_eq!(paper.model.gru_hidden, 256);
+        assert_eq!(paper.model.kind, PolicyKind::Gru);
+    }
 
     #[test]
     fn the_bc_epoch_bench_runs_the_real_epoch_at_the_presets_sizes() {

@@ -73,6 +73,10 @@ pub enum BenchCommand {
         /// `[learner] precision` of every work: f64, f32 or both.
         #[arg(long, default_value = "both")]
         precision: String,
+        /// Size preset of the MA-GAIL and GAIL-GRU works: quick or paper (the MLP-only work
+        /// has one size).
+        #[arg(long, default_value = "quick")]
+        preset: String,
         /// Also write the results as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -253,8 +257,9 @@ fn bench_learner(
     repeats: usize,
     threads: usize,
     precision: &str,
+    preset: &str,
 ) -> Result<LearnerReport> {
-    use magail_bench::learner::{LearnerBench, LearnerWork, with_threads};
+    use magail_bench::learner::{LearnerBench, LearnerWork, Size, with_threads};
     use magail_learner::config::Precision;
     if samples == 0 || repeats == 0 || threads == 0 {
         anyhow::bail!("--samples, --repeats and --threads must be positive");
@@ -262,13 +267,14 @@ fn bench_learner(
     // Every work at the requested precisions (f32 is the `[learner] precision = "f32"` path:
     // the kernels crate's engines for the MLP, the model's passes at f32 for GRU and MA-GAIL).
     let precisions = parse_precisions(precision)?;
+    let size = Size::parse(preset).map_err(anyhow::Error::msg)?;
     let kinds: &[LearnerWork] = if mlp_only {
         &[LearnerWork::MlpOnly]
     } else {
         &[
             LearnerWork::MlpOnly,
-            LearnerWork::MagailQuick,
-            LearnerWork::GruQuick,
+            LearnerWork::Magail(size),
+            LearnerWork::Gru(size),
         ]
     };
     let works: Vec<(LearnerWork, Precision)> = kinds
@@ -721,7 +727,7 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             print_sim(&sim);
             let model = bench_model(&["quick".into(), "paper".into()], 16, 200, 3, None)?;
             print_model(&model);
-            let learner = bench_learner(false, 8_000, 3, 1, "both")?;
+            let learner = bench_learner(false, 8_000, 3, 1, "both", "quick")?;
             print_learner(&learner);
             let pipeline = crate::pipeline::bench(&PipelineArgs::default())?;
             crate::pipeline::print(&pipeline);
@@ -741,9 +747,10 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             repeats,
             threads,
             precision,
+            preset,
             json,
         } => {
-            let report = bench_learner(mlp_only, samples, repeats, threads, &precision)?;
+            let report = bench_learner(mlp_only, samples, repeats, threads, &precision, &preset)?;
             print_learner(&report);
             write_json(json, &report)
         }
@@ -946,11 +953,12 @@ mod tests {
                 repeats,
                 threads,
                 precision,
+                preset,
                 json,
             } => {
                 assert!(!mlp_only);
                 assert_eq!((samples, repeats, threads), (8_000, 3, 1));
-                assert_eq!(precision, "both");
+                assert_eq!((precision.as_str(), preset.as_str()), ("both", "quick"));
                 assert_eq!(json, None);
             }
             other => panic!("parsed as {other:?}"),
@@ -966,6 +974,8 @@ mod tests {
             "2",
             "--precision",
             "f32",
+            "--preset",
+            "paper",
             "--json",
             "l.json",
         ])
@@ -977,9 +987,11 @@ mod tests {
                 repeats,
                 threads,
                 precision,
+                preset,
                 json,
             } => {
                 assert!(mlp_only);
+                assert_eq!(preset, "paper");
                 assert_eq!((samples, repeats, threads), (600, 2, 2));
                 assert_eq!(precision, "f32");
                 assert_eq!(json, Some(PathBuf::from("l.json")));
@@ -1028,7 +1040,7 @@ mod tests {
 
     #[test]
     fn learner_bench_reports_the_mlp_only_work_and_rejects_zero_sizes() {
-        let r = bench_learner(true, 600, 1, 1, "both").unwrap();
+        let r = bench_learner(true, 600, 1, 1, "both", "quick").unwrap();
         assert_eq!(r.works.len(), 2);
         for (w, p) in r.works.iter().zip(["f64", "f32"]) {
             assert_eq!((w.work.as_str(), w.samples), ("mlp-only", 600));
@@ -1040,10 +1052,11 @@ mod tests {
         let json: serde_json::Value = serde_json::to_value(&r).unwrap();
         assert!(json["works"][1]["samples_per_sec"]["median"].is_number());
         assert_eq!(json["works"][1]["precision"], "f32");
-        let r = bench_learner(true, 600, 1, 1, "f32").unwrap();
+        let r = bench_learner(true, 600, 1, 1, "f32", "quick").unwrap();
         assert_eq!(r.works.len(), 1);
-        assert!(bench_learner(true, 600, 1, 1, "f16").is_err());
-        assert!(bench_learner(true, 0, 1, 1, "both").is_err());
-        assert!(bench_learner(true, 10, 0, 1, "both").is_err());
+        assert!(bench_learner(true, 600, 1, 1, "f16", "quick").is_err());
+        assert!(bench_learner(true, 0, 1, 1, "both", "quick").is_err());
+        assert!(bench_learner(true, 10, 0, 1, "both", "quick").is_err());
+        assert!(bench_learner(true, 10, 1, 1, "both", "huge").is_err());
     }
 }
