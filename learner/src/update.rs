@@ -124,8 +124,9 @@ pub struct PolicyUpdate {
 /// bootstrapped), standardised advantages, the value fit on the returns
 /// ([`value_minibatches`]), and the TRPO step (surrogate gradient, CG on Fisher-vector products
 /// of every k-th shard, KL line search) on the rayon pool. `rewards` holds one reward per frame
-/// in batch order. The arithmetic comes from [`Kernels`]: f64 for every policy, or the f32
-/// engines of [`crate::mlp32`] for MLP policies under `[learner] precision = "f32"`.
+/// in batch order. The arithmetic comes from [`Kernels`]: f64 for every policy, or under
+/// `[learner] precision = "f32"` the f32 engines of [`crate::mlp32`] for MLP policies and the
+/// f32 shard passes of [`crate::shards32`] for the GRU and MA-GAIL policies.
 ///
 /// Panics if `rewards.len()` differs from `batch.frames()` (a programming error).
 pub fn policy_update(
