@@ -930,6 +930,34 @@ mod tests {
             .map(|a| a.command)
     }
 
+    /// `bench bc` times f64 and f32 at every thread count after the unsharded f64 base run,
+    /// and refuses a precision it does not know.
+    #[test]
+    fn bc_bench_runs_both_precisions_per_thread_count() {
+        match parse(&["bc"]).unwrap() {
+            BenchCommand::Bc { precision, .. } => assert_eq!(precision, "both"),
+            other => panic!("parsed as {other:?}"),
+        }
+        let r = bench_bc("tiny", "ma-gail", 4, 2, &[1, 2], 1, "both").unwrap();
+        let runs: Vec<(usize, usize, &str)> = r
+            .runs
+            .iter()
+            .map(|x| (x.threads, x.shards, x.precision))
+            .collect();
+        assert_eq!(
+            runs,
+            [
+                (1, 1, "f64"),
+                (1, 2, "f64"),
+                (1, 2, "f32"),
+                (2, 2, "f64"),
+                (2, 2, "f32")
+            ]
+        );
+        assert!(r.runs.iter().all(|x| x.epoch_seconds.median > 0.0));
+        assert!(bench_bc("tiny", "ma-gail", 4, 2, &[1], 1, "f16").is_err());
+    }
+
     #[test]
     fn replaying_the_executed_expert_actions_reproduces_the_episode() {
         let cfg = SimConfig::default();
