@@ -73,6 +73,26 @@ mod tests {
         assert_eq!(cfg.demos_per_style, 3);
     }
 
+    /// The README's example config is a config this build loads, with the values it shows
+    /// (so the docs cannot drift from the keys the code accepts).
+    #[test]
+    fn the_readme_example_config_loads() {
+        let readme = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../README.md"))
+            .expect("README.md");
+        let block = readme
+            .split("```toml\n")
+            .nth(1)
+            .and_then(|rest| rest.split("```").next())
+            .expect("a toml block in the README");
+        let dir = tempfile::tempdir().expect("tmp");
+        let p = dir.path().join("readme.toml");
+        std::fs::write(&p, block).expect("write");
+        let cfg = load("quick", Some(&p)).expect("the README's config loads");
+        assert_eq!(cfg.sim.layout, "generated:12");
+        assert!(cfg.sim.layouts.is_empty());
+        assert_eq!(cfg.gail.bc_steps, Some(20));
+    }
+
     #[test]
     fn bad_configs_are_named() {
         let dir = tempfile::tempdir().expect("tmp");
