@@ -398,8 +398,9 @@ pub enum Precision {
     F64,
     /// The value fit and the policy's TRPO passes in f32 (CG, Adam, the line search and every
     /// cross-shard sum stay f64): the kernels crate's engines for MLP policies (`mlp32`), the
-    /// model's generic passes at f32 for the GRU and MA-GAIL policies (`shards32`), whose
-    /// behavioural-cloning passes (the BC stage and GAIL's BC steps) run at f32 as well.
+    /// model's generic passes at f32 for the GRU and MA-GAIL policies (`shards32`), whose BC
+    /// stage runs at f32 as well (GAIL's per-iteration BC steps stay f64: see
+    /// `gail::bc_regularisation`).
     F32,
 }
 

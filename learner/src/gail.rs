@@ -234,14 +234,12 @@ pub fn gail_update(
 /// Adam at `gail.bc_lr`); log σ is left as TRPO set it. Returns the mean NLL of the steps.
 fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig) -> f64 {
     let mut theta = state.policy.flat_params();
-    // Under `[learner] precision = "f32"` a recurrent policy's BC passes run at f32 too (Adam
-    // and θ stay f64); MLP policies keep the f64 passes.
-    let f32_passes = cfg.learner.precision == crate::config::Precision::F32
-        && !matches!(state.policy, Policy::Mlp(_));
-    let nll = match crate::shards32::policy_f32(&state.policy).filter(|_| f32_passes) {
-        Some(mut p32) => bc_steps(&mut p32, &mut theta, &mut state.rng, data, cfg),
-        None => bc_steps(&mut state.policy, &mut theta, &mut state.rng, data, cfg),
-    };
+    // f64 under either precision. With the BC steps' passes in f32, one iteration from a
+    // trained MA-GAIL state moved θ up to 9e-3 away from the f64 steps (step cosine 0.990,
+    // against 1.0000 for the f32 TRPO step alone; bench/examples/precision_trained_state.rs):
+    // Adam turns f32 rounding in near-zero gradients into full-size steps, 20 per iteration,
+    // and over 20 iterations that GAIL stage drove less far on 3 of 3 seeds (RESULTS.md).
+    let nll = bc_steps(&mut state.policy, &mut theta, &mut state.rng, data, cfg);
     let _ = state.policy.set_flat_params(&theta);
     nll
 }
@@ -476,12 +474,11 @@ mod tests {
         );
     }
 
-    /// Under `precision = "f32"` a recurrent policy's BC steps run at f32: they lower the
-    /// expert NLL as much as the f64 steps do (to 1e-3) and move θ the same way (cosine of the
-    /// two steps > 0.99; Adam's early steps are sign-like, so entries whose gradient is near 0
-    /// may differ), and log σ stays untouched.
+    /// GAIL's BC steps run at f64 under either precision (f32 rounding in near-zero gradients
+    /// becomes full-size Adam steps; `bc_regularisation`): the same NLL and the same θ bit for
+    /// bit under `precision = "f32"`, for a recurrent policy, and log σ stays untouched.
     #[test]
-    fn f32_bc_steps_match_the_f64_steps() {
+    fn gail_bc_steps_stay_f64_under_f32_precision() {
         let mut cfg = TrainConfig::preset("tiny").expect("tiny");
         cfg = cfg.for_algo(crate::config::Algo::GailGru, false, false, false);
         cfg.gail.bc_steps = Some(5);
@@ -498,26 +495,12 @@ mod tests {
         let (s64, n64) = run(&cfg);
         cfg.learner.precision = crate::config::Precision::F32;
         let (s32, n32) = run(&cfg);
-        assert!(
-            (n32 - n64).abs() < 1e-3 * n64.abs().max(1.0),
-            "{n32} vs {n64}"
-        );
-        let step = |s: &GailState| {
-            s.policy
-                .flat_params()
-                .iter()
-                .zip(start.policy.flat_params())
-                .map(|(a, b)| a - b)
-                .collect::<Vec<f64>>()
-        };
-        let (a, b) = (step(&s32), step(&s64));
-        let dot = |x: &[f64], y: &[f64]| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>();
-        let cos = dot(&a, &b) / (dot(&a, &a) * dot(&b, &b)).sqrt();
-        assert!(cos > 0.99, "cosine of the f32 and f64 BC steps {cos}");
+        assert_eq!(n32, n64);
+        assert_eq!(s32.policy.flat_params(), s64.policy.flat_params());
         assert_ne!(
-            s32.policy.flat_params(),
             s64.policy.flat_params(),
-            "f32 passes ran"
+            start.policy.flat_params(),
+            "BC steps ran"
         );
         assert_eq!(s32.policy.log_std(), start.policy.log_std());
     }
