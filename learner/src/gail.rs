@@ -13,13 +13,12 @@ pub use crate::state::{GailState, critic_state_dim};
 use crate::trpo::TrpoStats;
 use crate::update::policy_update;
 use magail_actor::{RolloutOptions, Trajectory};
-use magail_model::Real;
 use magail_model::Rng;
 use magail_model::config::PolicyKind;
 use magail_model::nets::{Critic, Policy};
 use magail_model::optim::{RmsProp, clip_weights};
 use magail_model::params::ModuleExt;
-use magail_model::policy::{GaussianPolicy, SeqBatch};
+use magail_model::policy::GaussianPolicy;
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -244,10 +243,10 @@ fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig
     nll
 }
 
-/// `gail.bc_steps` Adam steps of the BC loss on `theta` (f64), each gradient computed by
-/// `policy` (in its own precision) at the current θ; log σ is left alone.
-fn bc_steps<T: Real>(
-    policy: &mut Policy<T>,
+/// `gail.bc_steps` Adam steps of the BC loss on `theta`, each gradient computed by `policy`
+/// at the current θ; log σ is left alone.
+fn bc_steps(
+    policy: &mut Policy<f64>,
     theta: &mut [f64],
     rng: &mut Rng,
     data: &ExpertData,
@@ -257,7 +256,6 @@ fn bc_steps<T: Real>(
     let act_dim = policy.act_dim();
     let mut opt = magail_model::optim::Adam::new(theta.len(), cfg.gail.bc_lr());
     let per = cfg.bc.batch_episodes.clamp(1, data.episodes.len().max(1));
-    let cast = |m: &DMatrix<f64>| m.map(T::c);
     let mut total = 0.0;
     for _ in 0..cfg.gail.bc_steps() {
         let mut idx: Vec<usize> = (0..data.episodes.len()).collect();
@@ -267,20 +265,15 @@ fn bc_steps<T: Real>(
         let shards = crate::bc::sharded(&idx, &codes, cfg.bc.shards, |e, c| {
             crate::bc::episode_batch(data, e, code_dim, c)
         });
-        let shards: Vec<(SeqBatch<T>, DMatrix<T>)> =
-            shards.iter().map(|(b, a)| (b.cast(), cast(a))).collect();
-        let (nll, grad) = magail_model::policy::bc_nll_sharded(policy, &shards);
-        let nll = nll.f();
+        let (nll, mut grad) = magail_model::policy::bc_nll_sharded(policy, &shards);
         if !nll.is_finite() {
             continue;
         }
-        let mut grad: Vec<f64> = grad.iter().map(|g| g.f()).collect();
         let tail = grad.len() - act_dim;
         grad[tail..].iter_mut().for_each(|v| *v = 0.0);
         magail_model::optim::clip_grad_norm(&mut grad, cfg.bc.grad_clip);
         opt.step(theta, &grad);
-        let at: Vec<T> = theta.iter().map(|&v| T::c(v)).collect();
-        let _ = policy.set_flat_params(&at);
+        let _ = policy.set_flat_params(theta);
         total += nll;
     }
     total / cfg.gail.bc_steps().max(1) as f64
