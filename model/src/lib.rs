@@ -38,6 +38,7 @@ pub mod params;
 pub mod policy;
 pub mod real;
 pub mod snapshot;
+mod thin_gemm;
 pub mod trunk;
 
 /// The workspace's random generator (`magail-rng`), so `magail_model::rng::Rng` keeps its

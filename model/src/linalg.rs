@@ -76,12 +76,29 @@ pub fn gemm_slices<T: Real>(
     // One thin dimension: pad it to 6 with zeros so the product still runs in
     // matrixmultiply's kernel (≈10× the plain loops); only the operands that carry the thin
     // dimension are copied, and C goes through a scratch buffer only when m or n is padded.
-    // A thin n (a lockstep batch of ≤ 5 sequences while acting) always pays for the copies;
+    // A thin n (a lockstep batch of ≤ 5 sequences while acting, a recurrent step over a shard)
+    // takes `thin_gemm` where that gives the same bits (AVX-512), else pays for the copies;
     // a thin m or k (a 3-wide action head, a 1-wide value output) only on learner-sized
     // batches, because the copies and scratch cost more than the loops on a few columns.
     let thin_n = m > 5 && k > 5 && n <= 5;
     let thin_mk = usize::from(m > 5) + usize::from(n > 5) + usize::from(k > 5) == 2
         && m * n * k >= PADDED_MIN_MACS;
+    if thin_n && crate::thin_gemm::available() {
+        let thin = crate::thin_gemm::Thin {
+            m,
+            n,
+            k,
+            alpha,
+            a,
+            ar,
+            ta,
+            b,
+            br,
+            tb,
+        };
+        crate::thin_gemm::gemm(beta, c, &thin);
+        return;
+    }
     if thin_n || thin_mk {
         padded_gemm(beta, c, m, n, k, alpha, &av, &bv);
         return;
@@ -376,5 +393,72 @@ mod tests {
         let b: Vec<f64> = (0..37).map(|i| 1.0 - i as f64 * 0.05).collect();
         let naive: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
         assert!((dot(&a, &b) - naive).abs() < 1e-12);
+    }
+
+    /// The thin path gives matrixmultiply's bits exactly (f64 and f32; every transpose; k
+    /// across the 256-term block boundaries; α and β that are and are not 1 or 0).
+    #[test]
+    fn the_thin_path_has_the_bits_of_the_padded_matrixmultiply_path() {
+        fn check<T: Real>(rng: &mut Rng) -> usize {
+            let mut compared = 0;
+            for &m in &[6, 7, 31, 32, 33, 70, 257] {
+                for n in 1..=5 {
+                    for &k in &[6, 9, 255, 256, 257, 513, 700] {
+                        for (ta, tb) in [
+                            (Tr::N, Tr::N),
+                            (Tr::T, Tr::N),
+                            (Tr::N, Tr::T),
+                            (Tr::T, Tr::T),
+                        ] {
+                            for &(alpha, beta) in &[(1.0, 0.0), (1.0, 1.0), (-0.7, 0.3), (2.5, 1.0)]
+                            {
+                                let (ar, ac) = if ta == Tr::N { (m, k) } else { (k, m) };
+                                let (br, bc) = if tb == Tr::N { (k, n) } else { (n, k) };
+                                let a: Vec<T> = (0..ar * ac).map(|_| T::c(rng.normal())).collect();
+                                let b: Vec<T> = (0..br * bc).map(|_| T::c(rng.normal())).collect();
+                                let c0: Vec<T> = (0..m * n).map(|_| T::c(rng.normal())).collect();
+                                let (alpha, beta) = (T::c(alpha), T::c(beta));
+                                let mut padded = c0.clone();
+                                let (av, bv) = (view(&a, ar, ac, ta), view(&b, br, bc, tb));
+                                padded_gemm(beta, &mut padded, m, n, k, alpha, &av, &bv);
+                                let mut through = c0.clone();
+                                gemm_slices(
+                                    beta,
+                                    &mut through,
+                                    m,
+                                    n,
+                                    alpha,
+                                    &a,
+                                    ar,
+                                    ac,
+                                    ta,
+                                    &b,
+                                    br,
+                                    bc,
+                                    tb,
+                                );
+                                let same = padded
+                                    .iter()
+                                    .zip(&through)
+                                    .all(|(x, y)| x.f().to_bits() == y.f().to_bits());
+                                assert!(
+                                    same,
+                                    "{} {m}x{k}x{n} {ta:?}{tb:?} α {alpha:?} β {beta:?}",
+                                    T::NAME
+                                );
+                                compared += 1;
+                            }
+                        }
+                    }
+                }
+            }
+            compared
+        }
+        let mut rng = Rng::new(11);
+        let compared = check::<f64>(&mut rng) + check::<f32>(&mut rng);
+        assert_eq!(compared, 2 * 7 * 5 * 7 * 4 * 4);
+        if !crate::thin_gemm::available() {
+            eprintln!("NOTE: no AVX-512F here: both sides took matrixmultiply's path");
+        }
     }
 }
