@@ -16,10 +16,11 @@ fn main() {
         .unwrap_or(20_000);
     let mut rng = Rng::new(1);
     // (m, k, n, op(A)): LSTM recurrent weights at the quick (l = 64) and paper (l = 256)
-    // sizes, forward (W h) and backward (Wᵀ dz), over 4 sequences (a shard) and 1 (acting).
+    // sizes, forward (W h) and backward (Wᵀ dz), over 4 or 2 sequences (a shard) and 1 (acting).
     for &(m, k, n, ta) in &[
         (256, 64, 4, Tr::N),
         (64, 256, 4, Tr::T),
+        (256, 64, 2, Tr::N),
         (256, 64, 1, Tr::N),
         (1024, 256, 4, Tr::N),
         (256, 1024, 4, Tr::T),

@@ -77,13 +77,15 @@ pub fn gemm_slices<T: Real>(
     // matrixmultiply's kernel (≈10× the plain loops); only the operands that carry the thin
     // dimension are copied, and C goes through a scratch buffer only when m or n is padded.
     // A thin n (a lockstep batch of ≤ 5 sequences while acting, a recurrent step over a shard)
-    // takes `thin_gemm` where that gives the same bits (AVX-512), else pays for the copies;
+    // with A as stored takes `thin_gemm` where that gives the same bits (AVX-512); otherwise
+    // it pays for the copies (with A transposed matrixmultiply's packing is as fast as any
+    // copy we would make);
     // a thin m or k (a 3-wide action head, a 1-wide value output) only on learner-sized
     // batches, because the copies and scratch cost more than the loops on a few columns.
     let thin_n = m > 5 && k > 5 && n <= 5;
     let thin_mk = usize::from(m > 5) + usize::from(n > 5) + usize::from(k > 5) == 2
         && m * n * k >= PADDED_MIN_MACS;
-    if thin_n && crate::thin_gemm::available() {
+    if thin_n && ta == Tr::N && crate::thin_gemm::available() {
         let thin = crate::thin_gemm::Thin {
             m,
             n,
@@ -91,7 +93,6 @@ pub fn gemm_slices<T: Real>(
             alpha,
             a,
             ar,
-            ta,
             b,
             br,
             tb,

@@ -1,10 +1,13 @@
-//! `C = βC + α op(A) B` for a thin B (n ≤ 5 columns: a recurrent step over a few sequences),
-//! with the same bits as the matrixmultiply product it replaces.
+//! `C = βC + α A op(B)` for a thin op(B) (n ≤ 5 columns: a recurrent step over a few
+//! sequences, a lockstep acting step), with the same bits as the matrixmultiply product it
+//! replaces.
 //!
 //! Why: each recurrent step multiplies a weight matrix by a handful of columns. Through
 //! matrixmultiply that costs a zero-padded copy of B and of C (n padded to 6), a repacking of
 //! the whole weight matrix on every call, and 8- or 16-wide tiles of which at most 5 columns
-//! are wanted: in an MA-GAIL iteration a quarter of the time went to that path.
+//! are wanted: in an MA-GAIL iteration a quarter of the time went to that path. With A
+//! transposed (Wᵀ dz in a backward step) a copy is unavoidable and matrixmultiply's packing
+//! measured as fast as ours, so those products stay there.
 //!
 //! Same bits: with AVX-512 matrixmultiply runs every tile of such a product through its
 //! masked kernel (n ≤ 6 is below both kernels' tile width, 8 for f64 and 16 for f32), which
@@ -41,7 +44,8 @@ fn cpu_has_avx512f() -> bool {
     false
 }
 
-/// Operands as `gemm_slices` receives them: op(A) is m×k, B (op(B)) is k×n with n ≤ 5.
+/// Operands as `gemm_slices` receives them, A untransposed (m×k, column-major with leading
+/// dimension `ar`), op(B) k×n with n ≤ 5.
 pub(crate) struct Thin<'a, T> {
     pub m: usize,
     pub n: usize,
@@ -49,7 +53,6 @@ pub(crate) struct Thin<'a, T> {
     pub alpha: T,
     pub a: &'a [T],
     pub ar: usize,
-    pub ta: Tr,
     pub b: &'a [T],
     pub br: usize,
     pub tb: Tr,
@@ -58,7 +61,7 @@ pub(crate) struct Thin<'a, T> {
 /// Runs the product into `c` (m×n, column-major). Callers check [`available`] first.
 pub(crate) fn gemm<T: Real>(beta: T, c: &mut [T], p: &Thin<'_, T>) {
     assert!(available(), "thin gemm without AVX-512F");
-    assert!(p.n <= 5 && c.len() >= p.m * p.n);
+    assert!(p.n <= 5 && c.len() >= p.m * p.n && p.ar >= p.m);
     #[cfg(target_arch = "x86_64")]
     #[allow(unsafe_code)]
     // SAFETY: `available()` checked that the CPU has AVX-512F, the only requirement of the
@@ -71,67 +74,50 @@ pub(crate) fn gemm<T: Real>(beta: T, c: &mut [T], p: &Thin<'_, T>) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 fn gemm_avx512<T: Real>(beta: T, c: &mut [T], p: &Thin<'_, T>) {
-    // Rows per tile: two vectors per column, so a tile's chains (and its running total)
-    // stay in registers for up to 5 columns.
-    if T::BYTES == 8 {
-        row_tiles::<T, 16>(beta, c, p);
-    } else {
-        row_tiles::<T, 32>(beta, c, p);
-    }
-}
-
-#[inline(always)]
-fn row_tiles<T: Real, const R: usize>(beta: T, c: &mut [T], p: &Thin<'_, T>) {
-    // op(A) = Aᵀ: each tile's rows are copied k-block by k-block into a panel where the R
-    // values of one k are contiguous (as matrixmultiply packs A), so the FMA loop is the same.
-    let mut panel = match p.ta {
-        Tr::N => Vec::new(),
-        Tr::T => vec![T::c(0.0); KC * R],
-    };
-    let mut r0 = 0;
-    while r0 + R <= p.m {
-        columns::<T, R>(beta, c, p, r0, &mut panel);
-        r0 += R;
-    }
-    while r0 < p.m {
-        columns::<T, 1>(beta, c, p, r0, &mut panel);
-        r0 += 1;
-    }
-}
-
-#[inline(always)]
-fn columns<T: Real, const R: usize>(
-    beta: T,
-    c: &mut [T],
-    p: &Thin<'_, T>,
-    r0: usize,
-    panel: &mut [T],
-) {
-    match (p.n, p.ta) {
-        (1, Tr::N) => tile::<T, R, 1, true>(beta, c, p, r0, panel),
-        (2, Tr::N) => tile::<T, R, 2, true>(beta, c, p, r0, panel),
-        (3, Tr::N) => tile::<T, R, 3, true>(beta, c, p, r0, panel),
-        (4, Tr::N) => tile::<T, R, 4, true>(beta, c, p, r0, panel),
-        (5, Tr::N) => tile::<T, R, 5, true>(beta, c, p, r0, panel),
-        (1, Tr::T) => tile::<T, R, 1, false>(beta, c, p, r0, panel),
-        (2, Tr::T) => tile::<T, R, 2, false>(beta, c, p, r0, panel),
-        (3, Tr::T) => tile::<T, R, 3, false>(beta, c, p, r0, panel),
-        (4, Tr::T) => tile::<T, R, 4, false>(beta, c, p, r0, panel),
-        (5, Tr::T) => tile::<T, R, 5, false>(beta, c, p, r0, panel),
+    // Rows per tile: enough vectors per column that a tile has 8 or more independent FMA
+    // chains (two FMA units × four cycles of latency) for every column count, and no more
+    // than fit in registers. Lanes: 8 (f64) or 16 (f32).
+    let f64 = T::BYTES == 8;
+    match (p.n, f64) {
+        (1, true) => row_tiles::<T, 64, 8, 1>(beta, c, p),
+        (2, true) => row_tiles::<T, 32, 8, 2>(beta, c, p),
+        (3, true) => row_tiles::<T, 24, 8, 3>(beta, c, p),
+        (4, true) => row_tiles::<T, 16, 8, 4>(beta, c, p),
+        (5, true) => row_tiles::<T, 16, 8, 5>(beta, c, p),
+        (1, false) => row_tiles::<T, 128, 16, 1>(beta, c, p),
+        (2, false) => row_tiles::<T, 64, 16, 2>(beta, c, p),
+        (3, false) => row_tiles::<T, 48, 16, 3>(beta, c, p),
+        (4, false) => row_tiles::<T, 32, 16, 4>(beta, c, p),
+        (5, false) => row_tiles::<T, 32, 16, 5>(beta, c, p),
         _ => unreachable!("thin gemm with n = {}", p.n),
     }
 }
 
-/// Rows `r0..r0 + R` of C, all N columns, the whole of k. `ROWS_CONTIGUOUS`: op(A) = A, so a
-/// column of A is contiguous; otherwise op(A) = Aᵀ and the R values of one k are strided.
+/// Tiles of R rows, then of one vector (V rows), then single rows.
 #[inline(always)]
-fn tile<T: Real, const R: usize, const N: usize, const ROWS_CONTIGUOUS: bool>(
+fn row_tiles<T: Real, const R: usize, const V: usize, const N: usize>(
     beta: T,
     c: &mut [T],
     p: &Thin<'_, T>,
-    r0: usize,
-    panel: &mut [T],
 ) {
+    let mut r0 = 0;
+    while r0 + R <= p.m {
+        tile::<T, R, N>(beta, c, p, r0);
+        r0 += R;
+    }
+    while r0 + V <= p.m {
+        tile::<T, V, N>(beta, c, p, r0);
+        r0 += V;
+    }
+    while r0 < p.m {
+        tile::<T, 1, N>(beta, c, p, r0);
+        r0 += 1;
+    }
+}
+
+/// Rows `r0..r0 + R` of C, all N columns, the whole of k.
+#[inline(always)]
+fn tile<T: Real, const R: usize, const N: usize>(beta: T, c: &mut [T], p: &Thin<'_, T>, r0: usize) {
     let zero = T::c(0.0);
     let (bq, bj) = match p.tb {
         Tr::N => (1, p.br),
@@ -142,24 +128,12 @@ fn tile<T: Real, const R: usize, const N: usize, const ROWS_CONTIGUOUS: bool>(
     let mut q0 = 0;
     while q0 < p.k {
         let q1 = (q0 + KC).min(p.k);
-        if !ROWS_CONTIGUOUS {
-            for r in 0..R {
-                let row = &p.a[(r0 + r) * p.ar + q0..(r0 + r) * p.ar + q1];
-                for (dq, &v) in row.iter().enumerate() {
-                    panel[dq * R + r] = v;
-                }
-            }
-        }
         let mut acc = [[zero; R]; N];
         for q in q0..q1 {
+            // A copy in registers, used for every column of the tile.
             let mut col = [zero; R];
-            if ROWS_CONTIGUOUS {
-                let start = q * p.ar + r0;
-                col.copy_from_slice(&p.a[start..start + R]);
-            } else {
-                let start = (q - q0) * R;
-                col.copy_from_slice(&panel[start..start + R]);
-            }
+            let start = q * p.ar + r0;
+            col.copy_from_slice(&p.a[start..start + R]);
             for (j, acc) in acc.iter_mut().enumerate() {
                 let bv = p.b[q * bq + j * bj];
                 for r in 0..R {
