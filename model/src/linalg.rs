@@ -94,8 +94,8 @@ pub fn gemm_slices<T: Real>(
             a,
             ar,
             b,
-            br,
-            tb,
+            b_row_step: if tb == Tr::N { 1 } else { br },
+            b_col_step: if tb == Tr::N { br } else { 1 },
         };
         crate::thin_gemm::gemm(beta, c, &thin);
         return;

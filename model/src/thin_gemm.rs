@@ -18,7 +18,6 @@
 //! plain-AVX kernels order the epilogue differently. The unit tests compare the two paths
 //! bit for bit over shapes that cross the block boundaries.
 
-use crate::linalg::Tr;
 use crate::real::Real;
 
 /// matrixmultiply's k blocking for f32 and f64 (its `archparam` defaults).
@@ -44,8 +43,9 @@ fn cpu_has_avx512f() -> bool {
     false
 }
 
-/// Operands as `gemm_slices` receives them, A untransposed (m×k, column-major with leading
-/// dimension `ar`), op(B) k×n with n ≤ 5.
+/// Operands as `gemm_slices` receives them: A untransposed (m×k, column-major with leading
+/// dimension `ar`); op(B) k×n with n ≤ 5, its element (q, j) at `b[q·b_row_step + j·b_col_step]`
+/// (so a transposed B is just other steps).
 pub(crate) struct Thin<'a, T> {
     pub m: usize,
     pub n: usize,
@@ -54,8 +54,8 @@ pub(crate) struct Thin<'a, T> {
     pub a: &'a [T],
     pub ar: usize,
     pub b: &'a [T],
-    pub br: usize,
-    pub tb: Tr,
+    pub b_row_step: usize,
+    pub b_col_step: usize,
 }
 
 /// Runs the product into `c` (m×n, column-major). Callers check [`available`] first.
@@ -119,10 +119,7 @@ fn row_tiles<T: Real, const R: usize, const V: usize, const N: usize>(
 #[inline(always)]
 fn tile<T: Real, const R: usize, const N: usize>(beta: T, c: &mut [T], p: &Thin<'_, T>, r0: usize) {
     let zero = T::c(0.0);
-    let (bq, bj) = match p.tb {
-        Tr::N => (1, p.br),
-        Tr::T => (p.br, 1),
-    };
+    let (bq, bj) = (p.b_row_step, p.b_col_step);
     // `padded_gemm`'s scratch C: α·(block sum), the k blocks added in order.
     let mut total = [[zero; R]; N];
     let mut q0 = 0;
