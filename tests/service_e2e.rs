@@ -546,6 +546,61 @@ fn launch_tiny_camera_with_two_actors_completes() {
     assert!(log.lines().count() >= 1, "{log}");
 }
 
+/// Same seed, same launch: the learner hands out the episode seeds of each batch (and its
+/// noise seed) with the reservations and takes the batch in plan order, so two launches give
+/// the same training metrics and evaluation frames, whatever the timing — and with one actor
+/// instead of two, since an episode depends on its seed, not on who simulates it.
+#[test]
+fn two_launches_of_one_seed_give_the_same_run_with_one_or_two_actors() {
+    fn strip_seconds(metrics: &str) -> Vec<serde_json::Value> {
+        metrics
+            .lines()
+            .map(|l| {
+                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                if let Some(o) = v.as_object_mut() {
+                    o.retain(|k, _| !k.ends_with("seconds"));
+                }
+                v
+            })
+            .collect()
+    }
+    let read = |run: &std::path::Path| {
+        (
+            strip_seconds(&std::fs::read_to_string(run.join("metrics.jsonl")).unwrap()),
+            std::fs::read_to_string(run.join("eval-frames.csv")).unwrap(),
+        )
+    };
+    let (_a, run_a) = launch_tiny(&[]);
+    let (_b, run_b) = launch_tiny(&[]);
+    let (metrics_a, frames_a) = read(&run_a);
+    assert!(metrics_a.len() >= 2, "{metrics_a:?}");
+    let (metrics_b, frames_b) = read(&run_b);
+    assert_eq!(metrics_a, metrics_b, "two launches, two actors each");
+    assert!(
+        frames_a == frames_b,
+        "eval-frames.csv differs between two launches"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "launch",
+        "--preset",
+        "tiny",
+        "--actors",
+        "1",
+        "--run-dir",
+        "run",
+    ];
+    let mut p = Proc::spawn("launch", &args, dir.path(), None);
+    let st = p.wait_exit(Duration::from_secs(50));
+    assert!(st.success(), "{}", p.text());
+    let (metrics_c, frames_c) = read(&dir.path().join("run"));
+    assert_eq!(metrics_a, metrics_c, "two actors against one");
+    assert!(
+        frames_a == frames_c,
+        "eval-frames.csv differs with one actor"
+    );
+}
+
 /// Runs `magail launch --preset tiny --actors 2` (plus `extra`) to completion; returns the
 /// temporary directory (removed on drop) and the run directory inside it.
 fn launch_tiny(extra: &[&str]) -> (tempfile::TempDir, std::path::PathBuf) {

@@ -886,6 +886,9 @@ async fn produce(
             full.store(0, Ordering::Relaxed);
             continue;
         }
+        // The learner's plan for the granted episodes (their seeds and the version's noise
+        // seed), when it sends one; otherwise this actor's own seed range and noise stream.
+        let mut planned: Option<(Vec<u64>, u64)> = None;
         let n = if reservations {
             let asked = client
                 .reserve_episodes(v1::ReserveRequest {
@@ -898,7 +901,11 @@ async fn produce(
                 Ok(r) => {
                     let r = r.into_inner();
                     lease_seconds = r.lease_seconds;
-                    (r.granted as usize).min(opts.lockstep)
+                    let n = (r.granted as usize).min(opts.lockstep);
+                    if n > 0 && r.episode_seeds.len() == r.granted as usize {
+                        planned = Some((r.episode_seeds[..n].to_vec(), r.noise_seed));
+                    }
+                    n
                 }
                 Err(s) if s.code() == tonic::Code::Unimplemented => {
                     tracing::info!(
@@ -935,20 +942,29 @@ async fn produce(
                 .episodes_reserved
                 .fetch_add(n as u64, Ordering::Relaxed);
         }
-        let seeds: Vec<u64> = (0..n)
-            .map(|_| {
-                let s = shape.seed_base.wrapping_add(life.episodes) & !(1u64 << 63);
-                life.episodes += 1;
-                s
-            })
-            .collect();
+        let (seeds, noise_seed): (Vec<u64>, u64) = match planned {
+            Some((seeds, noise)) => {
+                life.episodes += seeds.len() as u64;
+                (seeds, noise)
+            }
+            None => {
+                let seeds = (0..n)
+                    .map(|_| {
+                        let s = shape.seed_base.wrapping_add(life.episodes) & !(1u64 << 63);
+                        life.episodes += 1;
+                        s
+                    })
+                    .collect();
+                (seeds, mix(life.instance ^ life.episodes.rotate_left(32)))
+            }
+        };
         // The batch split evenly over the rollout threads (an episode does not depend on the
         // split: each has its own noise stream).
         let threads = life.pool.current_num_threads().max(1);
         let ro = RolloutOptions {
             lockstep: n.div_ceil(threads),
             stochastic: true,
-            noise_seed: mix(life.instance ^ life.episodes.rotate_left(32)),
+            noise_seed,
             version: loaded.version,
             codes: loaded.policy.config().code_dim,
         };

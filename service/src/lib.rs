@@ -695,7 +695,14 @@ impl RolloutSource for RemoteActors {
             let len = bytes.len();
             let chunks = chunk_snapshot(version, bytes).map_err(|e| fit(e.to_string()))?;
             *lock(&shared.policy) = Some((version, policy));
-            shared.open_batch(version, shared.cfg.gail.batch_episodes);
+            // The batch `magail train` would roll out for this iteration: its seeds, in its
+            // order, with its noise seed (handed out with the reservations).
+            let needed = shared.cfg.gail.batch_episodes;
+            let plan = (
+                magail_learner::gail::train_seeds(shared.cfg.seed, state.iteration, needed),
+                magail_learner::gail::rollout_options(state, &shared.cfg).noise_seed,
+            );
+            shared.open_batch(version, needed, Some(plan));
             shared.broadcast.send_modify(|b| {
                 b.snapshot = Some(Arc::new(Published {
                     version,

@@ -111,10 +111,11 @@ impl LogBudget {
 /// bench/netns_scenario.sh, scenario c.)
 pub(crate) const RESERVATION_LEASE: Duration = Duration::from_secs(10);
 
-/// Room in the batch promised to one actor (`ReserveEpisodes`).
+/// Room in the batch promised to one actor (`ReserveEpisodes`): the slots of the batch its
+/// episodes will fill.
 #[derive(Debug)]
 pub(crate) struct Reservation {
-    pub episodes: usize,
+    pub slots: Vec<usize>,
     pub since: Instant,
 }
 
@@ -125,20 +126,41 @@ pub(crate) struct Batch {
     /// Accepting episodes (false before the first snapshot and once full).
     pub open: bool,
     pub needed: usize,
-    pub held: Vec<ValidTrajectory>,
+    /// The episodes held, each with the slot of the batch it fills (`take_batch` orders by it).
+    pub held: Vec<(usize, ValidTrajectory)>,
     /// Reserved room by actor id, for episodes of `version` not arrived yet.
     pub reserved: HashMap<u64, Reservation>,
+    /// The planned episode seed of each slot (empty: no plan, slots are filled in arrival
+    /// order) and the version's noise seed, handed out with the reservations.
+    pub plan: Vec<u64>,
+    pub noise_seed: u64,
 }
 
 impl Batch {
     /// Drops reservations older than the lease.
     fn expire(&mut self, now: Instant) {
         self.reserved
-            .retain(|_, r| now.duration_since(r.since) < RESERVATION_LEASE && r.episodes > 0);
+            .retain(|_, r| now.duration_since(r.since) < RESERVATION_LEASE && !r.slots.is_empty());
     }
 
     fn reserved_total(&self) -> usize {
-        self.reserved.values().map(|r| r.episodes).sum()
+        self.reserved.values().map(|r| r.slots.len()).sum()
+    }
+
+    /// Slots neither held nor reserved, lowest first.
+    fn free_slots(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.needed).filter(|s| {
+            !self.held.iter().any(|(h, _)| h == s)
+                && !self.reserved.values().any(|r| r.slots.contains(s))
+        })
+    }
+
+    /// The planned seeds of `slots` (empty without a plan).
+    pub fn seeds_of(&self, slots: &[usize]) -> Vec<u64> {
+        match self.plan.is_empty() {
+            true => Vec::new(),
+            false => slots.iter().map(|&s| self.plan[s]).collect(),
+        }
     }
 
     /// Room nobody has a claim on.
@@ -149,45 +171,74 @@ impl Batch {
 
     /// Reserves up to `want` episodes of `version` for `actor` at `now`: at most the room
     /// nobody has a claim on, and nothing unless the batch of `version` is open. Returns the
-    /// episodes granted.
-    fn grant(&mut self, actor: u64, version: u64, want: usize, now: Instant) -> usize {
+    /// slots granted (the lowest free ones).
+    fn grant(&mut self, actor: u64, version: u64, want: usize, now: Instant) -> Vec<usize> {
         self.expire(now);
         if !self.open || self.version != version {
-            return 0;
+            return Vec::new();
         }
         // Asking again says the actor is alive: what it holds keeps its lease.
         if let Some(r) = self.reserved.get_mut(&actor) {
             r.since = now;
         }
-        let g = want.min(self.unreserved());
-        if g > 0 {
+        let g: Vec<usize> = self.free_slots().take(want).collect();
+        if !g.is_empty() {
             let r = self.reserved.entry(actor).or_insert(Reservation {
-                episodes: 0,
+                slots: Vec::new(),
                 since: now,
             });
-            r.episodes += g;
+            r.slots.extend(&g);
             r.since = now;
         }
         g
     }
 
-    /// Whether an arriving episode of `actor` (of this batch's version) may be held: it uses
-    /// the actor's reservation if it has one, or else room nobody reserved.
-    fn take_room(&mut self, actor: u64) -> bool {
-        self.open && (self.use_reservation(actor) || self.unreserved() > 0)
+    /// The slot an arriving episode of `actor` (of this batch's version, simulated from
+    /// `seed`) may fill, if any. A planned seed fills its own slot — when the actor reserved
+    /// it, or nobody did and it is not held yet. Any other episode uses the actor's
+    /// reservation if it has one, or else room nobody reserved.
+    fn take_room(&mut self, actor: u64, seed: u64) -> Option<usize> {
+        if !self.open {
+            return None;
+        }
+        if let Some(slot) = self.plan.iter().position(|&p| p == seed) {
+            if self.held.iter().any(|(h, _)| *h == slot) {
+                return None;
+            }
+            if self.release_slot(actor, Some(slot)) == Some(slot) {
+                return Some(slot);
+            }
+            let reserved_by_other = self.reserved.values().any(|r| r.slots.contains(&slot));
+            return (!reserved_by_other).then_some(slot);
+        }
+        self.release_slot(actor, None)
+            .or_else(|| self.free_slots().next())
     }
 
-    /// Takes one episode of `actor`'s reservation, if it has one; whether it had.
-    fn use_reservation(&mut self, actor: u64) -> bool {
-        match self.reserved.get_mut(&actor) {
-            Some(r) if r.episodes > 0 => {
-                r.episodes -= 1;
-                if r.episodes == 0 {
-                    self.reserved.remove(&actor);
-                }
-                true
-            }
-            _ => false,
+    /// Takes one slot of `actor`'s reservation — `slot` if given and reserved by it, else its
+    /// lowest — and returns it, or `None` if it reserved none.
+    fn release_slot(&mut self, actor: u64, slot: Option<usize>) -> Option<usize> {
+        let r = self.reserved.get_mut(&actor)?;
+        let i = match slot {
+            Some(s) => r.slots.iter().position(|&x| x == s)?,
+            None => (0..r.slots.len()).min_by_key(|&i| r.slots[i])?,
+        };
+        let taken = r.slots.remove(i);
+        if r.slots.is_empty() {
+            self.reserved.remove(&actor);
+        }
+        Some(taken)
+    }
+
+    /// Frees the room of an announced episode that will not be held: its planned slot if the
+    /// actor reserved it, else one slot of the actor's reservation.
+    fn use_reservation(&mut self, actor: u64, seed: u64) {
+        let slot = self.plan.iter().position(|&p| p == seed);
+        if slot
+            .and_then(|s| self.release_slot(actor, Some(s)))
+            .is_none()
+        {
+            self.release_slot(actor, None);
         }
     }
 }
@@ -332,23 +383,30 @@ impl Shared {
             .count()
     }
 
-    /// Opens the batch of `version` (dropping anything held for an older one).
-    pub fn open_batch(&self, version: u64, needed: usize) {
+    /// Opens the batch of `version` (dropping anything held for an older one). `plan`: the
+    /// episode seed of each of its `needed` slots and the version's noise seed, handed out with
+    /// the reservations (`None`: slots filled in arrival order, seeds chosen by the actors).
+    pub fn open_batch(&self, version: u64, needed: usize, plan: Option<(Vec<u64>, u64)>) {
         let mut b = lock(&self.batch);
         b.version = version;
         b.open = true;
         b.needed = needed;
         b.held.clear();
         b.reserved.clear();
+        (b.plan, b.noise_seed) = plan.unwrap_or_default();
+        b.plan.truncate(needed);
         self.version.store(version, Ordering::Release);
     }
 
-    /// Closes the batch and takes what it holds.
+    /// Closes the batch and takes what it holds, in slot order (with a plan: the order
+    /// `magail train` would have rolled the same episodes out in).
     pub fn take_batch(&self) -> Vec<ValidTrajectory> {
         let mut b = lock(&self.batch);
         b.open = false;
         b.reserved.clear();
-        std::mem::take(&mut b.held)
+        let mut held = std::mem::take(&mut b.held);
+        held.sort_by_key(|(slot, _)| *slot);
+        held.into_iter().map(|(_, t)| t).collect()
     }
 
     pub fn batch_len(&self) -> (usize, usize) {
@@ -364,13 +422,15 @@ impl Shared {
         let mut b = lock(&self.batch);
         let granted = match known {
             true => b.grant(actor_id, version, want as usize, Instant::now()),
-            false => 0,
+            false => Vec::new(),
         };
         v1::ReserveResponse {
-            granted: granted as u32,
+            granted: granted.len() as u32,
             current_version: b.version,
             unreserved: b.unreserved() as u32,
             lease_seconds: RESERVATION_LEASE.as_secs_f64(),
+            episode_seeds: b.seeds_of(&granted),
+            noise_seed: b.noise_seed,
         }
     }
 
@@ -405,6 +465,7 @@ impl Shared {
     /// has room, holds it. Always returns the acknowledgement to send.
     pub fn receive(&self, msg: v1::Trajectory) -> v1::TrajectoryAck {
         let (sequence, actor_id, claimed) = (msg.sequence, msg.actor_id, msg.policy_version);
+        let seed = msg.episode_seed;
         let current = self.version.load(Ordering::Acquire);
         let known = ActorPredicate(|id: u64| self.actor_known(id));
         let exp = Expectations {
@@ -422,7 +483,7 @@ impl Shared {
             if r.reason() != RejectReason::QueueFull {
                 let mut b = lock(&self.batch);
                 if b.version == claimed {
-                    b.use_reservation(actor_id);
+                    b.use_reservation(actor_id, seed);
                 }
             }
             if r.is_malformed() || r.reason() == RejectReason::UnknownActor {
@@ -484,8 +545,8 @@ impl Shared {
                     ),
                 ));
             }
-            // Room reserved for this actor, or room nobody reserved.
-            if !b.take_room(actor_id) {
+            // Its planned slot, room reserved for this actor, or room nobody reserved.
+            let Some(slot) = b.take_room(actor_id, seed) else {
                 let (n, v, held) = (b.needed, b.version, b.held.len());
                 drop(b);
                 return reject(Rejection::queue_full(if held >= n {
@@ -496,11 +557,12 @@ impl Shared {
                 } else {
                     format!(
                         "the rest of the batch of version {v} is reserved by other actors \
-                         (ReserveEpisodes)"
+                         (ReserveEpisodes), or episode seed {seed} is another actor's or \
+                         already held"
                     )
                 }));
-            }
-            b.held.push(valid);
+            };
+            b.held.push((slot, valid));
             if b.held.len() >= b.needed {
                 b.open = false;
                 self.batch_full.notify_one();
@@ -800,11 +862,15 @@ mod tests {
 
     /// A well-formed one-frame episode of `version`, as `receive` would hold it.
     fn held_episode(version: u64) -> ValidTrajectory {
+        seeded_episode(version, 5)
+    }
+
+    fn seeded_episode(version: u64, episode_seed: u64) -> ValidTrajectory {
         let header = magail_proto::TrajectoryHeader {
             actor_id: 1,
             sequence: 1,
             policy_version: version,
-            episode_seed: 5,
+            episode_seed,
             obs_dim: 2,
             action_dim: ACTION_DIM,
             latent_code: None,
@@ -847,29 +913,87 @@ mod tests {
         let t0 = Instant::now();
         let mut b = batch(3, 8);
         // Three actors with lockstep 3 ask in turn: 3 + 3 + 2, then nothing is left.
-        assert_eq!(b.grant(1, 3, 3, t0), 3);
-        assert_eq!(b.grant(2, 3, 3, t0), 3);
-        assert_eq!(b.grant(3, 3, 3, t0), 2);
-        assert_eq!(b.grant(1, 3, 3, t0), 0);
+        assert_eq!(b.grant(1, 3, 3, t0).len(), 3);
+        assert_eq!(b.grant(2, 3, 3, t0).len(), 3);
+        assert_eq!(b.grant(3, 3, 3, t0).len(), 2);
+        assert_eq!(b.grant(1, 3, 3, t0).len(), 0);
         assert_eq!((b.reserved_total(), b.unreserved()), (8, 0));
         // Another version, or a closed batch, grants nothing.
-        assert_eq!(b.grant(4, 2, 1, t0), 0);
+        assert_eq!(b.grant(4, 2, 1, t0).len(), 0);
         // A client without a reservation finds no room; a reserving actor does.
-        assert!(!b.take_room(9));
+        assert!(b.take_room(9, 0).is_none());
         for _ in 0..2 {
-            assert!(b.take_room(3));
-            b.held.push(held_episode(3));
+            let slot = b.take_room(3, 0).expect("its reserved room");
+            b.held.push((slot, held_episode(3)));
         }
-        assert!(!b.take_room(3), "its two were used");
+        assert!(b.take_room(3, 0).is_none(), "its two were used");
         assert_eq!((b.reserved_total(), b.unreserved()), (6, 0));
         // Actor 2 goes away: its room is free again, for anyone.
         b.reserved.remove(&2);
         assert_eq!(b.unreserved(), 3);
-        assert!(b.take_room(9));
-        b.held.push(held_episode(3));
-        assert_eq!(b.grant(1, 3, 5, t0), 2);
+        let slot = b.take_room(9, 0).expect("free room");
+        b.held.push((slot, held_episode(3)));
+        assert_eq!(b.grant(1, 3, 5, t0).len(), 2);
         b.open = false;
-        assert_eq!(b.grant(1, 3, 1, t0), 0);
+        assert_eq!(b.grant(1, 3, 1, t0).len(), 0);
+    }
+
+    /// With a plan, each grant hands out the seeds of the lowest free slots, each planned
+    /// episode fills its own slot whoever reserved and whenever it arrives, and the batch is
+    /// taken in slot order — the order `magail train` rolls the same seeds out in.
+    #[test]
+    fn a_planned_batch_fills_its_slots_by_seed_and_is_taken_in_plan_order() {
+        let t0 = Instant::now();
+        let mut b = Batch {
+            plan: vec![40, 41, 42, 43, 44],
+            noise_seed: 7,
+            ..batch(2, 5)
+        };
+        let g1 = b.grant(1, 2, 2, t0);
+        let g2 = b.grant(2, 2, 2, t0);
+        assert_eq!(
+            (b.seeds_of(&g1), b.seeds_of(&g2)),
+            (vec![40, 41], vec![42, 43])
+        );
+        // Actor 2's episodes arrive first, in reverse; a seed reserved by another actor and a
+        // seed already held are refused; an unplanned episode (a client that ignores the plan)
+        // takes the free slot.
+        for (actor, seed) in [(2, 43), (2, 42)] {
+            let slot = b.take_room(actor, seed).expect("its planned slot");
+            b.held.push((slot, seeded_episode(2, seed)));
+        }
+        assert_eq!(b.take_room(2, 40), None, "slot 0 is actor 1's");
+        assert_eq!(b.take_room(1, 42), None, "already held");
+        assert_eq!(b.take_room(9, 1234), Some(4));
+        b.held.push((4, seeded_episode(2, 1234)));
+        for seed in [41, 40] {
+            let slot = b.take_room(1, seed).expect("its planned slot");
+            b.held.push((slot, seeded_episode(2, seed)));
+        }
+        assert_eq!(b.reserved_total(), 0);
+        let mut held = std::mem::take(&mut b.held);
+        held.sort_by_key(|(slot, _)| *slot);
+        let order: Vec<u64> = held.iter().map(|(_, t)| t.episode_seed()).collect();
+        assert_eq!(order, vec![40, 41, 42, 43, 1234]);
+    }
+
+    /// A lapsed reservation's slots, and so its seeds, go to the next actor that asks: the
+    /// batch is the same episodes whichever actor simulates them.
+    #[test]
+    fn a_lapsed_reservations_seeds_are_granted_again() {
+        let t0 = Instant::now();
+        let mut b = Batch {
+            plan: vec![40, 41, 42, 43],
+            ..batch(1, 4)
+        };
+        let (g1, g2) = (b.grant(1, 1, 2, t0), b.grant(2, 1, 2, t0));
+        assert_eq!(
+            (b.seeds_of(&g1), b.seeds_of(&g2)),
+            (vec![40, 41], vec![42, 43])
+        );
+        assert_eq!(b.grant(2, 1, 0, t0 + RESERVATION_LEASE / 2).len(), 0);
+        let regranted = b.grant(3, 1, 4, t0 + RESERVATION_LEASE);
+        assert_eq!(b.seeds_of(&regranted), vec![40, 41]);
     }
 
     #[test]
@@ -879,46 +1003,46 @@ mod tests {
         let mut b = batch(1, 8);
         // Actor 1 reserves half the batch and goes silent (partitioned); actor 2 has the
         // other half and asks for more once a second.
-        assert_eq!(b.grant(1, 1, 4, t0), 4);
-        assert_eq!(b.grant(2, 1, 4, t0), 4);
-        assert_eq!(b.grant(2, 1, 4, t0 + s(9)), 0);
-        assert_eq!(b.grant(2, 1, 4, t0 + s(10)), 4);
+        assert_eq!(b.grant(1, 1, 4, t0).len(), 4);
+        assert_eq!(b.grant(2, 1, 4, t0).len(), 4);
+        assert_eq!(b.grant(2, 1, 4, t0 + s(9)).len(), 0);
+        assert_eq!(b.grant(2, 1, 4, t0 + s(10)).len(), 4);
     }
 
     #[test]
     fn renewals_keep_a_reservation_for_as_long_as_the_rollout_takes() {
         let t0 = Instant::now();
         let mut b = batch(1, 8);
-        assert_eq!(b.grant(1, 1, 4, t0), 4);
-        assert_eq!(b.grant(2, 1, 4, t0), 4);
+        assert_eq!(b.grant(1, 1, 4, t0).len(), 4);
+        assert_eq!(b.grant(2, 1, 4, t0).len(), 4);
         // Minute-long rollouts, renewed (0 more episodes) every quarter of the lease: a third
         // actor finds no room all along.
         let mut t = t0;
         while t < t0 + Duration::from_secs(60) {
             t += RESERVATION_LEASE / 4;
-            assert_eq!(b.grant(1, 1, 0, t), 0);
-            assert_eq!(b.grant(2, 1, 0, t), 0);
-            assert_eq!(b.grant(3, 1, 4, t), 0, "at {:?}", t - t0);
+            assert_eq!(b.grant(1, 1, 0, t).len(), 0);
+            assert_eq!(b.grant(2, 1, 0, t).len(), 0);
+            assert_eq!(b.grant(3, 1, 4, t).len(), 0, "at {:?}", t - t0);
         }
-        assert_eq!(b.reserved.get(&1).map(|r| r.episodes), Some(4));
+        assert_eq!(b.reserved.get(&1).map(|r| r.slots.len()), Some(4));
         // Actor 2 stops renewing (cut off): its room goes to actor 3 once the lease is over.
-        assert_eq!(b.grant(1, 1, 0, t + RESERVATION_LEASE), 0);
-        assert_eq!(b.grant(3, 1, 4, t + RESERVATION_LEASE), 4);
+        assert_eq!(b.grant(1, 1, 0, t + RESERVATION_LEASE).len(), 0);
+        assert_eq!(b.grant(3, 1, 4, t + RESERVATION_LEASE).len(), 4);
         // Its episodes arrive and take the reserved room.
-        assert!((0..4).all(|_| b.take_room(1)));
+        assert!((0..4).all(|_| b.take_room(1, 0).is_some()));
     }
 
     #[test]
     fn a_reservation_lapses_after_its_lease() {
         let t0 = Instant::now();
         let mut b = batch(1, 4);
-        assert_eq!(b.grant(1, 1, 4, t0), 4);
-        assert_eq!(b.grant(2, 1, 2, t0 + RESERVATION_LEASE / 2), 0);
+        assert_eq!(b.grant(1, 1, 4, t0).len(), 4);
+        assert_eq!(b.grant(2, 1, 2, t0 + RESERVATION_LEASE / 2).len(), 0);
         // Asking again renews the lease of what is held.
-        assert_eq!(b.grant(1, 1, 1, t0 + RESERVATION_LEASE / 2), 0);
-        assert_eq!(b.grant(2, 1, 2, t0 + RESERVATION_LEASE), 0);
-        assert_eq!(b.grant(2, 1, 2, t0 + RESERVATION_LEASE * 2), 2);
-        assert_eq!(b.reserved.get(&1).map(|r| r.episodes), None);
+        assert_eq!(b.grant(1, 1, 1, t0 + RESERVATION_LEASE / 2).len(), 0);
+        assert_eq!(b.grant(2, 1, 2, t0 + RESERVATION_LEASE).len(), 0);
+        assert_eq!(b.grant(2, 1, 2, t0 + RESERVATION_LEASE * 2).len(), 2);
+        assert_eq!(b.reserved.get(&1).map(|r| r.slots.len()), None);
     }
 
     #[test]
