@@ -155,6 +155,11 @@ impl Batch {
         })
     }
 
+    /// The slot whose planned seed is `seed`, if any.
+    fn planned_slot(&self, seed: u64) -> Option<usize> {
+        self.plan.iter().position(|&p| p == seed)
+    }
+
     /// The planned seeds of `slots` (empty without a plan).
     pub fn seeds_of(&self, slots: &[usize]) -> Vec<u64> {
         match self.plan.is_empty() {
@@ -201,7 +206,7 @@ impl Batch {
         if !self.open {
             return None;
         }
-        if let Some(slot) = self.plan.iter().position(|&p| p == seed) {
+        if let Some(slot) = self.planned_slot(seed) {
             if self.held.iter().any(|(h, _)| *h == slot) {
                 return None;
             }
@@ -232,9 +237,9 @@ impl Batch {
 
     /// Frees the room of an announced episode that will not be held: its planned slot if the
     /// actor reserved it, else one slot of the actor's reservation.
-    fn use_reservation(&mut self, actor: u64, seed: u64) {
-        let slot = self.plan.iter().position(|&p| p == seed);
-        if slot
+    fn release_refused(&mut self, actor: u64, seed: u64) {
+        if self
+            .planned_slot(seed)
             .and_then(|s| self.release_slot(actor, Some(s)))
             .is_none()
         {
@@ -483,7 +488,7 @@ impl Shared {
             if r.reason() != RejectReason::QueueFull {
                 let mut b = lock(&self.batch);
                 if b.version == claimed {
-                    b.use_reservation(actor_id, seed);
+                    b.release_refused(actor_id, seed);
                 }
             }
             if r.is_malformed() || r.reason() == RejectReason::UnknownActor {
