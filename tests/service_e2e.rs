@@ -552,24 +552,7 @@ fn launch_tiny_camera_with_two_actors_completes() {
 /// instead of two, since an episode depends on its seed, not on who simulates it.
 #[test]
 fn two_launches_of_one_seed_give_the_same_run_with_one_or_two_actors() {
-    fn strip_seconds(metrics: &str) -> Vec<serde_json::Value> {
-        metrics
-            .lines()
-            .map(|l| {
-                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
-                if let Some(o) = v.as_object_mut() {
-                    o.retain(|k, _| !k.ends_with("seconds"));
-                }
-                v
-            })
-            .collect()
-    }
-    let read = |run: &std::path::Path| {
-        (
-            strip_seconds(&std::fs::read_to_string(run.join("metrics.jsonl")).unwrap()),
-            std::fs::read_to_string(run.join("eval-frames.csv")).unwrap(),
-        )
-    };
+    let read = read_run_without_timings;
     let (_a, run_a) = launch_tiny(&[]);
     let (_b, run_b) = launch_tiny(&[]);
     let (metrics_a, frames_a) = read(&run_a);
@@ -598,6 +581,51 @@ fn two_launches_of_one_seed_give_the_same_run_with_one_or_two_actors() {
     assert!(
         frames_a == frames_c,
         "eval-frames.csv differs with one actor"
+    );
+}
+
+/// A run's metrics.jsonl without its wall-clock fields, and its eval-frames.csv.
+fn read_run_without_timings(run: &std::path::Path) -> (Vec<serde_json::Value>, String) {
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let metrics = metrics
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            if let Some(o) = v.as_object_mut() {
+                o.retain(|k, _| !k.ends_with("seconds"));
+            }
+            v
+        })
+        .collect();
+    let frames = std::fs::read_to_string(run.join("eval-frames.csv")).unwrap();
+    (metrics, frames)
+}
+
+/// The distributed service trains the same thing as `magail train`: actors acting in f64 (the
+/// default) roll out exactly the episodes in-process training would, so a launch and a
+/// `magail train` of one seed give the same metrics and evaluation frames. Actors acting in f32
+/// (`--actor-precision f32`) round the weights and so make another run.
+#[test]
+fn a_launch_is_the_run_magail_train_makes_with_the_same_seed() {
+    let (_l, launched) = launch_tiny(&[]);
+    let dir = tempfile::tempdir().unwrap();
+    let args = ["train", "--preset", "tiny", "--run-dir", "run"];
+    let mut p = Proc::spawn("train", &args, dir.path(), None);
+    let st = p.wait_exit(Duration::from_secs(50));
+    assert!(st.success(), "{}", p.text());
+    let (metrics_l, frames_l) = read_run_without_timings(&launched);
+    let (metrics_t, frames_t) = read_run_without_timings(&dir.path().join("run"));
+    assert!(metrics_t.len() >= 2, "{metrics_t:?}");
+    assert_eq!(metrics_l, metrics_t, "launch against magail train");
+    assert!(
+        frames_l == frames_t,
+        "eval-frames.csv differs between the launch and magail train"
+    );
+    let (_f, rounded) = launch_tiny(&["--actor-precision", "f32"]);
+    let (metrics_f, _) = read_run_without_timings(&rounded);
+    assert_ne!(
+        metrics_f, metrics_t,
+        "f32 actors gave magail train's f64 run"
     );
 }
 

@@ -172,6 +172,28 @@ pub struct ActorOptions {
     /// link, not the CPU, is the limit: episodes and snapshots shrink to about half, at a
     /// compression cost on both ends (the learner always accepts and offers gzip).
     pub compress: bool,
+    /// The arithmetic episodes are rolled out in.
+    pub precision: ActingPrecision,
+}
+
+/// The arithmetic an actor acts in. Snapshots carry the learner's f64 weights; acting in f64
+/// is what in-process training does, so a launch is the same run as `magail train` with the
+/// same seed. f32 rounds the weights once per snapshot and steps faster, at the cost of that
+/// equality (the episodes, and from them the whole run, differ).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ActingPrecision {
+    #[default]
+    F64,
+    F32,
+}
+
+impl ActingPrecision {
+    pub fn name(self) -> &'static str {
+        match self {
+            ActingPrecision::F64 => "f64",
+            ActingPrecision::F32 => "f32",
+        }
+    }
 }
 
 impl Default for ActorOptions {
@@ -188,6 +210,7 @@ impl Default for ActorOptions {
             seed: 0,
             tls_ca: None,
             compress: false,
+            precision: ActingPrecision::default(),
         }
     }
 }
@@ -340,7 +363,48 @@ impl ActorMetrics {
 #[derive(Debug)]
 struct Loaded {
     version: u64,
-    policy: Policy<f32>,
+    policy: ActingPolicy,
+}
+
+/// A snapshot's policy in the arithmetic the actor acts in.
+#[derive(Debug)]
+enum ActingPolicy {
+    F64(Policy<f64>),
+    F32(Policy<f32>),
+}
+
+impl ActingPolicy {
+    fn load(snap: &Snapshot, precision: ActingPrecision) -> Result<Self, String> {
+        let policy = match precision {
+            ActingPrecision::F64 => {
+                ActingPolicy::F64(snap.load_policy().map_err(|e| e.to_string())?)
+            }
+            ActingPrecision::F32 => {
+                ActingPolicy::F32(snap.load_policy().map_err(|e| e.to_string())?)
+            }
+        };
+        Ok(policy)
+    }
+
+    fn code_dim(&self) -> usize {
+        match self {
+            ActingPolicy::F64(p) => p.config().code_dim,
+            ActingPolicy::F32(p) => p.config().code_dim,
+        }
+    }
+
+    fn rollout(
+        &self,
+        sim: &SimConfig,
+        track: &Arc<Tracks>,
+        seeds: &[u64],
+        ro: &RolloutOptions,
+    ) -> Result<Vec<Trajectory>, RolloutError> {
+        match self {
+            ActingPolicy::F64(p) => rollout_parallel(Agent::Policy(p), sim, track, seeds, ro),
+            ActingPolicy::F32(p) => rollout_parallel(Agent::Policy(p), sim, track, seeds, ro),
+        }
+    }
 }
 
 /// What outlives one connection.
@@ -645,7 +709,12 @@ async fn joined_session(
         .await
         .map_err(rpc("WatchSnapshots"))?
         .into_inner();
-    let mut watcher = tokio::spawn(watch_snapshots(events, policy_tx, Arc::clone(metrics)));
+    let mut watcher = tokio::spawn(watch_snapshots(
+        events,
+        policy_tx,
+        Arc::clone(metrics),
+        opts.precision,
+    ));
 
     // Trajectories and their acknowledgements.
     let (out_tx, out_rx) = mpsc::channel::<v1::Trajectory>(max_in_flight);
@@ -733,6 +802,7 @@ async fn watch_snapshots(
     mut events: tonic::Streaming<v1::SnapshotEvent>,
     policy_tx: watch::Sender<Option<Arc<Loaded>>>,
     metrics: Arc<ActorMetrics>,
+    precision: ActingPrecision,
 ) -> Result<ActorExit, SessionError> {
     let mut assembler = SnapshotAssembler::new();
     loop {
@@ -767,7 +837,7 @@ async fn watch_snapshots(
                             snap.version
                         ));
                     }
-                    snap.load_policy::<f32>().map_err(|e| e.to_string())
+                    ActingPolicy::load(&snap, precision)
                 })
                 .await
                 .map_err(|e| SessionError::Task(e.to_string()))?;
@@ -775,7 +845,10 @@ async fn watch_snapshots(
                     Ok(policy) => {
                         metrics.snapshots_loaded.fetch_add(1, Ordering::Relaxed);
                         metrics.snapshot_version.store(version, Ordering::Relaxed);
-                        tracing::info!("now acting with policy version {version}");
+                        tracing::info!(
+                            "now acting with policy version {version} ({})",
+                            precision.name()
+                        );
                         policy_tx.send_replace(Some(Arc::new(Loaded { version, policy })));
                     }
                     Err(e) => {
@@ -966,7 +1039,7 @@ async fn produce(
             stochastic: true,
             noise_seed,
             version: loaded.version,
-            codes: loaded.policy.config().code_dim,
+            codes: loaded.policy.code_dim(),
         };
         let (sim, track, p, pool) = (
             shape.sim.clone(),
@@ -976,7 +1049,7 @@ async fn produce(
         );
         let started = Instant::now();
         let rollout = tokio::task::spawn_blocking(move || {
-            pool.install(|| rollout_parallel(Agent::Policy(&p.policy), &sim, &track, &seeds, &ro))
+            pool.install(|| p.policy.rollout(&sim, &track, &seeds, &ro))
         });
         // While it rolls out, the actor renews its reservation (ReserveEpisodes for 0 more
         // episodes), so the lease can be short: a partitioned or hung actor's reservation

@@ -148,6 +148,27 @@ pub struct ActorArgs {
     /// about half, at some CPU on both ends).
     #[arg(long)]
     pub compress: bool,
+    /// Arithmetic the episodes are rolled out in: `f64`, the learner's (a launch is then
+    /// `magail train`'s run with the same seed), or `f32` (the snapshot's weights rounded once;
+    /// faster per step, but the episodes, and so the run, differ).
+    #[arg(long, value_enum, default_value_t = ActingPrecisionArg::F64)]
+    pub precision: ActingPrecisionArg,
+}
+
+/// `--precision` of an actor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ActingPrecisionArg {
+    F64,
+    F32,
+}
+
+impl From<ActingPrecisionArg> for client::ActingPrecision {
+    fn from(p: ActingPrecisionArg) -> Self {
+        match p {
+            ActingPrecisionArg::F64 => client::ActingPrecision::F64,
+            ActingPrecisionArg::F32 => client::ActingPrecision::F32,
+        }
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -166,6 +187,10 @@ pub struct LaunchArgs {
     /// actors, so each iteration's batch is one lockstep round per actor).
     #[arg(long)]
     pub lockstep: Option<usize>,
+    /// Arithmetic the actors act in (`magail actor --precision`): `f64` makes the launch the
+    /// same run as `magail train` with the same seed.
+    #[arg(long, value_enum, default_value_t = ActingPrecisionArg::F64)]
+    pub actor_precision: ActingPrecisionArg,
     /// Where the learner serves `/metrics` (default: an ephemeral loopback port).
     #[arg(long, default_value = "127.0.0.1:0")]
     pub metrics_addr: SocketAddr,
@@ -355,6 +380,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
             None => None,
         },
         compress: args.compress,
+        precision: args.precision.into(),
         ..ActorOptions::default()
     };
     client::check_options(&opts).map_err(|e| anyhow!(e))?;
@@ -364,10 +390,11 @@ pub fn actor(args: ActorArgs) -> Result<()> {
             None => "no metrics endpoint".to_string(),
         };
         say(&format!(
-            "check: actor OK: learner {}, {} episode(s) in lockstep on {} thread(s), {metrics}, auth token {}",
+            "check: actor OK: learner {}, {} episode(s) in lockstep on {} thread(s) in {}, {metrics}, auth token {}",
             opts.learner,
             opts.lockstep,
             opts.threads,
+            opts.precision.name(),
             if opts.auth_token.is_some() {
                 "sent"
             } else {
@@ -622,6 +649,10 @@ async fn launch_async(
             "60".into(),
             "--seed".into(),
             (seed ^ (k as u64) << 32).to_string(),
+            "--precision".into(),
+            client::ActingPrecision::from(args.actor_precision)
+                .name()
+                .into(),
         ]
     };
     let mut actors: Vec<Proc> = Vec::with_capacity(args.actors);

@@ -688,8 +688,9 @@ impl RolloutSource for RemoteActors {
                 what: "snapshot",
                 why,
             };
+            // The learner's own f64 weights: actors acting in f64 then roll out exactly the
+            // episodes in-process training would (an f32 actor rounds them on loading).
             let bytes = Snapshot::from_policy(&policy, version)
-                .into_f32()
                 .to_bytes()
                 .map_err(|e| fit(e.to_string()))?;
             let len = bytes.len();
