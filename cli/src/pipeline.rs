@@ -16,6 +16,7 @@
 //! validates and answers episodes (most are answered QUEUE_FULL once the batch is full).
 
 use crate::measure::{Figure, Machine, machine};
+use crate::service::ActingPrecisionArg;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -33,6 +34,9 @@ pub struct PipelineArgs {
     /// Actor process counts to launch (one `magail launch` each).
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
     pub actors: Vec<usize>,
+    /// Arithmetic the launched actors act in (`magail launch --actor-precision`).
+    #[arg(long, value_enum, default_value_t = ActingPrecisionArg::F64)]
+    pub actor_precision: ActingPrecisionArg,
     /// Load-generator client counts standing in for more actors (`magail bench load`, valid
     /// episodes only); none by default.
     #[arg(long, value_delimiter = ',')]
@@ -51,6 +55,7 @@ impl Default for PipelineArgs {
             preset: "quick".into(),
             iterations: 5,
             actors: vec![1, 2],
+            actor_precision: ActingPrecisionArg::F64,
             load_clients: Vec::new(),
             load_seconds: 20,
             json: None,
@@ -73,6 +78,8 @@ pub struct PipelineReport {
     pub machine: Machine,
     pub preset: String,
     pub iterations: usize,
+    /// What the launched actors act in.
+    pub actor_precision: &'static str,
     pub loadavg_before: String,
     pub loadavg_after: String,
     pub setups: Vec<PipelineSetup>,
@@ -205,6 +212,10 @@ fn run_setups(
             "launch".into(),
             "--actors".into(),
             k.to_string(),
+            "--actor-precision".into(),
+            magail_actor::client::ActingPrecision::from(args.actor_precision)
+                .name()
+                .into(),
         ];
         a.extend(common(&run_dir));
         run_child(exe, &a, &format!("launch with {k} actor(s)"))?;
@@ -259,6 +270,7 @@ fn run_setups(
         machine: machine(),
         preset: args.preset.clone(),
         iterations: args.iterations,
+        actor_precision: magail_actor::client::ActingPrecision::from(args.actor_precision).name(),
         loadavg_before,
         loadavg_after: loadavg(),
         setups,
@@ -267,8 +279,14 @@ fn run_setups(
 
 pub fn print(r: &PipelineReport) {
     println!(
-        "machine: {} cores, {}\npipeline, preset {}, [bc] epochs = 1, {} iterations (first left out); load average before {} / after {}:",
-        r.machine.cores, r.machine.cpu, r.preset, r.iterations, r.loadavg_before, r.loadavg_after
+        "machine: {} cores, {}\npipeline, preset {}, [bc] epochs = 1, {} iterations (first left out), actors acting in {}; load average before {} / after {}:",
+        r.machine.cores,
+        r.machine.cpu,
+        r.preset,
+        r.iterations,
+        r.actor_precision,
+        r.loadavg_before,
+        r.loadavg_after
     );
     for s in &r.setups {
         let f = &s.frames_per_sec;
