@@ -125,6 +125,21 @@ pub fn slot_write<T: Real>(mem: &mut [T], l: usize, alpha: &[T], mw: &[T]) {
     }
 }
 
+/// `M` after [`slot_write`], as a new matrix: one pass instead of a copy and a pass.
+fn slot_written<T: Real>(mem: &DMatrix<T>, l: usize, alpha: &[T], mw: &[T]) -> DMatrix<T> {
+    let src = mem.as_slice();
+    let mut out = Vec::with_capacity(src.len());
+    for (j, &a) in alpha.iter().enumerate() {
+        out.extend(
+            src[j * l..(j + 1) * l]
+                .iter()
+                .zip(mw)
+                .map(|(&x, &w)| x + a * (w - x)),
+        );
+    }
+    DMatrix::from_vec(mem.nrows(), mem.ncols(), out)
+}
+
 /// Fused `M_j ← (1 − α_j) M_j + α_j m̀` then `α_j ← M_j · q` (the pending write of the
 /// previous step and the scores of this one in one pass over the slots). `alpha` holds the
 /// old weights on entry and the new scores on return.
@@ -220,14 +235,34 @@ impl<T: Real> MemoryModule<T> {
                 });
                 continue;
             }
+            // The previous step's write is applied here, in the same pass over the slots as
+            // this step's scores (same arithmetic, one sweep fewer); a checkpoint needs the
+            // written memory first.
+            let pending = steps
+                .last()
+                .and_then(|p: &StepCache<T>| p.alpha.as_ref().zip(p.mw.as_ref()));
+            let mut pending = pending;
             if t % ck == 0 {
+                if let Some((a, mw)) = pending.take() {
+                    for (b, mem) in mems.iter_mut().enumerate() {
+                        slot_write(mem.as_mut_slice(), l, col(a, b), col(mw, b));
+                    }
+                }
                 checkpoints.push((t, mems.clone()));
             }
             let k = mems.first().map_or(0, |mm| mm.ncols());
-            let mut alpha = DMatrix::zeros(k, bsz);
-            for (b, mem) in mems.iter().enumerate() {
+            let mut alpha = match pending {
+                Some((a, _)) => a.clone(),
+                None => DMatrix::zeros(k, bsz),
+            };
+            for (b, mem) in mems.iter_mut().enumerate() {
                 let ab = col_mut(&mut alpha, b);
-                slot_scores(mem.as_slice(), l, col(&q, b), ab);
+                match pending {
+                    Some((_, mw)) => {
+                        slot_write_then_scores(mem.as_mut_slice(), l, ab, col(mw, b), col(&q, b))
+                    }
+                    None => slot_scores(mem.as_slice(), l, col(&q, b), ab),
+                }
                 softmax_slice(ab);
                 slot_read(mem.as_slice(), l, col(&alpha, b), col_mut(&mut m, b));
             }
@@ -235,9 +270,6 @@ impl<T: Real> MemoryModule<T> {
             h_w = hn;
             c_w = cn;
             let mw = h_w.clone();
-            for (b, mem) in mems.iter_mut().enumerate() {
-                slot_write(mem.as_mut_slice(), l, col(&alpha, b), col(&mw, b));
-            }
             outputs.push(m);
             steps.push(StepCache {
                 read: rc,
@@ -246,6 +278,15 @@ impl<T: Real> MemoryModule<T> {
                 alpha: Some(alpha),
                 mw: Some(mw),
             });
+        }
+        // The last step's write.
+        if let Some((a, mw)) = steps
+            .last()
+            .and_then(|p| p.alpha.as_ref().zip(p.mw.as_ref()))
+        {
+            for (b, mem) in mems.iter_mut().enumerate() {
+                slot_write(mem.as_mut_slice(), l, col(a, b), col(mw, b));
+            }
         }
         if let (Some(sm), false) = (shared, steps.is_empty()) {
             let q_all = crate::lstm::hcat(&steps.iter().map(|st| &st.q).collect::<Vec<_>>());
@@ -322,14 +363,15 @@ impl<T: Real> MemoryModule<T> {
                 let mut cur = trace.checkpoints[si].1.clone();
                 for t in s0..s1 {
                     let next = if t + 1 < s1 {
-                        let mut nx = cur.clone();
                         let st = &trace.steps[t];
-                        if let (Some(a), Some(mw)) = (&st.alpha, &st.mw) {
-                            for (b, mem) in nx.iter_mut().enumerate() {
-                                slot_write(mem.as_mut_slice(), l, col(a, b), col(mw, b));
-                            }
-                        }
-                        Some(nx)
+                        Some(match (&st.alpha, &st.mw) {
+                            (Some(a), Some(mw)) => cur
+                                .iter()
+                                .enumerate()
+                                .map(|(b, mem)| slot_written(mem, l, col(a, b), col(mw, b)))
+                                .collect(),
+                            _ => cur.clone(),
+                        })
                     } else {
                         None
                     };
