@@ -77,7 +77,7 @@ pub fn gemm_slices<T: Real>(
     // matrixmultiply's kernel (≈10× the plain loops); only the operands that carry the thin
     // dimension are copied, and C goes through a scratch buffer only when m or n is padded.
     // A thin n (a lockstep batch of ≤ 5 sequences while acting, a recurrent step over a shard)
-    // with A as stored takes `thin_gemm` where that gives the same bits (AVX-512); otherwise
+    // with A as stored takes `thin_gemm` where that gives the same bits (AVX-512F or AVX2 + FMA); otherwise
     // it pays for the copies (with A transposed matrixmultiply's packing is as fast as any
     // copy we would make);
     // a thin m or k (a 3-wide action head, a 1-wide value output) only on learner-sized
@@ -397,7 +397,8 @@ mod tests {
     }
 
     /// The thin path gives matrixmultiply's bits exactly (f64 and f32; every transpose; k
-    /// across the 256-term block boundaries; α and β that are and are not 1 or 0).
+    /// across the 256-term block boundaries; m across the 8-row tiles; α and β that are and
+    /// are not 1 or 0; signed zeros).
     #[test]
     fn the_thin_path_has_the_bits_of_the_padded_matrixmultiply_path() {
         fn check<T: Real>(rng: &mut Rng) -> usize {
@@ -411,11 +412,19 @@ mod tests {
                             (Tr::N, Tr::T),
                             (Tr::T, Tr::T),
                         ] {
-                            for &(alpha, beta) in &[(1.0, 0.0), (1.0, 1.0), (-0.7, 0.3), (2.5, 1.0)]
+                            for &(alpha, beta) in
+                                &[(1.0, 0.0), (1.0, 1.0), (-0.7, 0.3), (2.5, 1.0), (-0.7, 0.0)]
                             {
                                 let (ar, ac) = if ta == Tr::N { (m, k) } else { (k, m) };
                                 let (br, bc) = if tb == Tr::N { (k, n) } else { (n, k) };
-                                let a: Vec<T> = (0..ar * ac).map(|_| T::c(rng.normal())).collect();
+                                let mut a: Vec<T> =
+                                    (0..ar * ac).map(|_| T::c(rng.normal())).collect();
+                                // A zero row of op(A): with a negative α its outputs are −0 or
+                                // +0 depending on whether α is applied by a product or an FMA.
+                                for q in 0..k {
+                                    let at = if ta == Tr::N { 2 + q * ar } else { q + 2 * ar };
+                                    a[at] = T::c(0.0);
+                                }
                                 let b: Vec<T> = (0..br * bc).map(|_| T::c(rng.normal())).collect();
                                 let c0: Vec<T> = (0..m * n).map(|_| T::c(rng.normal())).collect();
                                 let (alpha, beta) = (T::c(alpha), T::c(beta));
@@ -457,9 +466,9 @@ mod tests {
         }
         let mut rng = Rng::new(11);
         let compared = check::<f64>(&mut rng) + check::<f32>(&mut rng);
-        assert_eq!(compared, 2 * 7 * 5 * 7 * 4 * 4);
+        assert_eq!(compared, 2 * 7 * 5 * 7 * 4 * 5);
         if !crate::thin_gemm::available() {
-            eprintln!("NOTE: no AVX-512F here: both sides took matrixmultiply's path");
+            eprintln!("NOTE: no AVX2 + FMA here: both sides took matrixmultiply's path");
         }
     }
 }

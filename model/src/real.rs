@@ -2,8 +2,9 @@
 //!
 //! Choice (documented in ARCHITECTURE.md): all layers, memories and policies are generic over
 //! `T: Real` (f32 or f64). Gradient and Fisher tests instantiate f64 (central differences need
-//! the precision); actors and the benchmarks act in f32 (twice the gemm rate, half the memory
-//! traffic). Snapshots record the dtype and convert on load.
+//! the precision); actors act in f64 by default, so a launch is `magail train`'s run, and in f32
+//! on request (`magail actor --precision f32`: twice the gemm rate, half the memory traffic),
+//! as the acting benchmarks do. Snapshots record the dtype and convert on load.
 
 use nalgebra::RealField;
 

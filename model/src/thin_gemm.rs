@@ -4,43 +4,70 @@
 //!
 //! Why: each recurrent step multiplies a weight matrix by a handful of columns. Through
 //! matrixmultiply that costs a zero-padded copy of B and of C (n padded to 6), a repacking of
-//! the whole weight matrix on every call, and 8- or 16-wide tiles of which at most 5 columns
+//! the whole weight matrix on every call, and 4- to 16-wide tiles of which at most 5 columns
 //! are wanted: in an MA-GAIL iteration a quarter of the time went to that path. With A
 //! transposed (Wᵀ dz in a backward step) a copy is unavoidable and matrixmultiply's packing
 //! measured as fast as ours, so those products stay there.
 //!
-//! Same bits: with AVX-512 matrixmultiply runs every tile of such a product through its
-//! masked kernel (n ≤ 6 is below both kernels' tile width, 8 for f64 and 16 for f32), which
-//! computes, per element and per block of `KC` = 256 terms of k, a chain of fused
-//! multiply-adds from zero in k order, scales it by α, and adds the blocks in order. This
-//! module computes exactly that chain (vectorised over rows instead of columns), and
-//! `padded_gemm`'s epilogue after it. Other CPUs keep the matrixmultiply path: its AVX2 and
-//! plain-AVX kernels order the epilogue differently. The unit tests compare the two paths
-//! bit for bit over shapes that cross the block boundaries.
+//! Same bits: per element and per block of `KC` = 256 terms of k, every matrixmultiply kernel
+//! on these CPUs computes a chain of fused multiply-adds from zero in k order; this module
+//! computes the same chains (vectorised over rows instead of columns). What differs between
+//! its kernels is how a block's chain joins the output, and that is copied per kernel:
+//! - AVX-512F: every tile of a 6-column padded product goes through the masked kernel (tiles
+//!   are 8 columns wide for f64, 16 for f32): the output is `α·chain`, later blocks added.
+//! - AVX2 + FMA, f32 (8×8 tiles): all masked too, with `fma(α, chain, 0)` as the block value.
+//! - AVX2 + FMA, f64 (8×4 tiles): columns 0–3 of rows in whole 8-row tiles are unmasked, so a
+//!   later block joins as `fma(α, chain, C)` in one rounding; columns 4–5 and the last `m % 8`
+//!   rows are masked and join as `C + fma(α, chain, 0)`.
+//!
+//! `padded_gemm`'s epilogue (β) follows. Other CPUs (no FMA) keep the matrixmultiply path.
+//! The unit tests compare the two paths bit for bit over shapes that cross the block and tile
+//! boundaries.
 
 use crate::real::Real;
 
 /// matrixmultiply's k blocking for f32 and f64 (its `archparam` defaults).
 const KC: usize = 256;
 
-/// Whether this CPU takes the thin path (AVX-512F, and not turned off by
+/// The matrixmultiply kernel family whose bits the thin path reproduces on this CPU.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Kernel {
+    Avx512,
+    Avx2Fma,
+}
+
+/// The thin path's kernel on this CPU, or `None` where it stays off (no AVX2 + FMA, or
 /// `MAGAIL_THIN_GEMM=matrixmultiply`, which exists to time the two side by side).
-pub(crate) fn available() -> bool {
-    static AVAILABLE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *AVAILABLE.get_or_init(|| {
+pub(crate) fn kernel() -> Option<Kernel> {
+    static KERNEL: std::sync::OnceLock<Option<Kernel>> = std::sync::OnceLock::new();
+    *KERNEL.get_or_init(|| {
         let off = std::env::var("MAGAIL_THIN_GEMM").is_ok_and(|v| v == "matrixmultiply");
-        !off && cpu_has_avx512f()
+        if off { None } else { detect() }
     })
 }
 
+/// Whether this CPU takes the thin path.
+pub(crate) fn available() -> bool {
+    kernel().is_some()
+}
+
 #[cfg(target_arch = "x86_64")]
-fn cpu_has_avx512f() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
+fn detect() -> Option<Kernel> {
+    // The order of matrixmultiply's own dispatch: AVX-512F first, then FMA + AVX2.
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        Some(Kernel::Avx512)
+    } else if std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma")
+    {
+        Some(Kernel::Avx2Fma)
+    } else {
+        None
+    }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-fn cpu_has_avx512f() -> bool {
-    false
+fn detect() -> Option<Kernel> {
+    None
 }
 
 /// Operands as `gemm_slices` receives them: A untransposed (m×k, column-major with leading
@@ -60,15 +87,30 @@ pub(crate) struct Thin<'a, T> {
 
 /// Runs the product into `c` (m×n, column-major). Callers check [`available`] first.
 pub(crate) fn gemm<T: Real>(beta: T, c: &mut [T], p: &Thin<'_, T>) {
-    assert!(available(), "thin gemm without AVX-512F");
     assert!(p.n <= 5 && c.len() >= p.m * p.n && p.ar >= p.m);
-    #[cfg(target_arch = "x86_64")]
-    #[allow(unsafe_code)]
-    // SAFETY: `available()` checked that the CPU has AVX-512F, the only requirement of the
-    // target-feature function; its body is safe code.
-    unsafe {
-        gemm_avx512(beta, c, p)
+    match kernel() {
+        #[cfg(target_arch = "x86_64")]
+        #[allow(unsafe_code)]
+        // SAFETY: `kernel()` detected AVX-512F, the only requirement of the target-feature
+        // function; its body is safe code.
+        Some(Kernel::Avx512) => unsafe { gemm_avx512(beta, c, p) },
+        #[cfg(target_arch = "x86_64")]
+        #[allow(unsafe_code)]
+        // SAFETY: `kernel()` detected AVX2 and FMA, the only requirements of the
+        // target-feature function; its body is safe code.
+        Some(Kernel::Avx2Fma) => unsafe { gemm_avx2(beta, c, p) },
+        _ => panic!("thin gemm on a CPU without its kernel"),
     }
+}
+
+/// How a k block's chain joins the output (see the module docs).
+#[derive(Clone, Copy)]
+struct Join {
+    /// The block value is `fma(α, chain, 0)` rather than `α·chain`.
+    fma_scale: bool,
+    /// Columns below this, in rows below `full_rows`, join later blocks as `fma(α, chain, C)`.
+    fused_cols: usize,
+    full_rows: usize,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -77,18 +119,50 @@ fn gemm_avx512<T: Real>(beta: T, c: &mut [T], p: &Thin<'_, T>) {
     // Rows per tile: enough vectors per column that a tile has 8 or more independent FMA
     // chains (two FMA units × four cycles of latency) for every column count, and no more
     // than fit in registers. Lanes: 8 (f64) or 16 (f32).
+    let j = Join {
+        fma_scale: false,
+        fused_cols: 0,
+        full_rows: 0,
+    };
     let f64 = T::BYTES == 8;
     match (p.n, f64) {
-        (1, true) => row_tiles::<T, 64, 8, 1>(beta, c, p),
-        (2, true) => row_tiles::<T, 32, 8, 2>(beta, c, p),
-        (3, true) => row_tiles::<T, 24, 8, 3>(beta, c, p),
-        (4, true) => row_tiles::<T, 16, 8, 4>(beta, c, p),
-        (5, true) => row_tiles::<T, 16, 8, 5>(beta, c, p),
-        (1, false) => row_tiles::<T, 128, 16, 1>(beta, c, p),
-        (2, false) => row_tiles::<T, 64, 16, 2>(beta, c, p),
-        (3, false) => row_tiles::<T, 48, 16, 3>(beta, c, p),
-        (4, false) => row_tiles::<T, 32, 16, 4>(beta, c, p),
-        (5, false) => row_tiles::<T, 32, 16, 5>(beta, c, p),
+        (1, true) => row_tiles::<T, 64, 8, 1>(beta, c, p, j),
+        (2, true) => row_tiles::<T, 32, 8, 2>(beta, c, p, j),
+        (3, true) => row_tiles::<T, 24, 8, 3>(beta, c, p, j),
+        (4, true) => row_tiles::<T, 16, 8, 4>(beta, c, p, j),
+        (5, true) => row_tiles::<T, 16, 8, 5>(beta, c, p, j),
+        (1, false) => row_tiles::<T, 128, 16, 1>(beta, c, p, j),
+        (2, false) => row_tiles::<T, 64, 16, 2>(beta, c, p, j),
+        (3, false) => row_tiles::<T, 48, 16, 3>(beta, c, p, j),
+        (4, false) => row_tiles::<T, 32, 16, 4>(beta, c, p, j),
+        (5, false) => row_tiles::<T, 32, 16, 5>(beta, c, p, j),
+        _ => unreachable!("thin gemm with n = {}", p.n),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn gemm_avx2<T: Real>(beta: T, c: &mut [T], p: &Thin<'_, T>) {
+    // As above with 16 vector registers of 4 (f64) or 8 (f32) lanes.
+    let f64 = T::BYTES == 8;
+    let j = Join {
+        fma_scale: true,
+        // matrixmultiply's f64 tile is 8 rows × 4 columns; its f32 tile (8 × 8) is wider
+        // than the padded 6 columns, so every f32 tile is masked.
+        fused_cols: if f64 { 4 } else { 0 },
+        full_rows: p.m - p.m % 8,
+    };
+    match (p.n, f64) {
+        (1, true) => row_tiles::<T, 32, 4, 1>(beta, c, p, j),
+        (2, true) => row_tiles::<T, 16, 4, 2>(beta, c, p, j),
+        (3, true) => row_tiles::<T, 12, 4, 3>(beta, c, p, j),
+        (4, true) => row_tiles::<T, 8, 4, 4>(beta, c, p, j),
+        (5, true) => row_tiles::<T, 8, 4, 5>(beta, c, p, j),
+        (1, false) => row_tiles::<T, 64, 8, 1>(beta, c, p, j),
+        (2, false) => row_tiles::<T, 32, 8, 2>(beta, c, p, j),
+        (3, false) => row_tiles::<T, 24, 8, 3>(beta, c, p, j),
+        (4, false) => row_tiles::<T, 16, 8, 4>(beta, c, p, j),
+        (5, false) => row_tiles::<T, 16, 8, 5>(beta, c, p, j),
         _ => unreachable!("thin gemm with n = {}", p.n),
     }
 }
@@ -99,25 +173,32 @@ fn row_tiles<T: Real, const R: usize, const V: usize, const N: usize>(
     beta: T,
     c: &mut [T],
     p: &Thin<'_, T>,
+    join: Join,
 ) {
     let mut r0 = 0;
     while r0 + R <= p.m {
-        tile::<T, R, N>(beta, c, p, r0);
+        tile::<T, R, N>(beta, c, p, r0, join);
         r0 += R;
     }
     while r0 + V <= p.m {
-        tile::<T, V, N>(beta, c, p, r0);
+        tile::<T, V, N>(beta, c, p, r0, join);
         r0 += V;
     }
     while r0 < p.m {
-        tile::<T, 1, N>(beta, c, p, r0);
+        tile::<T, 1, N>(beta, c, p, r0, join);
         r0 += 1;
     }
 }
 
 /// Rows `r0..r0 + R` of C, all N columns, the whole of k.
 #[inline(always)]
-fn tile<T: Real, const R: usize, const N: usize>(beta: T, c: &mut [T], p: &Thin<'_, T>, r0: usize) {
+fn tile<T: Real, const R: usize, const N: usize>(
+    beta: T,
+    c: &mut [T],
+    p: &Thin<'_, T>,
+    r0: usize,
+    join: Join,
+) {
     let zero = T::c(0.0);
     let (bq, bj) = (p.b_row_step, p.b_col_step);
     // `padded_gemm`'s scratch C: α·(block sum), the k blocks added in order.
@@ -138,10 +219,20 @@ fn tile<T: Real, const R: usize, const N: usize>(beta: T, c: &mut [T], p: &Thin<
                 }
             }
         }
-        for (tot, acc) in total.iter_mut().zip(&acc) {
+        for (j, (tot, acc)) in total.iter_mut().zip(&acc).enumerate() {
             for r in 0..R {
-                let scaled = p.alpha * acc[r];
-                tot[r] = if q0 == 0 { scaled } else { tot[r] + scaled };
+                let scaled = if join.fma_scale {
+                    p.alpha.mul_add(acc[r], zero)
+                } else {
+                    p.alpha * acc[r]
+                };
+                tot[r] = if q0 == 0 {
+                    scaled
+                } else if j < join.fused_cols && r0 + r < join.full_rows {
+                    p.alpha.mul_add(acc[r], tot[r])
+                } else {
+                    tot[r] + scaled
+                };
             }
         }
         q0 = q1;
