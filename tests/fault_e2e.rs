@@ -75,13 +75,13 @@ fn metrics_log(run: &Path) -> Vec<(u64, u64, u64)> {
         .collect()
 }
 
-/// The policy version of the last "now acting with policy version N" line.
+/// The policy version of the last "now acting with policy version N (precision)" line.
 fn acting_version(p: &Proc) -> u64 {
     p.text()
         .lines()
         .filter_map(|l| l.split("now acting with policy version ").nth(1))
         .next_back()
-        .and_then(|v| v.trim().parse().ok())
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
         .unwrap_or(0)
 }
 
