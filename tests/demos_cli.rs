@@ -350,6 +350,8 @@ fn eval_drives_the_world_it_names_and_says_which() {
             "mean",
             "--json",
             "e.json",
+            "--frames",
+            "f.csv",
         ],
         dir.path(),
     );
@@ -363,6 +365,30 @@ fn eval_drives_the_world_it_names_and_says_which() {
         serde_json::from_slice(&std::fs::read(dir.path().join("e.json")).expect("json"))
             .expect("eval json");
     assert_eq!(v["actions"], "mean", "{v}");
+    // --frames: every frame of the episodes just scored, in a run's eval-frames.csv columns;
+    // its off-road frames per episode are the report's.
+    let csv = std::fs::read_to_string(dir.path().join("f.csv")).expect("frames csv");
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let (episode, offroad) = (col("episode"), col("offroad"));
+    let mut per_episode = [0.0f64; 2];
+    let mut rows = 0;
+    for line in lines {
+        let f: Vec<&str> = line.split(',').collect();
+        let e: usize = f[episode].parse().expect("episode index");
+        per_episode[e] += f[offroad].parse::<f64>().expect("offroad flag");
+        rows += 1;
+    }
+    assert!(rows > 2, "{rows} frames");
+    let mean = (per_episode[0] + per_episode[1]) / 2.0;
+    let reported = v["policy"]["emergent"]["offroad_frames"]
+        .as_f64()
+        .expect("off-road");
+    assert!(
+        (mean - reported).abs() < 1e-9,
+        "csv {mean} vs report {reported}"
+    );
     let out = magail(
         &[
             "eval",

@@ -16,7 +16,9 @@ fn main() {
         .unwrap_or(20_000);
     let mut rng = Rng::new(1);
     // (m, k, n, op(A)): LSTM recurrent weights at the quick (l = 64) and paper (l = 256)
-    // sizes, forward (W h) and backward (Wᵀ dz), over 4 or 2 sequences (a shard) and 1 (acting).
+    // sizes, forward (W h) and backward (Wᵀ dz), over 4 or 2 sequences (a shard) and 1 (acting);
+    // then the scores Mᵀ q of a global-memory read at the quick sizes (k_G = 2 000 slots of
+    // l = 64) over 4 demos (a build step) and 1 query.
     for &(m, k, n, ta) in &[
         (256, 64, 4, Tr::N),
         (64, 256, 4, Tr::T),
@@ -24,6 +26,8 @@ fn main() {
         (256, 64, 1, Tr::N),
         (1024, 256, 4, Tr::N),
         (256, 1024, 4, Tr::T),
+        (2000, 64, 4, Tr::T),
+        (2000, 64, 1, Tr::T),
     ] {
         let a = match ta {
             Tr::N => DMatrix::from_fn(m, k, |_, _| rng.normal()),

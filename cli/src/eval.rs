@@ -3,7 +3,8 @@
 use anyhow::{Context, Result, anyhow, bail};
 use magail_learner::config::{EvalActions, TrainConfig};
 use magail_learner::eval::{
-    LoadedAgent, World, describe_world, eval_seeds, evaluate, expert_frames, score,
+    LoadedAgent, World, describe_world, eval_seeds, evaluate_episodes, expert_frames, score,
+    write_frames_csv,
 };
 use magail_model::snapshot::Snapshot;
 use std::path::{Path, PathBuf};
@@ -44,6 +45,10 @@ pub struct EvalArgs {
     /// Write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Write every frame of the policy's episodes here as CSV (the columns of a run's
+    /// eval-frames.csv): where in this world it left the road, how fast it took each corner.
+    #[arg(long, conflicts_with = "remote")]
+    pub frames: Option<PathBuf>,
     /// Ask a running learner instead (`http://127.0.0.1:PORT`): its current policy, or
     /// --policy-version / --checkpoint (a path under the learner's run directory).
     #[arg(long, conflicts_with = "run")]
@@ -186,7 +191,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let reference = expert_frames(&sim, &track, &seeds)?;
     let name = format!("v{}", snap.version);
     let actions = args.actions.unwrap_or(run_actions);
-    let report = evaluate(
+    let (report, episodes) = evaluate_episodes(
         &name,
         model.agent(),
         actions,
@@ -223,6 +228,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if let Some(path) = args.json {
         let v = serde_json::json!({ "scenario": args.scenario, "world": describe_world(&sim), "actions": actions.name(), "checkpoint": ckpt, "policy": report, "experts": experts });
         std::fs::write(&path, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    if let Some(path) = args.frames {
+        std::fs::write(&path, write_frames_csv(&episodes))
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())

@@ -90,6 +90,15 @@ pub fn softmax_backward_cols<T: Real>(alpha: &DMatrix<T>, d: &mut DMatrix<T>) {
     }
 }
 
+/// The attention weights alone, `α = softmax(Mᵀ Q)` (the first half of [`attend_into`]): what
+/// a backward or tangent pass recomputes, without the read it does not use.
+fn attention_weights<T: Real>(mem: &DMatrix<T>, q: &DMatrix<T>) -> DMatrix<T> {
+    let mut alpha = DMatrix::zeros(mem.ncols(), q.ncols());
+    gemm(T::c(0.0), &mut alpha, T::c(1.0), mem, Tr::T, q, Tr::N);
+    softmax_cols(&mut alpha);
+    alpha
+}
+
 /// Read: returns (α, m). `alpha` and `m` are written into the given buffers.
 pub fn attend_into<T: Real>(
     mem: &DMatrix<T>,
@@ -238,7 +247,7 @@ pub fn attend_many_backward<T: Real>(
     while c0 < n {
         let c = cb.min(n - c0);
         let qb = q.columns(c0, c).into_owned();
-        let (alpha, _) = attend(mem, &qb);
+        let alpha = attention_weights(mem, &qb);
         let d = attend_backward(
             mem,
             &qb,
@@ -262,7 +271,7 @@ pub fn attend_many_jvp<T: Real>(mem: &DMatrix<T>, q: &DMatrix<T>, dq: &DMatrix<T
     let mut c0 = 0;
     while c0 < n {
         let c = cb.min(n - c0);
-        let (alpha, _) = attend(mem, &q.columns(c0, c).into_owned());
+        let alpha = attention_weights(mem, &q.columns(c0, c).into_owned());
         let mut da = DMatrix::zeros(k, c);
         gemm(
             T::c(0.0),

@@ -76,16 +76,15 @@ pub fn gemm_slices<T: Real>(
     // One thin dimension: pad it to 6 with zeros so the product still runs in
     // matrixmultiply's kernel (≈10× the plain loops); only the operands that carry the thin
     // dimension are copied, and C goes through a scratch buffer only when m or n is padded.
-    // A thin n (a lockstep batch of ≤ 5 sequences while acting, a recurrent step over a shard)
-    // with A as stored takes `thin_gemm` where that gives the same bits (AVX-512F or AVX2 + FMA); otherwise
-    // it pays for the copies (with A transposed matrixmultiply's packing is as fast as any
-    // copy we would make);
+    // A thin n (a lockstep batch of ≤ 5 sequences while acting, a recurrent step over a shard,
+    // Wᵀ dz in a backward step, the scores Mᵀ q of a memory read) takes `thin_gemm` where that
+    // gives the same bits (AVX-512F or AVX2 + FMA); otherwise it pays for the copies;
     // a thin m or k (a 3-wide action head, a 1-wide value output) only on learner-sized
     // batches, because the copies and scratch cost more than the loops on a few columns.
     let thin_n = m > 5 && k > 5 && n <= 5;
     let thin_mk = usize::from(m > 5) + usize::from(n > 5) + usize::from(k > 5) == 2
         && m * n * k >= PADDED_MIN_MACS;
-    if thin_n && ta == Tr::N && crate::thin_gemm::available() {
+    if thin_n && crate::thin_gemm::available() {
         let thin = crate::thin_gemm::Thin {
             m,
             n,
@@ -93,6 +92,7 @@ pub fn gemm_slices<T: Real>(
             alpha,
             a,
             ar,
+            a_transposed: ta == Tr::T,
             b,
             b_row_step: if tb == Tr::N { 1 } else { br },
             b_col_step: if tb == Tr::N { br } else { 1 },
@@ -105,6 +105,13 @@ pub fn gemm_slices<T: Real>(
         return;
     }
     small_gemm(beta, c, m, n, k, alpha, a, ar, ta, b, br, tb);
+}
+
+/// Whether `gemm_slices` hands an m×n product with inner dimension k, both m and n > 5, to
+/// matrixmultiply (as it is, or with k padded to 6) and k fits in one of its 256-term
+/// blocks: the shapes for which `thin_gemm::scale_and_add_outer` reproduces its bits.
+pub(crate) fn wide_product_in_one_block(m: usize, n: usize, k: usize) -> bool {
+    m > 5 && n > 5 && k <= 256 && (k > 5 || m * n * k >= PADDED_MIN_MACS)
 }
 
 /// Multiply-adds from which a product with a thin m or k is padded (see `gemm_slices`).
@@ -469,6 +476,64 @@ mod tests {
         assert_eq!(compared, 2 * 7 * 5 * 7 * 4 * 5);
         if !crate::thin_gemm::available() {
             eprintln!("NOTE: no AVX2 + FMA here: both sides took matrixmultiply's path");
+        }
+    }
+
+    /// The fused memory write of a build (`thin_gemm::scale_and_add_outer`) against what it
+    /// replaces — the column scaling, then `gemm(β = 1, α = 1, H, Wᵀ)` — bit for bit, over
+    /// the shapes it is used for: thin and wide write counts, row counts across its 16-row
+    /// chunks, zero keeps and weights (a slot nobody writes), negative contents.
+    #[test]
+    fn the_fused_memory_write_has_the_bits_of_scale_then_gemm() {
+        fn check<T: Real>(rng: &mut Rng) -> usize {
+            let mut compared = 0;
+            for &l in &[6, 7, 16, 17, 64, 70] {
+                for &k in &[6, 9, 100, 600] {
+                    for &n in &[1, 2, 4, 5, 6, 9, 40] {
+                        if !wide_product_in_one_block(l, k, n) {
+                            continue;
+                        }
+                        let mut mem: Vec<T> = (0..l * k).map(|_| T::c(rng.normal())).collect();
+                        let h: Vec<T> = (0..l * n).map(|_| T::c(rng.normal())).collect();
+                        let mut w: Vec<T> = (0..k * n)
+                            .map(|_| T::c(rng.uniform() * rng.uniform()))
+                            .collect();
+                        let mut keep: Vec<T> = (0..k).map(|_| T::c(rng.uniform())).collect();
+                        keep[1] = T::c(0.0);
+                        keep[3] = T::c(1.0);
+                        for b in 0..n {
+                            w[2 + b * k] = T::c(0.0);
+                        }
+                        mem[0] = T::c(-0.0);
+                        let mut reference = DMatrix::from_column_slice(l, k, &mem);
+                        for (j, &c) in keep.iter().enumerate() {
+                            reference.column_mut(j).scale_mut(c);
+                        }
+                        let hm = DMatrix::from_column_slice(l, n, &h);
+                        let wm = DMatrix::from_column_slice(k, n, &w);
+                        gemm(T::c(1.0), &mut reference, T::c(1.0), &hm, Tr::N, &wm, Tr::T);
+                        if !crate::thin_gemm::available() {
+                            continue;
+                        }
+                        crate::thin_gemm::scale_and_add_outer(&mut mem, l, &keep, &h, &w, n);
+                        let same = reference
+                            .iter()
+                            .zip(&mem)
+                            .all(|(x, y)| x.f().to_bits() == y.f().to_bits());
+                        assert!(same, "{} l {l} k {k} n {n}", T::NAME);
+                        compared += 1;
+                    }
+                }
+            }
+            compared
+        }
+        let mut rng = Rng::new(12);
+        let compared = check::<f64>(&mut rng) + check::<f32>(&mut rng);
+        if crate::thin_gemm::available() {
+            // Every (l, k, n) above but l·k·n < 2¹⁵ with n ≤ 5 (those stay in the small loops).
+            assert_eq!(compared, 2 * 85);
+        } else {
+            eprintln!("NOTE: no AVX2 + FMA here: the fused write is not used on this CPU");
         }
     }
 }

@@ -754,6 +754,18 @@ pub fn build_global_traced<T: Real>(
         }
         // Sequential composition of the n_demos writes, last writer first.
         write_weights(&alpha, &mut wgt, &mut keep);
+        if crate::thin_gemm::available() && crate::linalg::wide_product_in_one_block(l, k, n_demos)
+        {
+            crate::thin_gemm::scale_and_add_outer(
+                mem.as_mut_slice(),
+                l,
+                &keep,
+                ctrl.h_w.as_slice(),
+                wgt.as_slice(),
+                n_demos,
+            );
+            continue;
+        }
         for (j, &c) in keep.iter().enumerate() {
             mem.column_mut(j).scale_mut(c);
         }

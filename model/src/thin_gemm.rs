@@ -6,12 +6,13 @@
 //! matrixmultiply that costs a zero-padded copy of B and of C (n padded to 6), a repacking of
 //! the whole weight matrix on every call, and 4- to 16-wide tiles of which at most 5 columns
 //! are wanted: in an MA-GAIL iteration a quarter of the time went to that path. With A
-//! transposed (Wᵀ dz in a backward step) a copy is unavoidable and matrixmultiply's packing
-//! measured as fast as ours, so those products stay there.
+//! transposed (Wᵀ dz in a backward step, the scores Mᵀ q of a memory read) matrixmultiply
+//! also packs all of A on every call; here a row of op(A) is read where it lies instead.
 //!
 //! Same bits: per element and per block of `KC` = 256 terms of k, every matrixmultiply kernel
 //! on these CPUs computes a chain of fused multiply-adds from zero in k order; this module
-//! computes the same chains (vectorised over rows instead of columns). What differs between
+//! computes the same chains (vectorised over rows instead of columns, or over the columns of
+//! op(B) when A is transposed). What differs between
 //! its kernels is how a block's chain joins the output, and that is copied per kernel:
 //! - AVX-512F: every tile of a 6-column padded product goes through the masked kernel (tiles
 //!   are 8 columns wide for f64, 16 for f32): the output is `α·chain`, later blocks added.
@@ -70,9 +71,10 @@ fn detect() -> Option<Kernel> {
     None
 }
 
-/// Operands as `gemm_slices` receives them: A untransposed (m×k, column-major with leading
-/// dimension `ar`); op(B) k×n with n ≤ 5, its element (q, j) at `b[q·b_row_step + j·b_col_step]`
-/// (so a transposed B is just other steps).
+/// Operands as `gemm_slices` receives them: A column-major with leading dimension `ar`, used
+/// as stored (m×k) or transposed (stored k×m, so a row of op(A) is contiguous); op(B) k×n with
+/// n ≤ 5, its element (q, j) at `b[q·b_row_step + j·b_col_step]` (so a transposed B is just
+/// other steps).
 pub(crate) struct Thin<'a, T> {
     pub m: usize,
     pub n: usize,
@@ -80,6 +82,7 @@ pub(crate) struct Thin<'a, T> {
     pub alpha: T,
     pub a: &'a [T],
     pub ar: usize,
+    pub a_transposed: bool,
     pub b: &'a [T],
     pub b_row_step: usize,
     pub b_col_step: usize,
@@ -87,7 +90,8 @@ pub(crate) struct Thin<'a, T> {
 
 /// Runs the product into `c` (m×n, column-major). Callers check [`available`] first.
 pub(crate) fn gemm<T: Real>(beta: T, c: &mut [T], p: &Thin<'_, T>) {
-    assert!(p.n <= 5 && c.len() >= p.m * p.n && p.ar >= p.m);
+    let a_rows = if p.a_transposed { p.k } else { p.m };
+    assert!(p.n <= 5 && c.len() >= p.m * p.n && p.ar >= a_rows);
     match kernel() {
         #[cfg(target_arch = "x86_64")]
         #[allow(unsafe_code)]
@@ -175,6 +179,9 @@ fn row_tiles<T: Real, const R: usize, const V: usize, const N: usize>(
     p: &Thin<'_, T>,
     join: Join,
 ) {
+    if p.a_transposed {
+        return transposed_row_tiles::<T, N>(beta, c, p, join);
+    }
     let mut r0 = 0;
     while r0 + R <= p.m {
         tile::<T, R, N>(beta, c, p, r0, join);
@@ -186,6 +193,33 @@ fn row_tiles<T: Real, const R: usize, const V: usize, const N: usize>(
     }
     while r0 < p.m {
         tile::<T, 1, N>(beta, c, p, r0, join);
+        r0 += 1;
+    }
+}
+
+/// With A transposed a row of op(A) is contiguous and a column is strided, so the tiles
+/// vectorise over the N columns instead (one element of op(A) broadcast against a row of
+/// op(B)), 8 rows at a time for 8 independent chains. op(B) is first copied row-contiguous.
+#[inline(always)]
+fn transposed_row_tiles<T: Real, const N: usize>(
+    beta: T,
+    c: &mut [T],
+    p: &Thin<'_, T>,
+    join: Join,
+) {
+    let mut bt = vec![T::c(0.0); p.k * N];
+    for (q, row) in bt.chunks_exact_mut(N).enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = p.b[q * p.b_row_step + j * p.b_col_step];
+        }
+    }
+    let mut r0 = 0;
+    while r0 + 8 <= p.m {
+        tile_t::<T, 8, N>(beta, c, p, &bt, r0, join);
+        r0 += 8;
+    }
+    while r0 < p.m {
+        tile_t::<T, 1, N>(beta, c, p, &bt, r0, join);
         r0 += 1;
     }
 }
@@ -241,6 +275,123 @@ fn tile<T: Real, const R: usize, const N: usize>(
         let out = &mut c[r0 + j * p.m..r0 + j * p.m + R];
         for (o, &v) in out.iter_mut().zip(tot) {
             *o = if beta == zero { v } else { beta * *o + v };
+        }
+    }
+}
+
+/// [`tile`] for A transposed: rows `r0..r0 + R` of C, the same chains and joins, with the
+/// accumulators laid out row by row (`acc[r]` holds the N columns of row r) so that the
+/// inner loop is one N-wide FMA per row; `bt` is op(B) with its rows contiguous.
+#[inline(always)]
+fn tile_t<T: Real, const R: usize, const N: usize>(
+    beta: T,
+    c: &mut [T],
+    p: &Thin<'_, T>,
+    bt: &[T],
+    r0: usize,
+    join: Join,
+) {
+    let zero = T::c(0.0);
+    let mut total = [[zero; N]; R];
+    let rows: [&[T]; R] = std::array::from_fn(|r| &p.a[(r0 + r) * p.ar..(r0 + r) * p.ar + p.k]);
+    let mut q0 = 0;
+    while q0 < p.k {
+        let q1 = (q0 + KC).min(p.k);
+        let mut acc = [[zero; N]; R];
+        for q in q0..q1 {
+            let bq: &[T; N] = bt[q * N..q * N + N]
+                .try_into()
+                .expect("N-wide row of op(B)");
+            for (acc, row) in acc.iter_mut().zip(&rows) {
+                let av = row[q];
+                for j in 0..N {
+                    acc[j] = av.mul_add(bq[j], acc[j]);
+                }
+            }
+        }
+        for (r, (tot, acc)) in total.iter_mut().zip(&acc).enumerate() {
+            for j in 0..N {
+                let scaled = if join.fma_scale {
+                    p.alpha.mul_add(acc[j], zero)
+                } else {
+                    p.alpha * acc[j]
+                };
+                tot[j] = if q0 == 0 {
+                    scaled
+                } else if j < join.fused_cols && r0 + r < join.full_rows {
+                    p.alpha.mul_add(acc[j], tot[j])
+                } else {
+                    tot[j] + scaled
+                };
+            }
+        }
+        q0 = q1;
+    }
+    for (r, tot) in total.iter().enumerate() {
+        for (j, &v) in tot.iter().enumerate() {
+            let o = &mut c[r0 + r + j * p.m];
+            *o = if beta == zero { v } else { beta * *o + v };
+        }
+    }
+}
+
+/// The composed lockstep write of a memory build, `M ← M diag(keep) + H Wᵀ` (M l×k, H l×n,
+/// W k×n, all column-major), in one pass over M, with the bits of the column scaling followed
+/// by matrixmultiply's `gemm(α = 1, β = 1)` that it replaces: per element the chain
+/// `fma(H[i,b], W[j,b], ·)` from zero in b order, joined as `M + chain` — with α = β = 1
+/// every kernel's join is that one rounding, and a chain from +0 is never −0, so the
+/// padded zero terms change nothing. Callers check [`available`] and that matrixmultiply
+/// would have taken the product in one block (`linalg::wide_product_in_one_block`).
+pub(crate) fn scale_and_add_outer<T: Real>(
+    mem: &mut [T],
+    l: usize,
+    keep: &[T],
+    h: &[T],
+    w: &[T],
+    n: usize,
+) {
+    let k = keep.len();
+    assert!(mem.len() == l * k && h.len() == l * n && w.len() == k * n && n <= KC);
+    match kernel() {
+        #[cfg(target_arch = "x86_64")]
+        #[allow(unsafe_code)]
+        // SAFETY: `kernel()` found AVX2 and FMA (an AVX-512F CPU has both), the only
+        // requirements of the target-feature function; its body is safe code.
+        Some(_) => unsafe { scale_and_add_outer_fma(mem, l, keep, h, w, n) },
+        _ => panic!("fused memory write on a CPU without FMA"),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn scale_and_add_outer_fma<T: Real>(
+    mem: &mut [T],
+    l: usize,
+    keep: &[T],
+    h: &[T],
+    w: &[T],
+    n: usize,
+) {
+    const R: usize = 16;
+    let k = keep.len();
+    let zero = T::c(0.0);
+    for (j, col) in mem.chunks_exact_mut(l).enumerate() {
+        let kj = keep[j];
+        let mut i0 = 0;
+        while i0 < l {
+            let rows = R.min(l - i0);
+            let mut acc = [zero; R];
+            for b in 0..n {
+                let wb = w[j + b * k];
+                let hb = &h[b * l + i0..b * l + i0 + rows];
+                for (a, &hv) in acc.iter_mut().zip(hb) {
+                    *a = hv.mul_add(wb, *a);
+                }
+            }
+            for (m, &a) in col[i0..i0 + rows].iter_mut().zip(&acc) {
+                *m = *m * kj + a;
+            }
+            i0 += rows;
         }
     }
 }
