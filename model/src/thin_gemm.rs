@@ -117,6 +117,25 @@ struct Join {
     full_rows: usize,
 }
 
+impl Join {
+    /// The running output of element (`row`, `col`) after adding one k block's `chain` to
+    /// `total` (ignored for the first block, `q0 == 0`).
+    #[inline(always)]
+    fn add<T: Real>(self, alpha: T, chain: T, total: T, q0: usize, row: usize, col: usize) -> T {
+        let zero = T::c(0.0);
+        if q0 == 0 || !(col < self.fused_cols && row < self.full_rows) {
+            let scaled = if self.fma_scale {
+                alpha.mul_add(chain, zero)
+            } else {
+                alpha * chain
+            };
+            if q0 == 0 { scaled } else { total + scaled }
+        } else {
+            alpha.mul_add(chain, total)
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 fn gemm_avx512<T: Real>(beta: T, c: &mut [T], p: &Thin<'_, T>) {
@@ -255,18 +274,7 @@ fn tile<T: Real, const R: usize, const N: usize>(
         }
         for (j, (tot, acc)) in total.iter_mut().zip(&acc).enumerate() {
             for r in 0..R {
-                let scaled = if join.fma_scale {
-                    p.alpha.mul_add(acc[r], zero)
-                } else {
-                    p.alpha * acc[r]
-                };
-                tot[r] = if q0 == 0 {
-                    scaled
-                } else if j < join.fused_cols && r0 + r < join.full_rows {
-                    p.alpha.mul_add(acc[r], tot[r])
-                } else {
-                    tot[r] + scaled
-                };
+                tot[r] = join.add(p.alpha, acc[r], tot[r], q0, r0 + r, j);
             }
         }
         q0 = q1;
@@ -311,18 +319,7 @@ fn tile_t<T: Real, const R: usize, const N: usize>(
         }
         for (r, (tot, acc)) in total.iter_mut().zip(&acc).enumerate() {
             for j in 0..N {
-                let scaled = if join.fma_scale {
-                    p.alpha.mul_add(acc[j], zero)
-                } else {
-                    p.alpha * acc[j]
-                };
-                tot[j] = if q0 == 0 {
-                    scaled
-                } else if j < join.fused_cols && r0 + r < join.full_rows {
-                    p.alpha.mul_add(acc[j], tot[j])
-                } else {
-                    tot[j] + scaled
-                };
+                tot[j] = join.add(p.alpha, acc[j], tot[j], q0, r0 + r, j);
             }
         }
         q0 = q1;
