@@ -408,6 +408,83 @@ fn eval_drives_the_world_it_names_and_says_which() {
     );
 }
 
+/// A training start distribution (`[sim] start = "anywhere"`) changes the demos, never the
+/// evaluation: the run is evaluated before the merge against the same expert reference as a
+/// default run; `eval --start` drives another start and says so; a bad start is named.
+#[test]
+fn evaluation_starts_before_the_merge_whatever_the_training_start() {
+    let dir = tempfile::tempdir().expect("tmp");
+    std::fs::write(
+        dir.path().join("anywhere.toml"),
+        "[sim]\nstart = \"anywhere\"\n",
+    )
+    .expect("toml");
+    let train = |run: &str, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "--algo",
+            "sg",
+            "--preset",
+            "tiny",
+            "--run-dir",
+            run,
+        ];
+        args.extend_from_slice(extra);
+        let out = magail(&args, dir.path());
+        assert!(out.status.success(), "{}", text(&out));
+        let v: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(dir.path().join(run).join("eval.json")).expect("eval.json"),
+        )
+        .expect("eval json");
+        v
+    };
+    let plain = train("plain", &[]);
+    let anywhere = train("anywhere", &["--config", "anywhere.toml"]);
+    assert_eq!(
+        plain["experts"], anywhere["experts"],
+        "one expert reference"
+    );
+    assert_eq!(plain["world"], anywhere["world"]);
+    assert!(
+        !anywhere["world"]
+            .as_str()
+            .expect("world")
+            .contains("anywhere")
+    );
+    let demos = |run: &str| std::fs::read(dir.path().join(run).join("demos.bin")).expect("demos");
+    assert_ne!(
+        demos("plain"),
+        demos("anywhere"),
+        "the demos start elsewhere"
+    );
+    let eval = |start: &str| {
+        magail(
+            &[
+                "eval",
+                "--run",
+                "plain",
+                "--episodes",
+                "2",
+                "--start",
+                start,
+            ],
+            dir.path(),
+        )
+    };
+    let out = eval("anywhere");
+    let t = text(&out);
+    assert!(
+        out.status.success() && t.contains("starting anywhere on the loop"),
+        "{t}"
+    );
+    let out = eval("pit-lane");
+    let t = text(&out);
+    assert!(
+        !out.status.success() && t.contains("unknown start position \"pit-lane\""),
+        "{t}"
+    );
+}
+
 /// `magail report --seeds`: one report per seed, then the tables over seeds (mean [min, max]),
 /// per-seed CSVs, each GAIL method beside its own BC start, the seed figure; and a second
 /// invocation reuses every (method, seed) instead of training again.

@@ -38,6 +38,9 @@ pub struct EvalArgs {
     /// Speed limit, m/s (5..=80).
     #[arg(long)]
     pub speed_limit: Option<f64>,
+    /// Where episodes start: before-merge (the protocol, the default) or anywhere on the loop.
+    #[arg(long)]
+    pub start: Option<magail_sim::StartPosition>,
     /// How the policy acts: mean or sampled (default: the run's `eval_actions`, which the
     /// training run's own evaluation used; mean for --checkpoint).
     #[arg(long, value_parser = parse_actions)]
@@ -100,6 +103,7 @@ fn run_remote(args: &EvalArgs, url: &str) -> Result<()> {
             .transpose()
             .map_err(|_| anyhow!("--traffic-cars is too large"))?,
         speed_limit: args.speed_limit,
+        start: args.start.map(|s| s.name().to_string()).unwrap_or_default(),
     };
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -249,5 +253,6 @@ fn world(args: &EvalArgs) -> World {
         traffic_cars: args.traffic_cars,
         speed_limit: args.speed_limit,
         frames: None,
+        start: args.start,
     }
 }

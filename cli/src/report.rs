@@ -150,7 +150,7 @@ fn report_one(
     let mut expert_episodes = Vec::with_capacity(seeds.len() * 3);
     for &seed in &seeds {
         for style in Style::ALL {
-            let ep = reference_episode(&cfg.sim, &track, style, seed)?;
+            let ep = reference_episode(&cfg.sim.evaluation_world(), &track, style, seed)?;
             expert_episodes.push((
                 style,
                 EvalEpisode {
@@ -175,7 +175,7 @@ fn report_one(
         &out.join("figures"),
         &results,
         &expert_episodes,
-        &cfg.sim,
+        &cfg.sim.evaluation_world(),
         &track,
     )?;
     let md = report_markdown(preset, commit, cfg, &results, &tables, &figs, &out);

@@ -227,7 +227,7 @@ pub fn setup(
 
     progress(Progress::Stage("expert reference"));
     let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
-    let reference = expert_frames(&cfg.sim, &track, &seeds)?;
+    let reference = expert_frames(&cfg.sim.evaluation_world(), &track, &seeds)?;
     let experts = score("experts", &reference, &reference);
     Ok(Setup {
         cfg,
@@ -316,7 +316,7 @@ pub fn finish(
         iterations,
         eval,
         experts: setup.experts.clone(),
-        world: magail_sim::scenario::describe(&setup.cfg.sim),
+        world: magail_sim::scenario::describe(&setup.cfg.sim.evaluation_world()),
         seconds: setup.started.elapsed().as_secs_f64(),
     };
     write_atomic(
@@ -535,7 +535,7 @@ fn evaluate_on_held_out(
         name,
         agent,
         setup.cfg.eval_actions,
-        &setup.cfg.sim,
+        &setup.cfg.sim.evaluation_world(),
         &setup.track,
         &setup.seeds,
         &setup.reference,

@@ -191,12 +191,22 @@ pub fn validate_evaluate(
     {
         return Err(invalid(format!("traffic_cars is {n}, at most 200")));
     }
+    let start = if req.start.is_empty() {
+        None
+    } else {
+        Some(
+            req.start
+                .parse::<magail_sim::StartPosition>()
+                .map_err(|e| invalid(format!("start: {e}")))?,
+        )
+    };
     let world = magail_sim::scenario::World {
         scenario,
         layout,
         traffic_cars: req.traffic_cars.map(|n| n as usize),
         speed_limit: req.speed_limit,
         frames: (req.frames != 0).then_some(req.frames as usize),
+        start,
     };
     let expert = if req.expert.is_empty() {
         None
@@ -307,6 +317,11 @@ mod tests {
             (w.layout.as_deref(), w.traffic_cars, w.speed_limit),
             (Some("generated:9"), Some(3), Some(22.0))
         );
+        r.start = "anywhere".into();
+        assert_eq!(
+            validate_evaluate(&r, &limits).unwrap().world.start,
+            Some(magail_sim::StartPosition::Anywhere)
+        );
 
         req.policy = Some(evaluate_request::Policy::Checkpoint(
             "checkpoints/ckpt-12".into(),
@@ -333,6 +348,10 @@ mod tests {
         bad(|r| r.expert = "reckless".into(), "expert is \"reckless\"");
         bad(|r| r.scenario = "generated:3".into(), "unknown scenario");
         bad(|r| r.layout = "moon".into(), "unknown track layout");
+        bad(
+            |r| r.start = "pit-lane".into(),
+            "start: unknown start position \"pit-lane\"",
+        );
         bad(|r| r.speed_limit = Some(f64::NAN), "speed_limit is NaN");
         bad(|r| r.traffic_cars = Some(201), "traffic_cars is 201");
         for path in ["../etc/passwd", "/abs/ckpt", "a/../../b", ""] {

@@ -149,13 +149,15 @@ class LearnerClient:
         speed_limit: float | None = None,
         frames: int = 0,
         expert: str = "",
+        start: str = "",
         timeout: float = 600.0,
     ) -> dict[str, Any]:
         """Evaluates the current policy (or `version`, or a `checkpoint` path under the
         learner's run directory) on `episodes` seeds from `seed`, against the experts on the
         same seeds, in the world `scenario` ("default", "oval", "technical", "dense",
         "fast-traffic", as `magail eval --scenario`) with `layout`, `traffic_cars` and
-        `speed_limit` overriding it: `{policy_version, episodes, frames, kl, policy, expert,
+        `speed_limit` overriding it, episodes starting `start` ("before-merge", the protocol
+        and the default, or "anywhere"): `{policy_version, episodes, frames, kl, policy, expert,
         seconds, world}` (`world` describes what was driven)."""
         if version is not None and checkpoint is not None:
             raise ValueError("give version or checkpoint, not both")
@@ -166,6 +168,7 @@ class LearnerClient:
             layout=layout,
             frames=frames,
             expert=expert,
+            start=start,
         )
         if traffic_cars is not None:
             req.traffic_cars = traffic_cars

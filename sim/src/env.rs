@@ -36,7 +36,45 @@ pub struct SimConfig {
     pub traffic_speed_min: f64,
     pub traffic_speed_max: f64,
     pub episode_frames: usize,
+    /// Where an episode starts on the loop. Evaluation worlds always start before the merge
+    /// ([`SimConfig::evaluation_world`]), so every method is measured on the same episodes.
+    pub start: StartPosition,
     pub camera: CameraConfig,
+}
+
+/// Where on the loop an episode starts (the lane and the traffic are seeded either way).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StartPosition {
+    /// 40–80 m before the merge zone: every episode drives the same first kilometre, the
+    /// merge and then the layout's first corners (the evaluation protocol).
+    #[default]
+    BeforeMerge,
+    /// Anywhere on the loop, uniformly: episodes meet every corner at every time, so a policy
+    /// cannot learn *when* to brake instead of *where* (a training-data option).
+    Anywhere,
+}
+
+impl StartPosition {
+    pub fn name(self) -> &'static str {
+        match self {
+            StartPosition::BeforeMerge => "before-merge",
+            StartPosition::Anywhere => "anywhere",
+        }
+    }
+}
+
+impl std::str::FromStr for StartPosition {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "before-merge" => Ok(StartPosition::BeforeMerge),
+            "anywhere" => Ok(StartPosition::Anywhere),
+            _ => Err(format!(
+                "unknown start position {s:?}; expected before-merge or anywhere"
+            )),
+        }
+    }
 }
 
 /// Size and scale of the ego-centred camera raster.
@@ -75,6 +113,7 @@ impl Default for SimConfig {
             traffic_speed_min: 0.6,
             traffic_speed_max: 0.9,
             episode_frames: 500,
+            start: StartPosition::BeforeMerge,
             camera: CameraConfig::default(),
         }
     }
@@ -161,6 +200,15 @@ impl SimConfig {
     pub fn set_layout(&mut self, name: &str) {
         self.layout = name.to_string();
         self.layouts.clear();
+    }
+
+    /// The world the evaluation protocol drives for this training world: the same, but every
+    /// episode starts before the merge (a training start distribution is not the protocol).
+    pub fn evaluation_world(&self) -> SimConfig {
+        SimConfig {
+            start: StartPosition::BeforeMerge,
+            ..self.clone()
+        }
     }
 
     /// Every layout the episodes drive: `layout`, then `layouts`.
@@ -495,15 +543,31 @@ impl Env {
         let mut rng = Rng::new(seed);
         self.track = Arc::clone(self.tracks.for_episode(seed));
         let track = Arc::clone(&self.track);
-        let s0 = track.wrap(track.merge.start - rng.range(40.0, 80.0));
+        let s0 = match self.cfg.start {
+            StartPosition::BeforeMerge => track.wrap(track.merge.start - rng.range(40.0, 80.0)),
+            StartPosition::Anywhere => track.wrap(rng.range(0.0, track.length)),
+        };
         let lane = rng.below_mul_shift(track.lanes) as i32;
         let d0 = track.lane_centre(lane);
         let (x, y, h) = track.pose(s0, d0, 0);
+        // A start inside a corner rolls at no more than 4 m/s² of lateral acceleration, so
+        // that no episode begins in a slide (before the merge every layout is straight).
+        let vx = match self.cfg.start {
+            StartPosition::BeforeMerge => 20.0,
+            StartPosition::Anywhere => {
+                let k = track.curvature_at(s0, track.segment_at(s0, 0)).abs();
+                if k > 0.0 {
+                    (4.0 / k).sqrt().min(20.0)
+                } else {
+                    20.0
+                }
+            }
+        };
         self.car = CarState {
             x,
             y,
             yaw: h,
-            vx: 20.0,
+            vx,
             ..Default::default()
         };
         self.proj = track.project(x, y, track.segment_at(s0, 0));
@@ -903,6 +967,48 @@ mod tests {
     /// reset with that seed and whichever world it is reset in; over seeds every layout is
     /// driven; the first steps of an episode equal those of a single-layout world of the
     /// picked track; the world's tracks must be the config's.
+    /// Before the merge (the protocol) every episode starts in the same 40 m stretch; anywhere,
+    /// the starts cover the whole loop; either way a seed gives one start.
+    #[test]
+    fn episodes_start_where_the_config_says() {
+        let starts = |start| {
+            let cfg = SimConfig {
+                start,
+                ..SimConfig::default()
+            };
+            let mut env = Env::new(cfg, 0).expect("env");
+            let length = env.track().length;
+            let merge = env.track().merge.start;
+            let s: Vec<f64> = (0..64u64)
+                .map(|seed| {
+                    env.reset(seed);
+                    env.projection().s
+                })
+                .collect();
+            env.reset(5);
+            assert_eq!(env.projection().s, s[5], "same seed, same start");
+            (s, length, merge)
+        };
+        let (s, length, merge) = starts(StartPosition::BeforeMerge);
+        for &s in &s {
+            let before = (merge - s).rem_euclid(length);
+            assert!(
+                (39.9..=80.1).contains(&before),
+                "{before} m before the merge"
+            );
+        }
+        let (s, length, _) = starts(StartPosition::Anywhere);
+        let mut quarters = [0usize; 4];
+        for &s in &s {
+            quarters[((s / length * 4.0) as usize).min(3)] += 1;
+        }
+        assert!(quarters.iter().all(|&n| n >= 8), "{quarters:?}");
+        let e = "nowhere".parse::<StartPosition>().expect_err("unknown");
+        assert!(e.contains("nowhere") && e.contains("anywhere"), "{e}");
+        let cfg: SimConfig = serde_json::from_str(r#"{"start": "anywhere"}"#).expect("json");
+        assert_eq!(cfg.start, StartPosition::Anywhere);
+    }
+
     #[test]
     fn a_layout_mix_drives_the_track_each_seed_picks() {
         let mix = SimConfig {

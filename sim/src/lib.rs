@@ -31,7 +31,7 @@ pub mod traffic;
 /// The simulator draws with `normal_uncached`, `below_mul_shift` and `fork_stream`.
 pub use magail_rng as rng;
 
-pub use env::{Action, Env, FrameInfo, SimConfig, Tracks};
+pub use env::{Action, Env, FrameInfo, SimConfig, StartPosition, Tracks};
 pub use error::SimError;
 pub use expert::{Expert, Style};
 pub use obs::{FEATURE_NAMES, N_FEATURES};

@@ -3,7 +3,7 @@
 //! its settings then overridden; [`describe`] says what world a config actually is, so a label
 //! never names one world while another is driven.
 
-use crate::env::SimConfig;
+use crate::env::{SimConfig, StartPosition};
 
 /// The named scenarios and what each changes in the training world.
 pub const SCENARIOS: [(&str, &str); 5] = [
@@ -17,9 +17,10 @@ pub const SCENARIOS: [(&str, &str); 5] = [
     ),
 ];
 
-/// The simulator config of scenario `name`, derived from the training world `base`.
+/// The simulator config of scenario `name`, derived from the training world `base` as the
+/// evaluation protocol drives it (episodes start before the merge).
 pub fn scenario(base: &SimConfig, name: &str) -> Result<SimConfig, String> {
-    let mut s = base.clone();
+    let mut s = base.evaluation_world();
     match name {
         "default" | "" => {}
         "oval" | "technical" => s.set_layout(name),
@@ -51,6 +52,8 @@ pub struct World {
     pub speed_limit: Option<f64>,
     /// Frames per episode.
     pub frames: Option<usize>,
+    /// Where episodes start; `None` = before the merge, as the protocol does.
+    pub start: Option<StartPosition>,
 }
 
 impl World {
@@ -71,6 +74,9 @@ impl World {
         if let Some(f) = self.frames {
             s.episode_frames = f;
         }
+        if let Some(start) = self.start {
+            s.start = start;
+        }
         s.validate().map_err(|e| e.to_string())?;
         crate::track::Track::check_layout(&s.layout)?;
         Ok(s)
@@ -87,8 +93,12 @@ pub fn describe(sim: &SimConfig) -> String {
             sim.all_layouts().collect::<Vec<_>>().join(", ")
         )
     };
+    let start = match sim.start {
+        StartPosition::BeforeMerge => "",
+        StartPosition::Anywhere => ", starting anywhere on the loop",
+    };
     format!(
-        "{layout}, {} traffic cars at {:.0}-{:.0}% of the {:.1} m/s limit, {} frames",
+        "{layout}, {} traffic cars at {:.0}-{:.0}% of the {:.1} m/s limit, {} frames{start}",
         sim.traffic_cars,
         100.0 * sim.traffic_speed_min,
         100.0 * sim.traffic_speed_max,
@@ -153,6 +163,19 @@ mod tests {
         assert_eq!((g.layout.as_str(), g.layouts.len()), ("generated:9", 0));
         assert!(describe(&g).starts_with("generated:9 layout"));
         assert_eq!(scenario(&mixed, "dense").expect("dense").layouts.len(), 2);
+        // A training start distribution is not the protocol: every scenario starts before
+        // the merge unless the world says otherwise, and the label says which.
+        let anywhere = SimConfig {
+            start: StartPosition::Anywhere,
+            ..SimConfig::default()
+        };
+        assert_eq!(scenario(&anywhere, "default").expect("default"), base);
+        assert!(describe(&anywhere).ends_with("500 frames, starting anywhere on the loop"));
+        let w = World {
+            start: Some(StartPosition::Anywhere),
+            ..World::default()
+        };
+        assert_eq!(w.apply(&base).expect("anywhere"), anywhere);
         let few = World {
             traffic_cars: Some(0),
             ..World::default()
