@@ -679,6 +679,184 @@ impl<T: Real> BuildTrace<T> {
     }
 }
 
+/// A lockstep build step shared by two threads, with the bits of the serial step: the slots
+/// split at a multiple of 8 (the thin kernels' row tiles) for the scores, the softmax's
+/// exponentials and the write; the read's rows split likewise; the softmax's max and sum stay
+/// whole-column operations. Why: the build is one recurrent pass that the shards of a BC step
+/// wait for, and on two cores it was a third of a BC epoch on one of them.
+struct BuildHalves<T: Real> {
+    /// First slot of the second half; `None` runs every step serially (one thread, no thin
+    /// kernels, or too few slots to be worth a fork).
+    split: Option<usize>,
+    /// First row of the read's second half (`None`: the read is not split).
+    read_split: Option<usize>,
+    scores: [Vec<T>; 2],
+    reads: [Vec<T>; 2],
+    weights: [Vec<T>; 2],
+    max: [Vec<T>; 2],
+}
+
+/// Slots below which a build step is not shared between threads.
+const HALVES_MIN_SLOTS: usize = 512;
+
+impl<T: Real> BuildHalves<T> {
+    fn new(l: usize, k: usize, n: usize) -> Self {
+        let shared = rayon::current_num_threads() > 1
+            && crate::thin_gemm::available()
+            && k >= HALVES_MIN_SLOTS
+            && l > 5
+            && (1..=5).contains(&n);
+        let split = shared.then(|| (k / 2).next_multiple_of(8));
+        let read_split = (shared && l >= 16).then(|| (l / 2) / 8 * 8);
+        let (s, r) = (split.unwrap_or(0), read_split.unwrap_or(0));
+        let zeros = |len: usize| vec![T::c(0.0); len];
+        BuildHalves {
+            split,
+            read_split,
+            scores: [zeros(s * n), zeros((k - s) * n)],
+            reads: [zeros(r * n), zeros((l - r) * n)],
+            weights: [zeros(s * n), zeros((k - s) * n)],
+            max: [zeros(n), zeros(n)],
+        }
+    }
+
+    /// [`attend_into`] with the work of each phase in two halves.
+    fn attend(
+        &mut self,
+        mem: &DMatrix<T>,
+        q: &DMatrix<T>,
+        alpha: &mut DMatrix<T>,
+        m: &mut DMatrix<T>,
+    ) {
+        let Some(split) = self.split else {
+            attend_into(mem, q, alpha, m);
+            return;
+        };
+        let (l, k) = mem.shape();
+        let n = q.ncols();
+        let (zero, one) = (T::c(0.0), T::c(1.0));
+        let data = mem.as_slice();
+        let bounds = [(0, split), (split, k)];
+        // scores of each half, and each column's max within it
+        let [s0, s1] = &mut self.scores;
+        let [m0, m1] = &mut self.max;
+        let score_half = |(r0, r1): (usize, usize), s: &mut Vec<T>, mx: &mut Vec<T>| {
+            let rows = r1 - r0;
+            crate::linalg::gemm_slices(
+                zero,
+                s,
+                rows,
+                n,
+                one,
+                &data[r0 * l..r1 * l],
+                l,
+                rows,
+                Tr::T,
+                q.as_slice(),
+                l,
+                n,
+                Tr::N,
+            );
+            for (v, col) in mx.iter_mut().zip(s.chunks_exact(rows)) {
+                *v = crate::attention::max_slice(col);
+            }
+        };
+        rayon::join(
+            || score_half(bounds[0], s0, m0),
+            || score_half(bounds[1], s1, m1),
+        );
+        for b in 0..n {
+            if m1[b] > m0[b] {
+                m0[b] = m1[b];
+            }
+        }
+        let mx = &*m0;
+        let exp_half = |(r0, r1): (usize, usize), s: &mut Vec<T>| {
+            for (col, &x) in s.chunks_exact_mut(r1 - r0).zip(mx) {
+                for v in col.iter_mut() {
+                    *v -= x;
+                }
+                T::exp_inplace(col);
+            }
+        };
+        rayon::join(|| exp_half(bounds[0], s0), || exp_half(bounds[1], s1));
+        for (b, col) in alpha.as_mut_slice().chunks_exact_mut(k).enumerate() {
+            col[..split].copy_from_slice(&s0[b * split..(b + 1) * split]);
+            col[split..].copy_from_slice(&s1[b * (k - split)..(b + 1) * (k - split)]);
+            let inv = one / crate::attention::sum_slice(col);
+            for v in col.iter_mut() {
+                *v *= inv;
+            }
+        }
+        let Some(rsplit) = self.read_split else {
+            gemm(zero, m, one, mem, Tr::N, alpha, Tr::N);
+            return;
+        };
+        let a = alpha.as_slice();
+        let read_half = |(i0, i1): (usize, usize), out: &mut Vec<T>| {
+            let thin = crate::thin_gemm::Thin {
+                m: i1 - i0,
+                n,
+                k,
+                alpha: one,
+                a: &data[i0..],
+                ar: l,
+                a_transposed: false,
+                b: a,
+                b_row_step: 1,
+                b_col_step: k,
+            };
+            crate::thin_gemm::gemm(zero, out, &thin);
+        };
+        let [r0, r1] = &mut self.reads;
+        rayon::join(|| read_half((0, rsplit), r0), || read_half((rsplit, l), r1));
+        for (b, col) in m.as_mut_slice().chunks_exact_mut(l).enumerate() {
+            col[..rsplit].copy_from_slice(&r0[b * rsplit..(b + 1) * rsplit]);
+            col[rsplit..].copy_from_slice(&r1[b * (l - rsplit)..(b + 1) * (l - rsplit)]);
+        }
+    }
+
+    /// The composed lockstep write ([`write_weights`], then the fused scaled update) in two
+    /// halves of the slots; false (nothing done) where the serial step must run instead.
+    fn write(
+        &mut self,
+        mem: &mut DMatrix<T>,
+        alpha: &DMatrix<T>,
+        h: &DMatrix<T>,
+        keep: &mut [T],
+    ) -> bool {
+        let (l, k) = mem.shape();
+        let n = alpha.ncols();
+        let Some(split) = self.split else {
+            return false;
+        };
+        if !crate::linalg::wide_product_in_one_block(l, k, n) {
+            return false;
+        }
+        let a = alpha.as_slice();
+        let (mem0, mem1) = mem.as_mut_slice().split_at_mut(split * l);
+        let (keep0, keep1) = keep.split_at_mut(split);
+        let [w0, w1] = &mut self.weights;
+        let write_half = |r0: usize, mem: &mut [T], keep: &mut [T], w: &mut Vec<T>| {
+            let rows = keep.len();
+            keep.fill(T::c(1.0));
+            for b in (0..n).rev() {
+                for (j, kj) in keep.iter_mut().enumerate() {
+                    let x = a[b * k + r0 + j];
+                    w[b * rows + j] = x * *kj;
+                    *kj *= T::c(1.0) - x;
+                }
+            }
+            crate::thin_gemm::scale_and_add_outer(mem, l, keep, h.as_slice(), w, n);
+        };
+        rayon::join(
+            || write_half(0, mem0, keep0, w0),
+            || write_half(split, mem1, keep1, w1),
+        );
+        true
+    }
+}
+
 /// Column scale `c` and write weights `W` (k × n) of the composed lockstep write.
 fn write_weights<T: Real>(alpha: &DMatrix<T>, wgt: &mut DMatrix<T>, keep: &mut [T]) {
     let n = alpha.ncols();
@@ -715,6 +893,7 @@ pub fn build_global_traced<T: Real>(
     let mut m = DMatrix::zeros(l, n_demos);
     let mut wgt = DMatrix::zeros(k, n_demos);
     let mut keep = vec![T::c(1.0); k];
+    let mut halves = BuildHalves::new(l, k, n_demos);
     let mut tr = BuildTrace {
         mems: Vec::new(),
         reads: Vec::new(),
@@ -734,7 +913,7 @@ pub fn build_global_traced<T: Real>(
             let (h, c, rc) = module.read.step(&x, &ctrl.h_r, &ctrl.c_r);
             ctrl.h_r = h;
             ctrl.c_r = c;
-            attend_into(&mem, &ctrl.h_r, &mut alpha, &mut m);
+            halves.attend(&mem, &ctrl.h_r, &mut alpha, &mut m);
             let (h, c, wc) = module.write.step(&m, &ctrl.h_w, &ctrl.c_w);
             ctrl.h_w = h;
             ctrl.c_w = c;
@@ -747,10 +926,13 @@ pub fn build_global_traced<T: Real>(
             module
                 .read
                 .step_inplace(&x, &mut ctrl.h_r, &mut ctrl.c_r, &mut z, &mut tc);
-            attend_into(&mem, &ctrl.h_r, &mut alpha, &mut m);
+            halves.attend(&mem, &ctrl.h_r, &mut alpha, &mut m);
             module
                 .write
                 .step_inplace(&m, &mut ctrl.h_w, &mut ctrl.c_w, &mut z, &mut tc);
+        }
+        if halves.write(&mut mem, &alpha, &ctrl.h_w, &mut keep) {
+            continue;
         }
         // Sequential composition of the n_demos writes, last writer first.
         write_weights(&alpha, &mut wgt, &mut keep);
@@ -1195,5 +1377,52 @@ mod tests {
                 "memory tangent (shared={shared}) rel err {err:e}"
             );
         }
+    }
+
+    /// The build step shared by two threads has the serial step's bits: the built memory and
+    /// every traced α, in f64 and f32, over slot counts that split at and off a multiple of 8,
+    /// widths with and without a split read, and one to five demos.
+    #[test]
+    fn a_build_shared_by_two_threads_has_the_bits_of_the_serial_build() {
+        fn both<T: Real>(l: usize, k: usize, n: usize, seed: u64) {
+            let mut rng = Rng::new(seed);
+            let module = MemoryModule::<T>::new(l, &mut rng);
+            let e = DMatrix::from_fn(l, k, |_, _| T::c(rng.normal()));
+            let on = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .expect("pool");
+                pool.install(|| build_global_traced(&module, &e, n, 3))
+            };
+            let ((serial, st), (shared, pt)) = (on(1), on(2));
+            let bits = |m: &DMatrix<T>| m.iter().map(|v| v.f().to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&serial), bits(&shared), "memory, l={l} k={k} n={n}");
+            assert_eq!(st.alphas.len(), pt.alphas.len());
+            for (a, b) in st.alphas.iter().zip(&pt.alphas) {
+                assert_eq!(bits(a), bits(b), "alpha, l={l} k={k} n={n}");
+            }
+        }
+        for (i, &(l, k, n)) in [
+            (64, 2000, 4),
+            (64, 1000, 1),
+            (8, 1200, 3),
+            (24, 1030, 5),
+            (72, 515, 5),
+            (13, 777, 2),
+        ]
+        .iter()
+        .enumerate()
+        {
+            both::<f64>(l, k, n, 90 + i as u64);
+            both::<f32>(l, k, n, 190 + i as u64);
+        }
+        // the split really runs where the thin kernels exist
+        let shared = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .expect("pool")
+            .install(|| BuildHalves::<f64>::new(64, 2000, 4).split);
+        assert_eq!(shared.is_some(), crate::thin_gemm::available());
     }
 }
