@@ -833,20 +833,11 @@ impl<T: Real> BuildHalves<T> {
         if !crate::linalg::wide_product_in_one_block(l, k, n) {
             return false;
         }
-        let a = alpha.as_slice();
         let (mem0, mem1) = mem.as_mut_slice().split_at_mut(split * l);
         let (keep0, keep1) = keep.split_at_mut(split);
         let [w0, w1] = &mut self.weights;
-        let write_half = |r0: usize, mem: &mut [T], keep: &mut [T], w: &mut Vec<T>| {
-            let rows = keep.len();
-            keep.fill(T::c(1.0));
-            for b in (0..n).rev() {
-                for (j, kj) in keep.iter_mut().enumerate() {
-                    let x = a[b * k + r0 + j];
-                    w[b * rows + j] = x * *kj;
-                    *kj *= T::c(1.0) - x;
-                }
-            }
+        let write_half = |first: usize, mem: &mut [T], keep: &mut [T], w: &mut Vec<T>| {
+            write_weights_of_slots(alpha, first, w, keep);
             crate::thin_gemm::scale_and_add_outer(mem, l, keep, h.as_slice(), w, n);
         };
         rayon::join(
@@ -859,13 +850,21 @@ impl<T: Real> BuildHalves<T> {
 
 /// Column scale `c` and write weights `W` (k × n) of the composed lockstep write.
 fn write_weights<T: Real>(alpha: &DMatrix<T>, wgt: &mut DMatrix<T>, keep: &mut [T]) {
-    let n = alpha.ncols();
+    write_weights_of_slots(alpha, 0, wgt.as_mut_slice(), keep);
+}
+
+/// [`write_weights`] of the slots `first..first + keep.len()`: their scales into `keep` and
+/// their weights into `w` (`keep.len()` × n, column-major).
+fn write_weights_of_slots<T: Real>(alpha: &DMatrix<T>, first: usize, w: &mut [T], keep: &mut [T]) {
+    let (k, n) = alpha.shape();
+    let rows = keep.len();
+    let a = alpha.as_slice();
     keep.fill(T::c(1.0));
     for b in (0..n).rev() {
         for (j, kj) in keep.iter_mut().enumerate() {
-            let a = alpha[(j, b)];
-            wgt[(j, b)] = a * *kj;
-            *kj *= T::c(1.0) - a;
+            let x = a[b * k + first + j];
+            w[b * rows + j] = x * *kj;
+            *kj *= T::c(1.0) - x;
         }
     }
 }
