@@ -1,9 +1,11 @@
 //! One global-memory build (`memory::build_global_traced`, window 8) timed on a pool of one
-//! thread and of two, alternated, at the quick size (l = 64, k_G = 2 000) over 4 demos, and
-//! with `paper` also at the paper's (l = 256, k_G = 25 000; about a minute per build); both
+//! thread and of two, alternated, at the quick size (l = 64, k_G = 2 000) and with `paper` also
+//! at the paper's (l = 256, k_G = 25 000). The demos streamed in lockstep are as training picks
+//! them (`Demos::global_batch`: k_G / 500 demos of 500 frames: 4 at quick, 50 at paper);
+//! `paper4` adds the paper size over 4 demos (6 250 lockstep steps, the slowest shape). Both
 //! pools give the same bits (`memory` tests), so only the time differs.
 //!
-//! `cargo run --release -p magail-bench --example global_build [ROUNDS] [paper]`
+//! `cargo run --release -p magail-bench --example global_build [ROUNDS] [paper|paper4]`
 
 use magail_model::memory::{MemoryModule, build_global_traced};
 use magail_model::rng::Rng;
@@ -24,11 +26,10 @@ fn main() {
                 .expect("thread pool")
         })
         .collect();
-    let paper = std::env::args().nth(2).is_some_and(|a| a == "paper");
-    let sizes: &[(usize, usize, usize)] = if paper {
-        &[(64, 2000, 4), (256, 25_000, 4)]
-    } else {
-        &[(64, 2000, 4)]
+    let sizes: &[(usize, usize, usize)] = match std::env::args().nth(2).as_deref() {
+        Some("paper") => &[(64, 2000, 4), (256, 25_000, 50)],
+        Some("paper4") => &[(64, 2000, 4), (256, 25_000, 50), (256, 25_000, 4)],
+        _ => &[(64, 2000, 4)],
     };
     for &(l, k, n) in sizes {
         let mut rng = Rng::new(7);

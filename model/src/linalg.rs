@@ -107,6 +107,37 @@ pub fn gemm_slices<T: Real>(
     small_gemm(beta, c, m, n, k, alpha, a, ar, ta, b, br, tb);
 }
 
+/// `C = A[i0..i1, :] B` for a column-major A (`rows × cols`) and B (`cols × n`), the rows of A
+/// taken in place (a strided view, no copy). For blocks, B and n all wider than 5 this is the
+/// product `gemm_slices` hands to matrixmultiply for the whole of A, restricted to those rows:
+/// each element has the same reduction, so the same bits (a memory read split by rows).
+pub(crate) fn gemm_row_block<T: Real>(
+    c: &mut [T],
+    a: &[T],
+    rows: usize,
+    cols: usize,
+    (i0, i1): (usize, usize),
+    b: &[T],
+    n: usize,
+) {
+    let m = i1 - i0;
+    let av = StridedView::from_slice_with_strides_generic(
+        &a[i0..],
+        Dyn(m),
+        Dyn(cols),
+        Dyn(1),
+        Dyn(rows.max(1)),
+    );
+    let bv = view(b, cols, n, Tr::N);
+    let mut cv = DMatrixViewMut::from_slice(c, m, n);
+    if m > 5 && n > 5 && cols > 5 {
+        cv.gemm(T::c(1.0), &av, &bv, T::c(0.0));
+    } else {
+        // Never a shape the memory read splits; kept exact and panic-free all the same.
+        cv.copy_from(&(av * bv));
+    }
+}
+
 /// Whether `gemm_slices` hands an m×n product with inner dimension k, both m and n > 5, to
 /// matrixmultiply (as it is, or with k padded to 6) and k fits in one of its 256-term
 /// blocks: the shapes for which `thin_gemm::scale_and_add_outer` reproduces its bits.

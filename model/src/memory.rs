@@ -701,11 +701,14 @@ const HALVES_MIN_SLOTS: usize = 512;
 
 impl<T: Real> BuildHalves<T> {
     fn new(l: usize, k: usize, n: usize) -> Self {
+        // n ≤ 5 (quick: 4 demos) takes the thin kernels, a wider lockstep batch (paper: 50
+        // demos) matrixmultiply; either way a half is the whole product's rows with the same
+        // reductions, so the bits do not move.
         let shared = rayon::current_num_threads() > 1
             && crate::thin_gemm::available()
             && k >= HALVES_MIN_SLOTS
             && l > 5
-            && (1..=5).contains(&n);
+            && n >= 1;
         let split = shared.then(|| (k / 2).next_multiple_of(8));
         let read_split = (shared && l >= 16).then(|| (l / 2) / 8 * 8);
         let (s, r) = (split.unwrap_or(0), read_split.unwrap_or(0));
@@ -794,6 +797,10 @@ impl<T: Real> BuildHalves<T> {
         };
         let a = alpha.as_slice();
         let read_half = |(i0, i1): (usize, usize), out: &mut Vec<T>| {
+            if n > 5 {
+                crate::linalg::gemm_row_block(out, data, l, k, (i0, i1), a, n);
+                return;
+            }
             let thin = crate::thin_gemm::Thin {
                 m: i1 - i0,
                 n,
@@ -1409,6 +1416,10 @@ mod tests {
             (24, 1030, 5),
             (72, 515, 5),
             (13, 777, 2),
+            // wider lockstep batches: matrixmultiply's products, split the same way
+            (45, 777, 8),
+            (64, 1030, 12),
+            (72, 1200, 24),
         ]
         .iter()
         .enumerate()
@@ -1421,7 +1432,12 @@ mod tests {
             .num_threads(2)
             .build()
             .expect("pool")
-            .install(|| BuildHalves::<f64>::new(64, 2000, 4).split);
-        assert_eq!(shared.is_some(), crate::thin_gemm::available());
+            .install(|| {
+                [(64, 2000, 4), (256, 25_000, 50)]
+                    .map(|(l, k, n)| BuildHalves::<f64>::new(l, k, n).split)
+            });
+        for split in shared {
+            assert_eq!(split.is_some(), crate::thin_gemm::available());
+        }
     }
 }
