@@ -1,7 +1,7 @@
 //! One global-memory build (`memory::build_global_traced`, window 8) timed on a pool of one
 //! thread and of two, alternated, at the quick size (l = 64, k_G = 2 000) and with `paper` also
 //! at the paper's (l = 256, k_G = 25 000). The demos streamed in lockstep are as training picks
-//! them (`Demos::global_batch`: k_G / 500 demos of 500 frames: 4 at quick, 50 at paper);
+//! them (`ExpertData::global_batch`: k_G / 500 demos of 500 frames: 4 at quick, 50 at paper);
 //! `paper4` adds the paper size over 4 demos (6 250 lockstep steps, the slowest shape). Both
 //! pools give the same bits (`memory` tests), so only the time differs.
 //!
