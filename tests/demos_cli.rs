@@ -140,6 +140,30 @@ fn bad_layout_and_bad_config_are_clear_errors() {
         !dir.path().join("x.bin").exists(),
         "nothing written on error"
     );
+    // a global memory that cannot hold whole demonstrations is refused before anything runs
+    std::fs::write(dir.path().join("gs.toml"), "[sim]\nepisode_frames = 10\n").expect("write");
+    let o = magail(
+        &[
+            "train",
+            "--algo",
+            "ma-gail",
+            "--preset",
+            "tiny",
+            "--config",
+            "gs.toml",
+            "--run-dir",
+            "gs",
+        ],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(
+        !o.status.success()
+            && t.contains("model.global_slots = 32")
+            && t.contains("sim.episode_frames = 10"),
+        "{t}"
+    );
+    assert!(!dir.path().join("gs").exists(), "no run directory on error");
 }
 
 // `magail launch` (learner + actors) is tested in service_e2e.rs.

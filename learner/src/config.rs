@@ -650,7 +650,37 @@ impl TrainConfig {
     /// Checks what only the resolved config (after [`TrainConfig::for_algo`]) can tell.
     pub fn validate_resolved(&self) -> Result<(), String> {
         self.validate()?;
-        Ok(())
+        self.validate_global_slots()
+    }
+
+    /// MA-GAIL's global memory is built from whole demonstrations (docs/design.md §4.4:
+    /// k_G = episode length × B_G demos, streamed in lockstep), or from the first k_G frames of
+    /// one. Any other slot count used to fill the remainder with all-zero observations, or to
+    /// build a memory narrower than the model, whose checkpoints then could not be loaded.
+    fn validate_global_slots(&self) -> Result<(), String> {
+        if self.model.kind != PolicyKind::Magail || !self.model.use_global {
+            return Ok(());
+        }
+        let (k, len) = (self.model.global_slots, self.sim.episode_frames);
+        let demos = self.demos_per_style * magail_sim::Style::ALL.len();
+        if k <= len || (k % len == 0 && k / len <= demos) {
+            return Ok(());
+        }
+        if k % len != 0 {
+            return Err(format!(
+                "model.global_slots = {k} does not hold whole demonstrations of \
+                 sim.episode_frames = {len} frames: the global memory is built from whole \
+                 demos, so use a multiple of {len} (or at most {len})"
+            ));
+        }
+        Err(format!(
+            "model.global_slots = {k} needs {} demonstrations of {len} frames, and there are \
+             {demos} (demos_per_style = {} × {} styles): raise demos_per_style or lower \
+             global_slots",
+            k / len,
+            self.demos_per_style,
+            magail_sim::Style::ALL.len()
+        ))
     }
 
     /// The observation indices `hide_features` names (a group name covers the group).
@@ -837,5 +867,51 @@ mod tests {
             let resolved = f32_cfg.clone().for_algo(algo, false, false, false);
             assert_eq!(resolved.validate_resolved(), Ok(()), "{}", algo.name());
         }
+    }
+
+    /// The global memory holds whole demonstrations or a prefix of one; other slot counts
+    /// are refused naming the keys, and only where a global memory is built.
+    #[test]
+    fn global_slots_must_hold_whole_demonstrations() {
+        let resolve = |c: &TrainConfig, algo: Algo, no_global: bool| {
+            c.clone()
+                .for_algo(algo, false, false, no_global)
+                .validate_resolved()
+        };
+        for name in PRESETS {
+            let c = TrainConfig::preset(name).expect("preset");
+            assert_eq!(resolve(&c, Algo::MaGail, false), Ok(()), "{name}");
+        }
+        // tiny: 16-frame episodes, 32 slots (two demos); 10-frame episodes do not divide it
+        let mut c = TrainConfig::preset("tiny").expect("tiny");
+        c.sim.episode_frames = 10;
+        let e = resolve(&c, Algo::MaGail, false).expect_err("32 slots of 10-frame demos");
+        assert!(
+            e.contains("model.global_slots = 32") && e.contains("sim.episode_frames = 10"),
+            "{e}"
+        );
+        // what no global memory is built for is not checked
+        assert_eq!(resolve(&c, Algo::MaGail, true), Ok(()));
+        assert_eq!(resolve(&c, Algo::GailGru, false), Ok(()));
+        let mut c = TrainConfig::preset("tiny").expect("tiny");
+        c.model.global_slots = 40;
+        assert!(
+            resolve(&c, Algo::MaGail, false).is_err(),
+            "40 slots of 16-frame demos"
+        );
+        c.model.global_slots = 12;
+        assert_eq!(
+            resolve(&c, Algo::MaGail, false),
+            Ok(()),
+            "a prefix of one demo"
+        );
+        // paper: 50 whole demos, and 10 per style are 30
+        let mut c = TrainConfig::preset("paper").expect("paper");
+        c.demos_per_style = 10;
+        let e = resolve(&c, Algo::MaGail, false).expect_err("30 demos for 50");
+        assert!(
+            e.contains("needs 50 demonstrations") && e.contains("there are 30"),
+            "{e}"
+        );
     }
 }
