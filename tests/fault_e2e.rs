@@ -252,6 +252,11 @@ async fn a_learner_killed_mid_iteration_resumes_on_the_same_port_and_actors_reco
     // trained were accepted (the killed one's partial batch died with it, uncounted).
     let counters = done.counters.unwrap();
     assert_eq!(counters.accepted, iterations * BATCH, "{counters:?}");
+    // Every actor rejoined and acted for the resumed learner; the resumed learner's first
+    // version reached at least one of them (its batch had to come from somewhere). Not every
+    // one: an actor whose reconnect backoff ends late can find the other has already carried
+    // training on past k + 1.
+    let mut first_resumed_version_acted = false;
     for a in &mut actors {
         let st = a.wait_exit(Duration::from_secs(20));
         let t = a.text();
@@ -261,13 +266,26 @@ async fn a_learner_killed_mid_iteration_resumes_on_the_same_port_and_actors_reco
             "{} never rejoined:\n{t}",
             a.name
         );
+        let after_loss = t
+            .split_once("lost the learner")
+            .map_or("", |(_, rest)| rest);
+        let versions: Vec<u64> = after_loss
+            .lines()
+            .filter_map(|l| l.split("now acting with policy version ").nth(1))
+            .filter_map(|rest| rest.split(' ').next()?.parse().ok())
+            .collect();
         assert!(
-            t.contains(&format!("now acting with policy version {}", k + 1)),
-            "{} never got the resumed version {}:\n{t}",
-            a.name,
-            k + 1
+            versions.iter().any(|&v| v > k),
+            "{} never acted for the resumed learner (versions {versions:?}):\n{t}",
+            a.name
         );
+        first_resumed_version_acted |= versions.contains(&(k + 1));
     }
+    assert!(
+        first_resumed_version_acted,
+        "no actor acted with the resumed version {}",
+        k + 1
+    );
     drop(c);
     l2.terminate();
     let st = l2.wait_exit(Duration::from_secs(15));
