@@ -89,7 +89,9 @@ fn acting_version(p: &Proc) -> u64 {
 async fn an_actor_killed_mid_stream_is_survived_and_a_restarted_one_rejoins() {
     let dir = tempfile::tempdir().unwrap();
     slow_config(dir.path());
-    let iterations = 14u64;
+    // Room for the kill, its detection and two more versions before training ends: with 14
+    // iterations an idle machine once finished them all first ("trained too fast").
+    let iterations = 40u64;
     let it = iterations.to_string();
     let mut learner = Proc::spawn(
         "learner",
