@@ -296,13 +296,14 @@ pub fn behavioural_cloning(
                         .iter()
                         .map(|(sb, a)| (sb.cast(), a.map(|v| v as f32)))
                         .collect();
-                    let (loss, grad) = minibatch_nll_grad(p32, &parts, global, data, &mut rng);
+                    let (loss, grad) =
+                        minibatch_nll_grad(p32, &parts, global, (data, &train), &mut rng);
                     (
                         f64::from(loss),
                         grad.iter().map(|&g| f64::from(g)).collect(),
                     )
                 }
-                None => minibatch_nll_grad(policy, &parts, global, data, &mut rng),
+                None => minibatch_nll_grad(policy, &parts, global, (data, &train), &mut rng),
             };
             if !loss.is_finite() {
                 continue;
@@ -316,7 +317,7 @@ pub fn behavioural_cloning(
             frames += len as f64;
         }
         if global {
-            let (gobs, n) = data.global_batch(policy.config().global_slots, &mut rng);
+            let (gobs, n) = data.global_batch_of(&train, policy.config().global_slots, &mut rng);
             policy.rebuild_global(&gobs, n);
         }
         let train_nll = epoch_loss / frames.max(1.0);
@@ -358,17 +359,17 @@ pub fn behavioural_cloning(
 /// One minibatch's mean NLL and its gradient by `policy`, in the policy's own precision.
 /// MA-GAIL with a global memory also trains the global write controller: M^G is rebuilt with
 /// gradient over a truncated window of its last writes (the expert episodes for the build are
-/// drawn from `rng` in either precision alike).
+/// drawn from the training split `pool` by `rng`, in either precision alike).
 fn minibatch_nll_grad<T: Real>(
     policy: &mut Policy<T>,
     parts: &[(SeqBatch<T>, DMatrix<T>)],
     global: bool,
-    data: &ExpertData,
+    (data, pool): (&ExpertData, &[usize]),
     rng: &mut Rng,
 ) -> (T, Vec<T>) {
     match (global, policy) {
         (true, Policy::Magail(p)) => {
-            let (gobs, n) = data.global_batch(p.cfg.global_slots, rng);
+            let (gobs, n) = data.global_batch_of(pool, p.cfg.global_slots, rng);
             let gobs = gobs.map(T::c);
             let window = p.cfg.bptt_window.min(8);
             p.bc_nll_with_build_sharded(parts, &gobs, n, window)
@@ -454,6 +455,49 @@ mod tests {
             again, report.val_nll[report.best_epoch],
             "validation losses by epoch: {:?}",
             report.val_nll
+        );
+    }
+
+    /// The demos BC validates on never enter the global memory: M^G is built from the
+    /// training split (for the minibatches' write-controller gradient and for the epoch's
+    /// validation alike), so changing every held-out demo changes neither θ nor M^G.
+    #[test]
+    fn validation_demos_never_enter_the_global_memory() {
+        let cfg = ModelConfig::tiny();
+        assert!(cfg.kind == PolicyKind::Magail && cfg.use_global);
+        let dim = cfg.obs.dim();
+        let frames = cfg.global_slots / 2;
+        let data = linear_episodes(dim, 30, frames, &mut Rng::new(12));
+        let bc = BcConfig {
+            epochs: 1,
+            lr: 1e-2,
+            batch_episodes: 6,
+            frame_batch: 64,
+            val_fraction: 0.3,
+            patience: 2,
+            grad_clip: 5.0,
+            refit_log_std: false,
+            shards: 1,
+        };
+        let (_, val) = data.split(bc.val_fraction, 5);
+        let mut altered = data.clone();
+        for &e in &val {
+            altered.episodes[e].obs *= 3.0;
+        }
+        let run = |data: &ExpertData| {
+            let mut policy = Policy::<f64>::new(&cfg);
+            policy.set_normalizer(Normalizer::identity(dim));
+            let report = behavioural_cloning(&mut policy, data, &bc, Precision::F64, 5, |_| {});
+            let memory = policy.global_memory().cloned().expect("MA-GAIL builds M^G");
+            (policy.flat_params(), memory, report.val_nll[0])
+        };
+        let (theta, memory, val_nll) = run(&data);
+        let (theta_alt, memory_alt, val_nll_alt) = run(&altered);
+        assert_ne!(val_nll, val_nll_alt, "the held-out demos were changed");
+        assert_eq!(memory, memory_alt, "M^G saw a held-out demo");
+        assert_eq!(
+            theta, theta_alt,
+            "θ was trained through a held-out demo in M^G"
         );
     }
 

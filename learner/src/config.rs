@@ -663,7 +663,12 @@ impl TrainConfig {
         }
         let (k, len) = (self.model.global_slots, self.sim.episode_frames);
         let demos = self.demos_per_style * magail_sim::Style::ALL.len();
-        if k <= len || (k % len == 0 && k / len <= demos) {
+        // Behavioural cloning builds M^G from its training split only (the held-out demos
+        // must not sit in the memory it validates with), so that split must fill it.
+        let held_out =
+            ((demos as f64 * self.bc.val_fraction).round() as usize).min(demos.saturating_sub(1));
+        let training = demos - held_out;
+        if k <= len || (k % len == 0 && k / len <= training) {
             return Ok(());
         }
         if k % len != 0 {
@@ -674,12 +679,14 @@ impl TrainConfig {
             ));
         }
         Err(format!(
-            "model.global_slots = {k} needs {} demonstrations of {len} frames, and there are \
-             {demos} (demos_per_style = {} × {} styles): raise demos_per_style or lower \
-             global_slots",
+            "model.global_slots = {k} needs {} demonstrations of {len} frames, and \
+             behavioural cloning trains on {training} (demos_per_style = {} × {} styles, less \
+             the {held_out} that bc.val_fraction = {} holds out): raise demos_per_style or \
+             lower global_slots",
             k / len,
             self.demos_per_style,
-            magail_sim::Style::ALL.len()
+            magail_sim::Style::ALL.len(),
+            self.bc.val_fraction
         ))
     }
 
@@ -910,8 +917,21 @@ mod tests {
         c.demos_per_style = 10;
         let e = resolve(&c, Algo::MaGail, false).expect_err("30 demos for 50");
         assert!(
-            e.contains("needs 50 demonstrations") && e.contains("there are 30"),
+            e.contains("needs 50 demonstrations") && e.contains("trains on 27"),
             "{e}"
+        );
+        // 51 demos hold 50, but behavioural cloning's training split (46) does not
+        c.demos_per_style = 17;
+        let e = resolve(&c, Algo::MaGail, false).expect_err("46 training demos for 50");
+        assert!(
+            e.contains("trains on 46") && e.contains("bc.val_fraction = 0.1"),
+            "{e}"
+        );
+        c.bc.val_fraction = 0.0;
+        assert_eq!(
+            resolve(&c, Algo::MaGail, false),
+            Ok(()),
+            "51 demos, none held out"
         );
     }
 }

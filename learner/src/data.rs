@@ -58,10 +58,23 @@ impl ExpertData {
     /// The frames the global memory is built from: `slots` frames taken as the first
     /// `slots / n` frames of `n` sampled demos, `n = max(1, slots / episode_length)`.
     pub fn global_batch(&self, slots: usize, rng: &mut Rng) -> (DMatrix<f64>, usize) {
+        let every: Vec<usize> = (0..self.episodes.len()).collect();
+        self.global_batch_of(&every, slots, rng)
+    }
+
+    /// [`ExpertData::global_batch`] drawing its demos from `pool` only (episode indices):
+    /// behavioural cloning builds M^G from its training split, so the demos it validates on
+    /// never sit in the memory the policy reads.
+    pub fn global_batch_of(
+        &self,
+        pool: &[usize],
+        slots: usize,
+        rng: &mut Rng,
+    ) -> (DMatrix<f64>, usize) {
         let len = self.episodes.first().map_or(1, |e| e.obs.ncols()).max(1);
-        let n = (slots / len).clamp(1, self.episodes.len().max(1));
+        let n = (slots / len).clamp(1, pool.len().max(1));
         let per = slots / n;
-        let mut picks: Vec<usize> = (0..self.episodes.len()).collect();
+        let mut picks = pool.to_vec();
         shuffle(&mut picks, rng);
         let dim = self.episodes.first().map_or(0, |e| e.obs.nrows());
         let mut out = DMatrix::zeros(dim, per * n);
