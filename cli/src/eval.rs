@@ -38,7 +38,8 @@ pub struct EvalArgs {
     /// Speed limit, m/s (5..=80).
     #[arg(long)]
     pub speed_limit: Option<f64>,
-    /// Where episodes start: before-merge (the protocol, the default) or anywhere on the loop.
+    /// Where episodes start: before-merge (the protocol, the default), near-merge (up to 250 m
+    /// before or 400 m after it) or anywhere on the loop.
     #[arg(long)]
     pub start: Option<magail_sim::StartPosition>,
     /// How the policy acts: mean or sampled (default: the run's `eval_actions`, which the

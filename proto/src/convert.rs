@@ -322,6 +322,11 @@ mod tests {
             validate_evaluate(&r, &limits).unwrap().world.start,
             Some(magail_sim::StartPosition::Anywhere)
         );
+        r.start = "near-merge".into();
+        assert_eq!(
+            validate_evaluate(&r, &limits).unwrap().world.start,
+            Some(magail_sim::StartPosition::NearMerge)
+        );
 
         req.policy = Some(evaluate_request::Policy::Checkpoint(
             "checkpoints/ckpt-12".into(),

@@ -157,7 +157,7 @@ class LearnerClient:
         same seeds, in the world `scenario` ("default", "oval", "technical", "dense",
         "fast-traffic", as `magail eval --scenario`) with `layout`, `traffic_cars` and
         `speed_limit` overriding it, episodes starting `start` ("before-merge", the protocol
-        and the default, or "anywhere"): `{policy_version, episodes, frames, kl, policy, expert,
+        and the default, "near-merge" or "anywhere"): `{policy_version, episodes, frames, kl, policy, expert,
         seconds, world}` (`world` describes what was driven)."""
         if version is not None and checkpoint is not None:
             raise ValueError("give version or checkpoint, not both")

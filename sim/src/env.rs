@@ -53,13 +53,24 @@ pub enum StartPosition {
     /// Anywhere on the loop, uniformly: episodes meet every corner at every time, so a policy
     /// cannot learn *when* to brake instead of *where* (a training-data option).
     Anywhere,
+    /// From [`NEAR_MERGE_BEFORE`] m before to [`NEAR_MERGE_AFTER`] m after the protocol's
+    /// start: the episodes still drive the merge's stretch and the corner after it, but meet
+    /// that corner anywhere from ≈ 7 to ≈ 40 s in (a training-data option, the protocol's
+    /// places at other times; `anywhere` spreads the same demos over the whole loop).
+    NearMerge,
 }
+
+/// How far before the protocol's start a `near-merge` start may be (m).
+pub const NEAR_MERGE_BEFORE: f64 = 250.0;
+/// How far after the protocol's start a `near-merge` start may be (m).
+pub const NEAR_MERGE_AFTER: f64 = 400.0;
 
 impl StartPosition {
     pub fn name(self) -> &'static str {
         match self {
             StartPosition::BeforeMerge => "before-merge",
             StartPosition::Anywhere => "anywhere",
+            StartPosition::NearMerge => "near-merge",
         }
     }
 }
@@ -70,8 +81,9 @@ impl std::str::FromStr for StartPosition {
         match s {
             "before-merge" => Ok(StartPosition::BeforeMerge),
             "anywhere" => Ok(StartPosition::Anywhere),
+            "near-merge" => Ok(StartPosition::NearMerge),
             _ => Err(format!(
-                "unknown start position {s:?}; expected before-merge or anywhere"
+                "unknown start position {s:?}; expected before-merge, near-merge or anywhere"
             )),
         }
     }
@@ -546,6 +558,10 @@ impl Env {
         let s0 = match self.cfg.start {
             StartPosition::BeforeMerge => track.wrap(track.merge.start - rng.range(40.0, 80.0)),
             StartPosition::Anywhere => track.wrap(rng.range(0.0, track.length)),
+            StartPosition::NearMerge => track.wrap(
+                track.merge.start - rng.range(40.0, 80.0)
+                    + rng.range(-NEAR_MERGE_BEFORE, NEAR_MERGE_AFTER),
+            ),
         };
         let lane = rng.below_mul_shift(track.lanes) as i32;
         let d0 = track.lane_centre(lane);
@@ -554,7 +570,7 @@ impl Env {
         // that no episode begins in a slide (before the merge every layout is straight).
         let vx = match self.cfg.start {
             StartPosition::BeforeMerge => 20.0,
-            StartPosition::Anywhere => {
+            StartPosition::Anywhere | StartPosition::NearMerge => {
                 let k = track.curvature_at(s0, track.segment_at(s0, 0)).abs();
                 if k > 0.0 {
                     (4.0 / k).sqrt().min(20.0)
@@ -967,8 +983,9 @@ mod tests {
     /// reset with that seed and whichever world it is reset in; over seeds every layout is
     /// driven; the first steps of an episode equal those of a single-layout world of the
     /// picked track; the world's tracks must be the config's.
-    /// Before the merge (the protocol) every episode starts in the same 40 m stretch; anywhere,
-    /// the starts cover the whole loop; either way a seed gives one start.
+    /// Before the merge (the protocol) every episode starts in the same 40 m stretch; near
+    /// the merge, from 250 m before it to 400 m after it; anywhere, the starts cover the
+    /// whole loop; either way a seed gives one start.
     #[test]
     fn episodes_start_where_the_config_says() {
         let starts = |start| {
@@ -1003,8 +1020,24 @@ mod tests {
             quarters[((s / length * 4.0) as usize).min(3)] += 1;
         }
         assert!(quarters.iter().all(|&n| n >= 8), "{quarters:?}");
+        let (s, length, merge) = starts(StartPosition::NearMerge);
+        let (lo, hi) = (40.0 - NEAR_MERGE_AFTER, 80.0 + NEAR_MERGE_BEFORE);
+        let before: Vec<f64> = s
+            .iter()
+            .map(|&s| {
+                let b = (merge - s).rem_euclid(length);
+                if b > length / 2.0 { b - length } else { b }
+            })
+            .collect();
+        for &b in &before {
+            assert!((lo - 0.1..=hi + 0.1).contains(&b), "{b} m before the merge");
+        }
+        // both sides of the protocol's stretch, and well beyond it on each
+        assert!(before.iter().any(|&b| b < -200.0), "{before:?}");
+        assert!(before.iter().any(|&b| b > 200.0), "{before:?}");
         let e = "nowhere".parse::<StartPosition>().expect_err("unknown");
         assert!(e.contains("nowhere") && e.contains("anywhere"), "{e}");
+        assert!(e.contains("near-merge"), "{e}");
         let cfg: SimConfig = serde_json::from_str(r#"{"start": "anywhere"}"#).expect("json");
         assert_eq!(cfg.start, StartPosition::Anywhere);
     }

@@ -94,8 +94,13 @@ pub fn describe(sim: &SimConfig) -> String {
         )
     };
     let start = match sim.start {
-        StartPosition::BeforeMerge => "",
-        StartPosition::Anywhere => ", starting anywhere on the loop",
+        StartPosition::BeforeMerge => String::new(),
+        StartPosition::Anywhere => ", starting anywhere on the loop".into(),
+        StartPosition::NearMerge => format!(
+            ", starting up to {} m before or {} m after the protocol's start",
+            crate::env::NEAR_MERGE_BEFORE,
+            crate::env::NEAR_MERGE_AFTER
+        ),
     };
     format!(
         "{layout}, {} traffic cars at {:.0}-{:.0}% of the {:.1} m/s limit, {} frames{start}",
@@ -176,6 +181,16 @@ mod tests {
             ..World::default()
         };
         assert_eq!(w.apply(&base).expect("anywhere"), anywhere);
+        let near = SimConfig {
+            start: StartPosition::NearMerge,
+            ..SimConfig::default()
+        };
+        assert_eq!(scenario(&near, "default").expect("default"), base);
+        assert!(
+            describe(&near).ends_with("up to 250 m before or 400 m after the protocol's start"),
+            "{}",
+            describe(&near)
+        );
         let few = World {
             traffic_cars: Some(0),
             ..World::default()
