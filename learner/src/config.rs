@@ -665,8 +665,7 @@ impl TrainConfig {
         let demos = self.demos_per_style * magail_sim::Style::ALL.len();
         // Behavioural cloning builds M^G from its training split only (the held-out demos
         // must not sit in the memory it validates with), so that split must fill it.
-        let held_out =
-            ((demos as f64 * self.bc.val_fraction).round() as usize).min(demos.saturating_sub(1));
+        let held_out = crate::data::validation_count(demos, self.bc.val_fraction);
         let training = demos - held_out;
         if k <= len || (k % len == 0 && k / len <= training) {
             return Ok(());

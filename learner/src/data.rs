@@ -49,8 +49,7 @@ impl ExpertData {
     pub fn split(&self, val_fraction: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
         let mut idx: Vec<usize> = (0..self.episodes.len()).collect();
         shuffle(&mut idx, &mut Rng::new(seed ^ 0x5B11_7000));
-        let n_val = ((self.episodes.len() as f64 * val_fraction).round() as usize)
-            .min(self.episodes.len().saturating_sub(1));
+        let n_val = validation_count(self.episodes.len(), val_fraction);
         let val = idx.split_off(idx.len() - n_val);
         (idx, val)
     }
@@ -86,6 +85,12 @@ impl ExpertData {
         }
         (out, n)
     }
+}
+
+/// How many of `episodes` demos [`ExpertData::split`] holds out at `val_fraction` (at least
+/// one demo is always left to train on).
+pub fn validation_count(episodes: usize, val_fraction: f64) -> usize {
+    ((episodes as f64 * val_fraction).round() as usize).min(episodes.saturating_sub(1))
 }
 
 /// Concatenates matrices with the same row count side by side.
