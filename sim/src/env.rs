@@ -39,7 +39,26 @@ pub struct SimConfig {
     /// Where an episode starts on the loop. Evaluation worlds always start before the merge
     /// ([`SimConfig::evaluation_world`]), so every method is measured on the same episodes.
     pub start: StartPosition,
+    /// How far ahead along the road the scripted experts see curves when they choose their
+    /// speed (m). Within the range finders' 200 m, so an expert's braking for a corner starts
+    /// where the corner is in the policy's observation too; at least the loop's length (say
+    /// `1e6`), they plan for every curve of the loop, which the observation does not show.
+    /// A config without the field — a run's `config.json` from before it existed — means the
+    /// whole loop, as the experts of those runs drove.
+    #[serde(default = "whole_loop_sight")]
+    pub expert_sight: f64,
     pub camera: CameraConfig,
+}
+
+/// The default [`SimConfig::expert_sight`] (m): short of the range finders' reach, so that the
+/// beam ahead already reads the corner's outer edge when an expert starts to slow for it.
+pub const EXPERT_SIGHT: f64 = 150.0;
+
+/// An [`SimConfig::expert_sight`] longer than any loop: the experts plan for every curve.
+pub const WHOLE_LOOP_SIGHT: f64 = 1e6;
+
+fn whole_loop_sight() -> f64 {
+    WHOLE_LOOP_SIGHT
 }
 
 /// Where on the loop an episode starts (the lane and the traffic are seeded either way).
@@ -126,6 +145,7 @@ impl Default for SimConfig {
             traffic_speed_max: 0.9,
             episode_frames: 500,
             start: StartPosition::BeforeMerge,
+            expert_sight: EXPERT_SIGHT,
             camera: CameraConfig::default(),
         }
     }
@@ -166,6 +186,13 @@ impl SimConfig {
             return bad(format!(
                 "episode_frames must be within 1..=100000 (got {})",
                 self.episode_frames
+            ));
+        }
+        if !(self.expert_sight.is_finite() && self.expert_sight >= 20.0) {
+            return bad(format!(
+                "expert_sight must be a distance of at least 20 m (got {}); a value of at least \
+                 the loop's length, e.g. 1e6, lets the experts plan for the whole loop",
+                self.expert_sight
             ));
         }
         if self.layouts.len() > MAX_MIXED_LAYOUTS {
@@ -903,6 +930,18 @@ mod tests {
     }
 
     #[test]
+    fn a_config_from_before_expert_sight_keeps_the_whole_loop_experts() {
+        let mut old = serde_json::to_value(SimConfig::default()).expect("json");
+        old.as_object_mut().expect("object").remove("expert_sight");
+        let old: SimConfig = serde_json::from_value(old).expect("old config");
+        assert_eq!(old.expert_sight, WHOLE_LOOP_SIGHT);
+        assert_eq!(SimConfig::default().expert_sight, EXPERT_SIGHT);
+        let written = serde_json::to_string(&SimConfig::default()).expect("json");
+        let read: SimConfig = serde_json::from_str(&written).expect("read");
+        assert_eq!(read, SimConfig::default());
+    }
+
+    #[test]
     fn bad_configs_name_the_field() {
         for (cfg, what) in [
             (
@@ -932,6 +971,20 @@ mod tests {
                     ..SimConfig::default()
                 },
                 "episode_frames",
+            ),
+            (
+                SimConfig {
+                    expert_sight: 5.0,
+                    ..SimConfig::default()
+                },
+                "expert_sight must be a distance of at least 20 m (got 5)",
+            ),
+            (
+                SimConfig {
+                    expert_sight: f64::INFINITY,
+                    ..SimConfig::default()
+                },
+                "expert_sight",
             ),
             (
                 SimConfig {

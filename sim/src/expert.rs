@@ -209,13 +209,14 @@ impl Expert {
     /// An expert of `style` for the episode `env` has just been reset to; `seed` drives its noise.
     pub fn new(style: Style, env: &Env, seed: u64) -> Expert {
         let params = style.params(env.config().speed_limit);
-        let profile = SpeedProfile::new(
+        let profile = SpeedProfile::within_sight(
             env.track(),
             params.curve_lateral_accel,
             // Plan curve entries on less than the comfortable deceleration, so IDM's lag
             // behind the falling speed cap stays comfortable too.
             0.7 * params.idm.decel,
             params.idm.desired_speed,
+            env.config().expert_sight,
         );
         Expert {
             style,
@@ -481,7 +482,7 @@ impl LaneView for TrafficView<'_> {
 mod tests {
     use super::*;
     use crate::demo::{generate, style_stats};
-    use crate::env::SimConfig;
+    use crate::env::{EXPERT_SIGHT, SimConfig};
 
     /// The acceptance bar of issue #2 on the default demo set (3 styles × 50 demos × 500 frames).
     #[test]
@@ -548,6 +549,43 @@ mod tests {
             for s in style_stats(&set) {
                 assert_eq!(s.collisions + s.offroad_frames, 0.0, "{layout}: {s:?}");
             }
+        }
+    }
+
+    /// The experts slow for a corner on what the observation shows: the circuit's tight corner
+    /// (s = 600 m) is out of the range finders' view ≥ 200 m before it, and an expert of the
+    /// default sight keeps gaining speed there, while a whole-loop planner is braking already.
+    #[test]
+    fn experts_slow_for_a_corner_once_it_is_in_sight() {
+        let empty = SimConfig {
+            traffic_cars: 0,
+            ramp_cars: 0,
+            ..SimConfig::default()
+        };
+        let speed_change_out_of_sight = |sight: f64, seed: u64| {
+            let cfg = SimConfig {
+                expert_sight: sight,
+                ..empty.clone()
+            };
+            let track = Arc::new(cfg.build_tracks().expect("track"));
+            let ep = crate::demo::reference_episode(&cfg, &track, Style::Aggressive, seed)
+                .expect("episode");
+            let speed_at = |before: f32| {
+                let i = ep
+                    .info
+                    .iter()
+                    .position(|f| f.s >= 600.0 - before && f.s < 600.0)
+                    .expect("the episode reaches the corner");
+                ep.info[i].speed
+            };
+            assert_eq!(ep.info.iter().map(|f| f.offroad).sum::<f32>(), 0.0);
+            speed_at(160.0) - speed_at(260.0)
+        };
+        for seed in 0..8 {
+            let sighted = speed_change_out_of_sight(EXPERT_SIGHT, seed);
+            let whole_loop = speed_change_out_of_sight(1e6, seed);
+            assert!(sighted > 0.0, "seed {seed}: slowed by {} m/s", -sighted);
+            assert!(whole_loop < -0.5, "seed {seed}: {whole_loop} m/s");
         }
     }
 

@@ -618,8 +618,13 @@ fn known_layouts() -> String {
     s
 }
 
+/// Spacing of a [`SpeedProfile`]'s points along the loop (m).
+const PROFILE_STEP: f64 = 2.0;
+
 /// The highest speed at each point of the lap from which a driver can still slow to every
-/// curve's limit ahead with deceleration `decel`, given a lateral-acceleration budget.
+/// curve's limit ahead with deceleration `decel`, given a lateral-acceleration budget — every
+/// curve on the loop ([`SpeedProfile::new`]) or only those within a sight distance
+/// ([`SpeedProfile::within_sight`]).
 #[derive(Clone, Debug)]
 pub struct SpeedProfile {
     step: f64,
@@ -628,21 +633,9 @@ pub struct SpeedProfile {
 
 impl SpeedProfile {
     pub fn new(track: &Track, lateral_accel: f64, decel: f64, v_max: f64) -> Self {
-        let step = 2.0;
-        let n = (track.length / step).ceil() as usize;
-        // The inner edge of the carriageway has the tightest radius.
-        let inner = track.half_width();
-        let mut allowed: Vec<f64> = (0..n)
-            .map(|i| {
-                let k = track.curvature_at(i as f64 * step, 0).abs();
-                if k == 0.0 {
-                    v_max
-                } else {
-                    let k_inner = k / (1.0 - k * inner).max(0.2);
-                    (lateral_accel / k_inner).sqrt().min(v_max)
-                }
-            })
-            .collect();
+        let step = PROFILE_STEP;
+        let mut allowed = Self::curve_limits(track, lateral_accel, v_max);
+        let n = allowed.len();
         for _ in 0..2 {
             for i in (0..n).rev() {
                 let next = allowed[(i + 1) % n];
@@ -653,6 +646,57 @@ impl SpeedProfile {
             }
         }
         SpeedProfile { step, allowed }
+    }
+
+    /// Like [`SpeedProfile::new`], but a curve counts only once it is at most `sight` metres
+    /// ahead: a driver who sees no further slows for a corner from the point it comes into
+    /// view, as hard as the budget `decel` then asks (the speed allowed jumps down there). A
+    /// `sight` of at least the loop's length is [`SpeedProfile::new`], bit for bit.
+    pub fn within_sight(
+        track: &Track,
+        lateral_accel: f64,
+        decel: f64,
+        v_max: f64,
+        sight: f64,
+    ) -> Self {
+        if sight >= track.length {
+            return Self::new(track, lateral_accel, decel, v_max);
+        }
+        let step = PROFILE_STEP;
+        let limits = Self::curve_limits(track, lateral_accel, v_max);
+        let n = limits.len();
+        let window = (sight / step).floor() as usize;
+        let allowed = (0..n)
+            .map(|i| {
+                (0..=window).fold(v_max, |cap, ahead| {
+                    let limit = limits[(i + ahead) % n];
+                    if limit >= cap {
+                        return cap;
+                    }
+                    let reach = (limit * limit + 2.0 * decel * step * ahead as f64).sqrt();
+                    cap.min(reach)
+                })
+            })
+            .collect();
+        SpeedProfile { step, allowed }
+    }
+
+    /// Each point's own limit: the lateral-acceleration budget on the carriageway's inner
+    /// edge, which has the tightest radius, capped at `v_max`.
+    fn curve_limits(track: &Track, lateral_accel: f64, v_max: f64) -> Vec<f64> {
+        let n = (track.length / PROFILE_STEP).ceil() as usize;
+        let inner = track.half_width();
+        (0..n)
+            .map(|i| {
+                let k = track.curvature_at(i as f64 * PROFILE_STEP, 0).abs();
+                if k == 0.0 {
+                    v_max
+                } else {
+                    let k_inner = k / (1.0 - k * inner).max(0.2);
+                    (lateral_accel / k_inner).sqrt().min(v_max)
+                }
+            })
+            .collect()
     }
 
     #[inline]
@@ -759,6 +803,36 @@ mod tests {
             (ahead - expected).abs() < 1e-6,
             "ahead {ahead} vs {expected}"
         );
+    }
+
+    #[test]
+    fn a_profile_within_sight_slows_for_a_corner_only_once_it_is_in_view() {
+        let t = Track::named("circuit", 3, 4.0).expect("circuit");
+        let (lat, decel, v_max, sight) = (4.0, 2.1, 34.5, 150.0);
+        let seen = SpeedProfile::within_sight(&t, lat, decel, v_max, sight);
+        // The circuit's tight corner: R = 50 m from s = 600 m after a straight; the limit is
+        // set on the inner edge, 6 m (1.5 lanes of 4 m) inside the centre line.
+        let corner = 600.0;
+        assert!((t.curvature_at(corner + 1.0, 0) - 1.0 / 50.0).abs() < 1e-12);
+        assert_eq!(t.curvature_at(corner - sight - 20.0, 0), 0.0);
+        let v_corner = (lat * (50.0 - t.half_width())).sqrt();
+        for before in [2.0, 40.0, 100.0, 148.0] {
+            let expected = (v_corner * v_corner + 2.0 * decel * before).sqrt();
+            let got = seen.at(corner - before);
+            assert!(
+                (got - expected).abs() < 1e-9,
+                "{before} m before: {got} vs {expected}"
+            );
+        }
+        // Out of sight the corner does not count; the whole-loop profile slows there already.
+        let whole = SpeedProfile::new(&t, lat, decel, v_max);
+        for before in [152.0, 200.0, 230.0] {
+            assert_eq!(seen.at(corner - before), v_max, "{before} m before");
+            assert!(whole.at(corner - before) < v_max, "{before} m before");
+        }
+        // A sight of the whole loop is the whole-loop profile, bit for bit.
+        let all = SpeedProfile::within_sight(&t, lat, decel, v_max, t.length);
+        assert_eq!(all.allowed, whole.allowed);
     }
 
     #[test]
