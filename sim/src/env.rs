@@ -40,25 +40,24 @@ pub struct SimConfig {
     /// ([`SimConfig::evaluation_world`]), so every method is measured on the same episodes.
     pub start: StartPosition,
     /// How far ahead along the road the scripted experts see curves when they choose their
-    /// speed (m). Within the range finders' 200 m, so an expert's braking for a corner starts
-    /// where the corner is in the policy's observation too; at least the loop's length (say
-    /// `1e6`), they plan for every curve of the loop, which the observation does not show.
-    /// A config without the field — a run's `config.json` from before it existed — means the
-    /// whole loop, as the experts of those runs drove.
-    #[serde(default = "whole_loop_sight")]
+    /// speed (m). The default, [`WHOLE_LOOP_SIGHT`], plans for every curve of the loop, so an
+    /// expert starts braking for the circuit's tight corner 240–280 m before it, further than
+    /// the range finders' 200 m show; 150 m keeps every braking onset inside the observation
+    /// (tried over five seeds: worse on the circuit, the same on `technical`; RESULTS.md).
+    /// Not written when default, so a run's `config.json` and its demo file's header are the
+    /// bytes they were before the field existed.
+    #[serde(skip_serializing_if = "is_whole_loop")]
     pub expert_sight: f64,
     pub camera: CameraConfig,
 }
 
-/// The default [`SimConfig::expert_sight`] (m): short of the range finders' reach, so that the
-/// beam ahead already reads the corner's outer edge when an expert starts to slow for it.
-pub const EXPERT_SIGHT: f64 = 150.0;
-
-/// An [`SimConfig::expert_sight`] longer than any loop: the experts plan for every curve.
+/// The default [`SimConfig::expert_sight`]: longer than any loop, so the experts plan for every
+/// curve of it (a config without the field, such as a run's `config.json` from before the field
+/// existed, means this too).
 pub const WHOLE_LOOP_SIGHT: f64 = 1e6;
 
-fn whole_loop_sight() -> f64 {
-    WHOLE_LOOP_SIGHT
+fn is_whole_loop(sight: &f64) -> bool {
+    *sight == WHOLE_LOOP_SIGHT
 }
 
 /// Where on the loop an episode starts (the lane and the traffic are seeded either way).
@@ -145,7 +144,7 @@ impl Default for SimConfig {
             traffic_speed_max: 0.9,
             episode_frames: 500,
             start: StartPosition::BeforeMerge,
-            expert_sight: EXPERT_SIGHT,
+            expert_sight: WHOLE_LOOP_SIGHT,
             camera: CameraConfig::default(),
         }
     }
@@ -930,15 +929,23 @@ mod tests {
     }
 
     #[test]
-    fn a_config_from_before_expert_sight_keeps_the_whole_loop_experts() {
+    fn the_whole_loop_experts_are_the_default_and_are_not_written() {
         let mut old = serde_json::to_value(SimConfig::default()).expect("json");
         old.as_object_mut().expect("object").remove("expert_sight");
         let old: SimConfig = serde_json::from_value(old).expect("old config");
+        assert_eq!(old, SimConfig::default());
         assert_eq!(old.expert_sight, WHOLE_LOOP_SIGHT);
-        assert_eq!(SimConfig::default().expert_sight, EXPERT_SIGHT);
         let written = serde_json::to_string(&SimConfig::default()).expect("json");
+        assert!(!written.contains("expert_sight"), "{written}");
         let read: SimConfig = serde_json::from_str(&written).expect("read");
         assert_eq!(read, SimConfig::default());
+        let sighted = SimConfig {
+            expert_sight: 150.0,
+            ..SimConfig::default()
+        };
+        let written = serde_json::to_string(&sighted).expect("json");
+        let read: SimConfig = serde_json::from_str(&written).expect("read");
+        assert_eq!(read.expert_sight, 150.0);
     }
 
     #[test]

@@ -482,7 +482,7 @@ impl LaneView for TrafficView<'_> {
 mod tests {
     use super::*;
     use crate::demo::{generate, style_stats};
-    use crate::env::{EXPERT_SIGHT, SimConfig};
+    use crate::env::{SimConfig, WHOLE_LOOP_SIGHT};
 
     /// The acceptance bar of issue #2 on the default demo set (3 styles × 50 demos × 500 frames).
     #[test]
@@ -552,9 +552,9 @@ mod tests {
         }
     }
 
-    /// The experts slow for a corner on what the observation shows: the circuit's tight corner
-    /// (s = 600 m) is out of the range finders' view ≥ 200 m before it, and an expert of the
-    /// default sight keeps gaining speed there, while a whole-loop planner is braking already.
+    /// The circuit's tight corner (s = 600 m) is out of the range finders' view ≥ 200 m before
+    /// it: an expert that sees 150 m keeps gaining speed there, while the default whole-loop
+    /// planner is braking already.
     #[test]
     fn experts_slow_for_a_corner_once_it_is_in_sight() {
         let empty = SimConfig {
@@ -582,8 +582,8 @@ mod tests {
             speed_at(160.0) - speed_at(260.0)
         };
         for seed in 0..8 {
-            let sighted = speed_change_out_of_sight(EXPERT_SIGHT, seed);
-            let whole_loop = speed_change_out_of_sight(1e6, seed);
+            let sighted = speed_change_out_of_sight(150.0, seed);
+            let whole_loop = speed_change_out_of_sight(WHOLE_LOOP_SIGHT, seed);
             assert!(sighted > 0.0, "seed {seed}: slowed by {} m/s", -sighted);
             assert!(whole_loop < -0.5, "seed {seed}: {whole_loop} m/s");
         }
