@@ -1,5 +1,6 @@
 """LearnerClient against a real `magail learner --preset tiny` on loopback."""
 
+import gc
 import os
 import queue
 import re
@@ -7,6 +8,7 @@ import shutil
 import subprocess
 import threading
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -37,7 +39,8 @@ class Learner:
         )
         self.lines: queue.Queue = queue.Queue()
         self.log: list[str] = []
-        threading.Thread(target=self._pump, daemon=True).start()
+        self._pump_thread = threading.Thread(target=self._pump, daemon=True)
+        self._pump_thread.start()
 
     def _pump(self):
         for line in self.proc.stdout:
@@ -62,6 +65,10 @@ class Learner:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait(timeout=10)
+        # The pipe is ours to close: left to the garbage collector, its ResourceWarning lands
+        # in whichever later test happens to record warnings (test_env's checker did).
+        self._pump_thread.join(timeout=10)
+        self.proc.stdout.close()
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +88,21 @@ def learner(magail_bin, tmp_path_factory):
         client.close()
     finally:
         ln.stop()
+
+
+def test_a_stopped_learner_leaves_no_pipe_for_the_garbage_collector(magail_bin, tmp_path):
+    # An unclosed pipe's ResourceWarning surfaces in whichever later test records warnings.
+    ln = Learner(magail_bin, tmp_path / "run")
+    try:
+        ln.wait_line("listening on ", 60)
+    finally:
+        ln.stop()
+    assert ln.proc.stdout.closed
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        del ln
+        gc.collect()
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)], caught
 
 
 def test_status(learner):
