@@ -338,6 +338,55 @@ fn eval_loads_the_baselines_from_their_run_directories() {
     }
 }
 
+/// `magail eval --run DIR --checkpoint FILE` scores any of a run's checkpoints in the run's
+/// world (here 7 traffic cars, not the default 20); --checkpoint alone drives the default world.
+#[test]
+fn eval_scores_an_earlier_checkpoint_of_a_run_in_the_runs_world() {
+    let dir = tempfile::tempdir().expect("tmp");
+    std::fs::write(dir.path().join("t7.toml"), "[sim]\ntraffic_cars = 7\n").expect("toml");
+    let out = magail(
+        &[
+            "train",
+            "--algo",
+            "info-gail",
+            "--preset",
+            "tiny",
+            "--config",
+            "t7.toml",
+            "--run-dir",
+            "r",
+        ],
+        dir.path(),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let first = "r/checkpoints/ckpt-000001.safetensors";
+    let out = magail(
+        &[
+            "eval",
+            "--run",
+            "r",
+            "--checkpoint",
+            first,
+            "--episodes",
+            "1",
+        ],
+        dir.path(),
+    );
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    assert!(
+        t.contains("7 traffic cars") && t.contains(first) && t.contains("v2 "),
+        "{t}"
+    );
+    let out = magail(
+        &["eval", "--checkpoint", first, "--episodes", "1"],
+        dir.path(),
+    );
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    assert!(t.contains("20 traffic cars") && t.contains(first), "{t}");
+}
+
 /// `magail eval` drives any world — a scenario with --layout, --traffic-cars and
 /// --speed-limit on top, and the action mode asked for — and its output describes the world
 /// actually driven (not the training world's name).

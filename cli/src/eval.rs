@@ -12,10 +12,12 @@ use std::sync::Arc;
 
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
-    /// A run directory (its newest checkpoint and its config are used).
-    #[arg(long, conflicts_with = "checkpoint")]
+    /// A run directory: its config (the world, the action mode) and, unless --checkpoint
+    /// names another, its newest checkpoint.
+    #[arg(long)]
     pub run: Option<PathBuf>,
-    /// A checkpoint file (`.safetensors`); the world is the default one unless --run is given.
+    /// A checkpoint file (`.safetensors`); the world is the default one unless --run is given
+    /// (then it is that run's world: any of the run's checkpoints, in the world it trained in).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Episodes (the paper's protocol: 20).
@@ -176,7 +178,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 .with_context(|| format!("cannot read {}", cfg_path.display()))?;
             let cfg: TrainConfig = serde_json::from_str(&text)
                 .with_context(|| format!("{} is not a training config", cfg_path.display()))?;
-            (newest_checkpoint(dir)?, cfg.sim, cfg.eval_actions)
+            let ckpt = match &args.checkpoint {
+                Some(path) => path.clone(),
+                None => newest_checkpoint(dir)?,
+            };
+            (ckpt, cfg.sim, cfg.eval_actions)
         }
         (None, Some(path)) => {
             let cfg = TrainConfig::default();
