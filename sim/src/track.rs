@@ -627,25 +627,23 @@ const PROFILE_STEP: f64 = 2.0;
 /// ([`SpeedProfile::within_sight`]).
 #[derive(Clone, Debug)]
 pub struct SpeedProfile {
-    step: f64,
     allowed: Vec<f64>,
 }
 
 impl SpeedProfile {
     pub fn new(track: &Track, lateral_accel: f64, decel: f64, v_max: f64) -> Self {
-        let step = PROFILE_STEP;
         let mut allowed = Self::curve_limits(track, lateral_accel, v_max);
         let n = allowed.len();
         for _ in 0..2 {
             for i in (0..n).rev() {
                 let next = allowed[(i + 1) % n];
-                let reach = (next * next + 2.0 * decel * step).sqrt();
+                let reach = (next * next + 2.0 * decel * PROFILE_STEP).sqrt();
                 if reach < allowed[i] {
                     allowed[i] = reach;
                 }
             }
         }
-        SpeedProfile { step, allowed }
+        SpeedProfile { allowed }
     }
 
     /// Like [`SpeedProfile::new`], but a curve counts only once it is at most `sight` metres
@@ -662,10 +660,9 @@ impl SpeedProfile {
         if sight >= track.length {
             return Self::new(track, lateral_accel, decel, v_max);
         }
-        let step = PROFILE_STEP;
         let limits = Self::curve_limits(track, lateral_accel, v_max);
         let n = limits.len();
-        let window = (sight / step).floor() as usize;
+        let window = (sight / PROFILE_STEP).floor() as usize;
         let allowed = (0..n)
             .map(|i| {
                 (0..=window).fold(v_max, |cap, ahead| {
@@ -673,12 +670,12 @@ impl SpeedProfile {
                     if limit >= cap {
                         return cap;
                     }
-                    let reach = (limit * limit + 2.0 * decel * step * ahead as f64).sqrt();
+                    let reach = (limit * limit + 2.0 * decel * PROFILE_STEP * ahead as f64).sqrt();
                     cap.min(reach)
                 })
             })
             .collect();
-        SpeedProfile { step, allowed }
+        SpeedProfile { allowed }
     }
 
     /// Each point's own limit: the lateral-acceleration budget on the carriageway's inner
@@ -701,7 +698,7 @@ impl SpeedProfile {
 
     #[inline]
     pub fn at(&self, s: f64) -> f64 {
-        let i = (s.max(0.0) / self.step) as usize % self.allowed.len();
+        let i = (s.max(0.0) / PROFILE_STEP) as usize % self.allowed.len();
         self.allowed[i]
     }
 }
