@@ -629,6 +629,73 @@ fn a_launch_is_the_run_magail_train_makes_with_the_same_seed() {
     );
 }
 
+/// Model selection runs in the one training loop, so a launch with `[selection]` is the run
+/// `magail train` makes with it: the same validation scores on the metrics lines, the same
+/// choice in eval.json, the same evaluation frames; and `magail eval --run` scores the chosen
+/// policy (`selected.safetensors`), reproducing eval.json.
+#[test]
+fn a_launch_with_model_selection_chooses_what_magail_train_chooses() {
+    let dir = tempfile::tempdir().unwrap();
+    let sel = dir.path().join("selection.toml");
+    std::fs::write(
+        &sel,
+        "[selection]
+every = 1
+episodes = 2
+",
+    )
+    .unwrap();
+    let sel = sel.to_string_lossy().into_owned();
+    let (_l, launched) = launch_tiny(&["--config", &sel]);
+    let args = [
+        "train",
+        "--preset",
+        "tiny",
+        "--config",
+        &sel,
+        "--run-dir",
+        "run",
+    ];
+    let mut p = Proc::spawn("train", &args, dir.path(), None);
+    let st = p.wait_exit(Duration::from_secs(50));
+    assert!(st.success(), "{}", p.text());
+    let trained = dir.path().join("run");
+    let (metrics_l, frames_l) = read_run_without_timings(&launched);
+    let (metrics_t, frames_t) = read_run_without_timings(&trained);
+    assert!(
+        metrics_t.iter().all(|m| m["validation"].is_object()),
+        "{metrics_t:?}"
+    );
+    assert_eq!(metrics_l, metrics_t, "launch against magail train");
+    assert!(frames_l == frames_t, "eval-frames.csv differs");
+    let eval = |run: &std::path::Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(run.join("eval.json")).unwrap()).unwrap()
+    };
+    let (eval_l, eval_t) = (eval(&launched), eval(&trained));
+    assert_eq!(eval_l["selection"], eval_t["selection"]);
+    assert_eq!(
+        eval_t["selection"]["candidates"].as_array().map(Vec::len),
+        Some(3),
+        "the BC start and both iterations"
+    );
+    let json = dir.path().join("again.json");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_magail"))
+        .args(["eval", "--run"])
+        .arg(&trained)
+        .arg("--episodes")
+        .arg(eval_t["eval"]["episodes"].to_string())
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(out.status.success(), "{text}");
+    assert!(text.contains("selected.safetensors"), "{text}");
+    let again: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(again["policy"]["emergent"], eval_t["eval"]["emergent"]);
+    assert_eq!(again["policy"]["kl"], eval_t["eval"]["kl"]);
+}
+
 /// Runs `magail launch --preset tiny --actors 2` (plus `extra`) to completion; returns the
 /// temporary directory (removed on drop) and the run directory inside it.
 fn launch_tiny(extra: &[&str]) -> (tempfile::TempDir, std::path::PathBuf) {

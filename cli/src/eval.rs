@@ -13,7 +13,8 @@ use std::sync::Arc;
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
     /// A run directory: its config (the world, the action mode) and, unless --checkpoint
-    /// names another, its newest checkpoint.
+    /// names another, its result: the policy model selection chose (`selected.safetensors`)
+    /// when the run has one, else its newest checkpoint.
     #[arg(long)]
     pub run: Option<PathBuf>,
     /// A checkpoint file (`.safetensors`); the world is the default one unless --run is given
@@ -178,8 +179,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 .with_context(|| format!("cannot read {}", cfg_path.display()))?;
             let cfg: TrainConfig = serde_json::from_str(&text)
                 .with_context(|| format!("{} is not a training config", cfg_path.display()))?;
+            let selected = dir.join(magail_learner::train::SELECTED_POLICY);
             let ckpt = match &args.checkpoint {
                 Some(path) => path.clone(),
+                None if selected.is_file() => selected,
                 None => newest_checkpoint(dir)?,
             };
             (ckpt, cfg.sim, cfg.eval_actions)

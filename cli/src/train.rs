@@ -107,6 +107,20 @@ pub fn print_summary(s: &TrainSummary) {
         "{} trained in {:.1}s ({} GAIL iterations); held-out evaluation over {} episodes:",
         s.variant, s.seconds, s.iterations, s.eval.episodes
     );
+    if let Some(sel) = &s.selection {
+        let c = &sel.chosen;
+        println!(
+            "  the policy after iteration {} of {} (version {}), chosen on {} validation episodes \
+             from {} candidates: {:.3} km, {:.1} off-road frames there",
+            c.iteration,
+            s.iterations,
+            c.version,
+            sel.episodes,
+            sel.candidates.len(),
+            c.distance_km,
+            c.offroad_frames
+        );
+    }
     println!(
         "  {:<12} {}",
         "",

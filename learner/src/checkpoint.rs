@@ -11,6 +11,8 @@
 //! opt.posterior.m / opt.posterior.v      Adam moments of the posterior
 //! extra (JSON)                           iteration, version, Adam step counts, the learner
 //!                                        RNG's four xoshiro words and its cached normal
+//! selected.*  (with `[selection]`)       the policy selection chose so far (its policy.*,
+//!                                        norm.*, global_memory); extra lists every candidate
 //! ```
 //!
 //! Optimiser hyper-parameters (learning rates, decays) come from the run's config, as in a
@@ -29,6 +31,7 @@
 
 use crate::config::TrainConfig;
 use crate::gail::GailState;
+use crate::selection::{Chosen, Selection, ValidationScore};
 use magail_model::Rng;
 use magail_model::nets::Policy;
 use magail_model::params::ModuleExt;
@@ -117,7 +120,21 @@ struct Extra {
     /// Absent in `magail train`'s checkpoints (and in those of older builds).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     service: Option<ServiceCounters>,
+    /// Absent without `[selection]` (so such checkpoints are unchanged).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    selection: Option<SelectionRecord>,
 }
+
+/// Model selection's progress: every candidate scored, and which one is chosen (its policy is
+/// stored under `selected.`).
+#[derive(Debug, Serialize, Deserialize)]
+struct SelectionRecord {
+    candidates: Vec<ValidationScore>,
+    chosen: Option<ValidationScore>,
+}
+
+/// Prefix of the chosen policy's tensors.
+const SELECTED: &str = "selected.";
 
 fn column(v: &[f64]) -> Tensor {
     Tensor::from_matrix(&DMatrix::from_column_slice(v.len(), 1, v))
@@ -147,6 +164,16 @@ pub fn encode_with(
         snap.tensors
             .insert("opt.posterior.v".into(), column(&opt.v));
     }
+    if let Some(chosen) = &state.selection.chosen {
+        let selected = Snapshot::from_policy(&chosen.policy, chosen.score.version);
+        for (name, t) in selected.tensors {
+            snap.tensors.insert(format!("{SELECTED}{name}"), t);
+        }
+    }
+    let selection = (!state.selection.candidates.is_empty()).then(|| SelectionRecord {
+        candidates: state.selection.candidates.clone(),
+        chosen: state.selection.chosen.as_ref().map(|c| c.score),
+    });
     let (rng, spare) = state.rng.state();
     let extra = Extra {
         kind: CHECKPOINT_KIND.into(),
@@ -157,6 +184,7 @@ pub fn encode_with(
         rng,
         rng_spare_normal_bits: spare,
         service: counters.cloned(),
+        selection,
     };
     snap.extra = serde_json::to_string(&extra)
         .map_err(|e| CheckpointError::NotCheckpoint(format!("encoding extra: {e}")))?;
@@ -234,7 +262,50 @@ pub fn decode(bytes: &[u8], cfg: &TrainConfig) -> Result<GailState, CheckpointEr
         .ok_or_else(|| CheckpointError::NotCheckpoint("its RNG state is all zero".into()))?;
     state.iteration = extra.iteration;
     state.version = extra.version;
+    if let Some(record) = extra.selection {
+        state.selection = decode_selection(&snap, record, cfg)?;
+    }
     Ok(state)
+}
+
+/// The selection part of a checkpoint: its candidates and the chosen policy (`selected.*`).
+fn decode_selection(
+    snap: &Snapshot,
+    record: SelectionRecord,
+    cfg: &TrainConfig,
+) -> Result<Selection, CheckpointError> {
+    let chosen = match record.chosen {
+        None => None,
+        Some(score) => {
+            if !record.candidates.contains(&score) {
+                return Err(CheckpointError::NotCheckpoint(
+                    "its chosen policy is not one of its selection candidates".into(),
+                ));
+            }
+            let selected = Snapshot {
+                kind: snap.kind.clone(),
+                version: score.version,
+                config: snap.config.clone(),
+                extra: String::new(),
+                tensors: snap
+                    .tensors
+                    .iter()
+                    .filter_map(|(n, t)| Some((n.strip_prefix(SELECTED)?.to_string(), t.clone())))
+                    .collect(),
+            };
+            let policy: Policy<f64> = selected.load_policy()?;
+            if policy.config() != &cfg.model {
+                return Err(CheckpointError::OtherModel(
+                    "its selected policy's model config differs from the run's".into(),
+                ));
+            }
+            Some(Chosen { score, policy })
+        }
+    };
+    Ok(Selection {
+        candidates: record.candidates,
+        chosen,
+    })
 }
 
 /// Whether two checkpoint files hold bit-identical state: the same metadata (version, config,
@@ -512,6 +583,50 @@ mod tests {
             o.v.iter_mut().for_each(|v| *v = 0.5);
         }
         (s, cfg)
+    }
+
+    /// A MA-GAIL state whose selection chose an earlier policy (other weights and global
+    /// memory than the current one): the checkpoint restores the candidates and that policy
+    /// bit for bit; without selection the checkpoint carries no `selected.` tensor.
+    #[test]
+    fn a_checkpoint_carries_the_selection_so_far() {
+        let cfg = TrainConfig::preset("tiny").expect("tiny").for_algo(
+            crate::config::Algo::MaGail,
+            false,
+            false,
+            false,
+        );
+        let mut s = GailState::new(Policy::<f64>::new(&cfg.model), &cfg);
+        let plain = Snapshot::from_bytes(&encode(&s).expect("encode")).expect("snapshot");
+        assert!(!plain.tensors.keys().any(|k| k.starts_with(SELECTED)));
+        assert!(!plain.extra.contains("selection"), "{}", plain.extra);
+        let earlier = s.policy.clone();
+        let score = |iteration: usize, offroad_frames: f64| ValidationScore {
+            iteration,
+            version: iteration as u64 + 1,
+            distance_km: 0.5,
+            offroad_frames,
+            collisions: 0.25,
+        };
+        s.selection.offer(score(0, 2.0), &earlier);
+        let theta: Vec<f64> = s.policy.flat_params().iter().map(|v| v + 0.125).collect();
+        s.policy.set_flat_params(&theta).expect("params");
+        if let Some(g) = s.policy.global_memory_mut() {
+            g.iter_mut().for_each(|v| *v += 1.0);
+        }
+        s.iteration = 2;
+        s.version = 3;
+        assert!(!s.selection.offer(score(2, 3.0), &s.policy.clone()));
+        let r = decode(&encode(&s).expect("encode"), &cfg).expect("decode");
+        assert_eq!(r.selection.candidates, s.selection.candidates);
+        let chosen = r.selection.chosen.as_ref().expect("chosen");
+        assert_eq!(chosen.score, score(0, 2.0));
+        assert_eq!(chosen.policy.flat_params(), earlier.flat_params());
+        assert_eq!(chosen.policy.global_memory(), earlier.global_memory());
+        assert_eq!(r.policy.flat_params(), s.policy.flat_params());
+        assert_ne!(r.policy.global_memory(), chosen.policy.global_memory());
+        let (result, version) = r.result_policy();
+        assert_eq!((result.flat_params(), version), (earlier.flat_params(), 1));
     }
 
     #[test]

@@ -463,6 +463,43 @@ impl EvalActions {
     }
 }
 
+/// Model selection on validation episodes (`[selection]`): every `every` GAIL iterations — and
+/// on the BC start and the last iteration — the policy drives `episodes` validation episodes
+/// (seeds disjoint from the demos', the training rollouts' and the held-out evaluation's), and
+/// the run's result is the candidate with the fewest off-road frames per trajectory there
+/// (ties: the longer distance; then the earlier). Why: GAIL's iterates fluctuate — on 5 quick
+/// seeds 21 of 50 checkpoints at iterations 2–20 left the road for more than 15 frames per
+/// trajectory — so the last iterate is one draw from that sequence (RESULTS.md, session 18).
+/// The training itself is unchanged: selection draws no random number of the run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SelectionConfig {
+    /// Score a candidate every this many iterations; 0 = off (the result is the last iterate).
+    pub every: usize,
+    /// Validation episodes per candidate.
+    pub episodes: usize,
+}
+
+impl Default for SelectionConfig {
+    fn default() -> Self {
+        SelectionConfig {
+            every: 0,
+            episodes: 20,
+        }
+    }
+}
+
+impl SelectionConfig {
+    pub fn is_off(&self) -> bool {
+        self.every == 0
+    }
+
+    /// Whether the policy after `iteration` of `total` iterations is a candidate.
+    pub fn due(&self, iteration: usize, total: usize) -> bool {
+        self.every > 0 && (iteration.is_multiple_of(self.every) || iteration == total)
+    }
+}
+
 /// Everything one training run is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -484,6 +521,12 @@ pub struct TrainConfig {
     /// How every method acts in the held-out evaluation (the same for all, so the comparison
     /// is like for like).
     pub eval_actions: EvalActions,
+    /// Model selection on validation episodes (GAIL methods). Not written when off, so the
+    /// `config.json` of a run without it is unchanged; and absent means off (not the quick
+    /// preset's value, which a container default would give), so such a file reads back as
+    /// written.
+    #[serde(default, skip_serializing_if = "SelectionConfig::is_off")]
+    pub selection: SelectionConfig,
     /// Write a checkpoint every this many GAIL iterations (and at the end).
     pub checkpoint_every: usize,
     /// Checkpoints kept on disk.
@@ -522,6 +565,7 @@ impl TrainConfig {
             learner: LearnerConfig::default(),
             eval_episodes: 20,
             eval_actions: EvalActions::default(),
+            selection: SelectionConfig::default(),
             checkpoint_every: 5,
             keep_checkpoints: 3,
             seed: 0,
@@ -567,11 +611,14 @@ impl TrainConfig {
                 c.bc.batch_episodes = 4;
                 c.gail.fvp_fraction = 0.25;
                 c.gail.value_epochs = 10;
+                // Every other iterate, as in the 5-seed study that chose it (RESULTS.md).
+                c.selection.every = 2;
             }
             "paper" => {
                 c.gail.iterations = 300;
                 c.gail.batch_episodes = 16;
                 c.gail.expert_episodes = 16;
+                c.selection.every = 10;
             }
             _ => return None,
         }
@@ -778,6 +825,12 @@ impl TrainConfig {
         if self.demos_per_style == 0 {
             return Err("demos_per_style must be positive".into());
         }
+        if self.selection.every > 0 && !(1..=1_000).contains(&self.selection.episodes) {
+            return Err(format!(
+                "selection.episodes must be within 1..=1000 when selection.every is set (got {})",
+                self.selection.episodes
+            ));
+        }
         Ok(())
     }
 }
@@ -785,6 +838,42 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A run's `config.json` (and the TOML a preset is merged through) reads back as the
+    /// config written, for every preset: a field left out when it has its "off" value must
+    /// read back as off, not as the quick preset's value.
+    #[test]
+    fn every_preset_reads_back_as_written_from_json_and_toml() {
+        for name in PRESETS {
+            let cfg = TrainConfig::preset(name).expect("preset");
+            let json = serde_json::to_string(&cfg).expect("json");
+            let back: TrainConfig = serde_json::from_str(&json).expect("read json");
+            assert_eq!(back, cfg, "{name} via JSON");
+            let table = toml::Table::try_from(&cfg).expect("toml");
+            let back: TrainConfig = toml::Value::Table(table).try_into().expect("read toml");
+            assert_eq!(back, cfg, "{name} via TOML");
+        }
+        assert!(
+            TrainConfig::preset("tiny")
+                .expect("tiny")
+                .selection
+                .is_off()
+        );
+        assert_eq!(
+            TrainConfig::preset("quick").expect("quick").selection.every,
+            2
+        );
+    }
+
+    #[test]
+    fn selection_episodes_are_checked_when_selection_is_on() {
+        let mut cfg = TrainConfig::preset("quick").expect("quick");
+        cfg.selection.episodes = 0;
+        let err = cfg.validate().expect_err("no episodes");
+        assert!(err.contains("selection.episodes"), "{err}");
+        cfg.selection.every = 0;
+        assert_eq!(cfg.validate(), Ok(()), "off: the episode count is not used");
+    }
 
     #[test]
     fn hidden_features_are_named_by_group_or_feature_and_checked() {

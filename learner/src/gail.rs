@@ -49,6 +49,10 @@ pub struct IterationStats {
     /// Mean expert NLL over the iteration's BC steps (`gail.bc_steps`; absent without them).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bc_nll: Option<f64>,
+    /// The score of the policy this iteration produced on the validation episodes, when it is
+    /// a model-selection candidate (`[selection]`; absent otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation: Option<crate::selection::ValidationScore>,
 }
 
 /// Seeds of the training rollouts of `iteration`: top bit clear, so never an evaluation seed.

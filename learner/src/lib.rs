@@ -23,6 +23,7 @@ pub mod gae;
 pub mod gail;
 pub mod mlp32;
 pub mod rewards;
+pub mod selection;
 pub mod shards32;
 pub mod state;
 pub mod tensorboard;

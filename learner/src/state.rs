@@ -1,8 +1,10 @@
 //! What the adversarial stage trains and carries from one iteration to the next: the policy,
 //! the critic, the value net, InfoGAIL's posterior, their optimisers, the policy version and
-//! the stage's random stream. Checkpoints save exactly this.
+//! the stage's random stream, and what model selection has seen. Checkpoints save exactly
+//! this.
 
 use crate::config::TrainConfig;
+use crate::selection::Selection;
 use magail_model::Rng;
 use magail_model::config::PolicyKind;
 use magail_model::nets::{Critic, Policy, Posterior, ValueNet};
@@ -22,9 +24,21 @@ pub struct GailState {
     pub version: u64,
     pub iteration: usize,
     pub rng: Rng,
+    /// The candidates scored on validation episodes so far and the best one's policy (empty
+    /// without `[selection]`).
+    pub selection: Selection,
 }
 
 impl GailState {
+    /// The policy the run delivers: the one selection chose, or the last iterate without
+    /// selection.
+    pub fn result_policy(&self) -> (&Policy<f64>, u64) {
+        match &self.selection.chosen {
+            Some(c) => (&c.policy, c.score.version),
+            None => (&self.policy, self.version),
+        }
+    }
+
     pub fn new(policy: Policy<f64>, cfg: &TrainConfig) -> GailState {
         let m = policy.config().clone();
         let state_dim = critic_state_dim(&policy);
@@ -52,6 +66,7 @@ impl GailState {
             version: 1,
             iteration: 0,
             rng: Rng::new(cfg.seed ^ 0x6A11),
+            selection: Selection::default(),
         }
     }
 }

@@ -18,6 +18,7 @@ use crate::eval::{
     EvalReport, eval_seeds, evaluate_episodes, expert_frames, score, write_frames_csv,
 };
 use crate::gail::{GailState, IterationStats, gail_update, rollout_options, train_seeds};
+use crate::selection::{Selection, SelectionSummary, ValidationScore, validation_seeds};
 use magail_actor::{Agent, Trajectory, rollout_parallel};
 use magail_model::ModuleExt;
 use magail_model::baselines::FitData;
@@ -86,6 +87,9 @@ pub struct TrainSummary {
     /// written before it was recorded.
     #[serde(default)]
     pub world: String,
+    /// Which iterate model selection chose (`eval` is that policy's); absent without it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection: Option<SelectionSummary>,
     pub seconds: f64,
 }
 
@@ -144,6 +148,15 @@ pub struct Setup {
     pub started: std::time::Instant,
     /// The pre-trained, frozen camera trunk (camera runs only).
     pub trunk: Option<magail_model::trunk::Trunk<f64>>,
+    /// Model selection's validation episodes (GAIL methods with `[selection]` only).
+    pub validation: Option<Validation>,
+}
+
+/// The validation episodes model selection scores candidates on, and the experts' frames there.
+#[derive(Debug)]
+pub struct Validation {
+    pub seeds: Vec<u64>,
+    pub reference: Vec<Vec<magail_sim::FrameInfo>>,
 }
 
 /// Resolves the config for the algorithm, prepares the run directory (config.json,
@@ -229,6 +242,16 @@ pub fn setup(
     let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
     let reference = expert_frames(&cfg.sim.evaluation_world(), &track, &seeds)?;
     let experts = score("experts", &reference, &reference);
+    let validation = if opts.algo.is_gail() && !cfg.selection.is_off() {
+        progress(Progress::Stage(
+            "expert reference on the validation episodes",
+        ));
+        let seeds = validation_seeds(cfg.seed, cfg.selection.episodes);
+        let reference = expert_frames(&cfg.sim.evaluation_world(), &track, &seeds)?;
+        Some(Validation { seeds, reference })
+    } else {
+        None
+    };
     Ok(Setup {
         cfg,
         data,
@@ -238,6 +261,7 @@ pub fn setup(
         experts,
         started,
         trunk,
+        validation,
     })
 }
 
@@ -308,6 +332,7 @@ pub fn finish(
     bc: Option<BcReport>,
     iterations: usize,
     eval: EvalReport,
+    selection: Option<SelectionSummary>,
 ) -> Result<TrainSummary, TrainError> {
     let summary = TrainSummary {
         algo: opts.algo.name().to_string(),
@@ -317,6 +342,7 @@ pub fn finish(
         eval,
         experts: setup.experts.clone(),
         world: magail_sim::scenario::describe(&setup.cfg.sim.evaluation_world()),
+        selection,
         seconds: setup.started.elapsed().as_secs_f64(),
     };
     write_atomic(
@@ -328,20 +354,26 @@ pub fn finish(
 
 /// A run that starts afresh (from BC, continuing no checkpoint) begins a new
 /// `metrics.jsonl`: lines an earlier run left in the directory are moved to
-/// `RUN_DIR/superseded/`, not appended to.
+/// `RUN_DIR/superseded/`, not appended to; so is an earlier run's selected policy.
 fn start_metrics_log_afresh(dir: &Path) -> Result<(), TrainError> {
-    let path = dir.join("metrics.jsonl");
-    if std::fs::metadata(&path).is_ok_and(|m| m.len() > 0) {
-        let to =
-            crate::checkpoint::move_aside(&path, &dir.join("superseded")).map_err(io_err(&path))?;
-        tracing::warn!(
-            "starting afresh: the metrics.jsonl of an earlier run in {} is now {}",
-            dir.display(),
-            to.display()
-        );
+    for name in ["metrics.jsonl", SELECTED_POLICY] {
+        let path = dir.join(name);
+        if std::fs::metadata(&path).is_ok_and(|m| m.len() > 0) {
+            let to = crate::checkpoint::move_aside(&path, &dir.join("superseded"))
+                .map_err(io_err(&path))?;
+            tracing::warn!(
+                "starting afresh: the {name} of an earlier run in {} is now {}",
+                dir.display(),
+                to.display()
+            );
+        }
     }
     Ok(())
 }
+
+/// `RUN_DIR/selected.safetensors`: the policy model selection has chosen so far (a plain
+/// policy snapshot, rewritten whenever the choice changes); `magail eval --run` scores it.
+pub const SELECTED_POLICY: &str = "selected.safetensors";
 
 /// Opens `RUN_DIR/metrics.jsonl` for appending.
 pub fn open_metrics_log(dir: &Path) -> Result<std::fs::File, TrainError> {
@@ -469,6 +501,7 @@ pub fn run(
     let dir = &opts.run_dir;
     let name = variant_name(opts);
     let evaluate = |agent: Agent<'_, f64>| evaluate_on_held_out(&name, agent, &setup);
+    let mut selection = None;
     let (bc, iterations, (eval, episodes)) = match opts.algo {
         Algo::Baseline(spec) => {
             progress(Progress::Stage(spec.fitting));
@@ -500,7 +533,8 @@ pub fn run(
                 }
             };
             progress(Progress::Stage("evaluating"));
-            let evaluated = evaluate(Agent::Policy(&state.policy))?;
+            let evaluated = evaluate(Agent::Policy(state.result_policy().0))?;
+            selection = state.selection.summary(&cfg.selection);
             (bc, state.iteration, evaluated)
         }
     };
@@ -508,7 +542,7 @@ pub fn run(
         &dir.join("eval-frames.csv"),
         write_frames_csv(&episodes).as_bytes(),
     )?;
-    let summary = finish(&setup, opts, bc, iterations, eval)?;
+    let summary = finish(&setup, opts, bc, iterations, eval, selection)?;
     Ok(Outcome::Finished(Box::new(summary)))
 }
 
@@ -558,6 +592,10 @@ fn start_gail(
     if opts.resume
         && let Some((mut state, bc)) = resume(setup, dir)?
     {
+        if setup.validation.is_none() {
+            // Resumed with selection turned off: the result is the last iterate.
+            state.selection = Selection::default();
+        }
         // A resume from the BC start itself starts the adversarial stage now.
         if state.iteration == 0 {
             scale_exploration(&mut state.policy, scale);
@@ -618,7 +656,15 @@ fn iterate(
     let mut log = open_metrics_log(dir)?;
     // The same figures as TensorBoard scalars (`tensorboard --logdir runs/`).
     let mut events = crate::tensorboard::TbWriter::create(dir)?;
-    source.publish(&state, state.iteration >= total)?;
+    // The BC start is the first candidate (scored again after a resume from it: the same
+    // episodes and policy give the same score).
+    if state
+        .selection
+        .wants(&cfg.selection, state.iteration, total)
+    {
+        consider(setup, opts, &mut state)?;
+    }
+    publish(source, &state, total)?;
     while state.iteration < total {
         let n = state.iteration + 1;
         let span = tracing::info_span!("iteration", n, version = state.version);
@@ -633,6 +679,12 @@ fn iterate(
         let rollout_seconds = started.elapsed().as_secs_f64();
         let mut stats = gail_update(&mut state, &setup.data, cfg, &trajs);
         stats.rollout_seconds = rollout_seconds;
+        if state
+            .selection
+            .wants(&cfg.selection, state.iteration, total)
+        {
+            stats.validation = Some(consider(setup, opts, &mut state)?);
+        }
         log_iteration(&mut log, dir, &stats)?;
         events.write_iteration(&stats)?;
         if checkpoint_due(cfg, state.iteration) {
@@ -650,10 +702,74 @@ fn iterate(
                 iterations: state.iteration,
             });
         }
-        source.publish(&state, state.iteration >= total)?;
+        publish(source, &state, total)?;
     }
     source.finished(state.iteration);
     Ok(Iterated::Done(Box::new(state)))
+}
+
+/// Publishes the current policy; after the last iteration, the run's result (the policy
+/// selection chose, which Evaluate requests to the service then score).
+fn publish(
+    source: &mut dyn RolloutSource,
+    state: &GailState,
+    total: usize,
+) -> Result<(), TrainError> {
+    let last = state.iteration >= total;
+    match &state.selection.chosen {
+        Some(chosen) if last && chosen.score.version != state.version => {
+            let mut result = state.clone();
+            result.policy = chosen.policy.clone();
+            result.version = chosen.score.version;
+            source.publish(&result, true)
+        }
+        _ => source.publish(state, last),
+    }
+}
+
+/// Scores the current policy on the validation episodes and offers it to model selection;
+/// a new choice is written to `RUN_DIR/selected.safetensors`.
+fn consider(
+    setup: &Setup,
+    opts: &TrainOptions,
+    state: &mut GailState,
+) -> Result<ValidationScore, TrainError> {
+    let validation = setup.validation.as_ref().ok_or_else(|| {
+        TrainError::Config("model selection has no validation episodes (not a GAIL run)".into())
+    })?;
+    let started = Instant::now();
+    let (report, _) = evaluate_episodes(
+        "validation",
+        Agent::Policy(&state.policy),
+        setup.cfg.eval_actions,
+        &setup.cfg.sim.evaluation_world(),
+        &setup.track,
+        &validation.seeds,
+        &validation.reference,
+    )?;
+    let score = ValidationScore::new(state.iteration, state.version, &report.emergent);
+    let chosen = state.selection.offer(score, &state.policy);
+    if chosen {
+        let path = opts.run_dir.join(SELECTED_POLICY);
+        let bytes = Snapshot::from_policy(&state.policy, state.version)
+            .to_bytes()
+            .map_err(|e| TrainError::Fit {
+                what: "snapshot",
+                why: e.to_string(),
+            })?;
+        write_atomic(&path, &bytes)?;
+    }
+    tracing::info!(
+        "validation after {} iterations: {:.3} km, {:.1} off-road frames, {:.2} collisions per \
+         trajectory ({:.1}s){}",
+        state.iteration,
+        score.distance_km,
+        score.offroad_frames,
+        score.collisions,
+        started.elapsed().as_secs_f64(),
+        if chosen { "; the best so far" } else { "" }
+    );
+    Ok(score)
 }
 
 /// The checkpoint a stopped run leaves behind (every completed iteration is in it).
@@ -696,7 +812,12 @@ pub fn describe_iteration(stats: &IterationStats, of: usize) -> String {
         stats.collisions,
         stats.offroad_frames,
         stats.critic_seconds + stats.policy_seconds + stats.global_refresh_seconds
-    )
+    ) + &stats.validation.map_or(String::new(), |v| {
+        format!(
+            "; validation {:.3} km, {:.1} off-road frames",
+            v.distance_km, v.offroad_frames
+        )
+    })
 }
 
 /// Writes a checkpoint of the whole learner state and keeps the newest `keep`.
@@ -886,15 +1007,21 @@ mod tests {
     #[test]
     fn resume_after_a_crash_continues_exactly() {
         // The camera case also checks that a resumed run re-creates the same frozen trunk.
-        for (algo, obs) in [
-            (Algo::MaGail, crate::config::ObsChoice::Features),
-            (Algo::InfoGail, crate::config::ObsChoice::Features),
-            (Algo::MaGail, crate::config::ObsChoice::Camera),
+        // The selection case also checks that the best-so-far travels with the checkpoint.
+        for (algo, obs, select) in [
+            (Algo::MaGail, crate::config::ObsChoice::Features, false),
+            (Algo::InfoGail, crate::config::ObsChoice::Features, false),
+            (Algo::MaGail, crate::config::ObsChoice::Camera, false),
+            (Algo::MaGail, crate::config::ObsChoice::Features, true),
         ] {
             let base = tempfile::tempdir().expect("tmp");
             let mut cfg = TrainConfig::preset("tiny")
                 .expect("tiny")
                 .with_obs(obs, "tiny");
+            if select {
+                cfg.selection.every = 1;
+                cfg.selection.episodes = 2;
+            }
             cfg.gail.iterations = 3;
             cfg.checkpoint_every = 1;
             cfg.keep_checkpoints = 3;
@@ -934,7 +1061,173 @@ mod tests {
                 resumed.bc.is_some(),
                 "the BC report is carried over from bc.json"
             );
+            assert_eq!(resumed.selection, full.selection);
+            assert_eq!(
+                resumed.selection.map(|s| s.candidates.len()),
+                select.then_some(4),
+                "the BC start and iterations 1-3, each scored once"
+            );
         }
+    }
+
+    /// With `[selection]` the run's result is the candidate the validation episodes rank
+    /// first: `eval.json` scores that policy (`selected.safetensors`, the very weights of its
+    /// iteration's checkpoint), the metrics lines carry each iterate's validation score, and an
+    /// independent evaluation of the chosen policy on the validation seeds reproduces its score.
+    #[test]
+    fn selection_delivers_the_best_validation_candidate() {
+        let mut discriminating = 0;
+        for seed in 0..6 {
+            let base = tempfile::tempdir().expect("tmp");
+            let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+            cfg.seed = seed;
+            cfg.gail.iterations = 4;
+            cfg.checkpoint_every = 1;
+            cfg.keep_checkpoints = 10;
+            cfg.selection.every = 1;
+            cfg.selection.episodes = 3;
+            let o = opts(Algo::MaGail, &base.path().join("run"));
+            let summary = train(cfg.clone(), &o, &mut |_| {}).expect("run");
+            let sel = summary.selection.clone().expect("a selection summary");
+            let iterations: Vec<usize> = sel.candidates.iter().map(|c| c.iteration).collect();
+            assert_eq!(iterations, vec![0, 1, 2, 3, 4]);
+            // The rule, computed independently: fewest off-road frames, then the longest
+            // distance, then the earliest.
+            let best = sel
+                .candidates
+                .iter()
+                .copied()
+                .reduce(|a, b| {
+                    let key = |c: &ValidationScore| (c.offroad_frames, -c.distance_km);
+                    if key(&b) < key(&a) { b } else { a }
+                })
+                .expect("candidates");
+            assert_eq!(sel.chosen, best);
+            let log = std::fs::read_to_string(o.run_dir.join("metrics.jsonl")).expect("log");
+            let logged: Vec<ValidationScore> = log
+                .lines()
+                .map(|l| {
+                    let v: IterationStats = serde_json::from_str(l).expect("line");
+                    v.validation.expect("a validation score on every line")
+                })
+                .collect();
+            assert_eq!(logged, sel.candidates[1..]);
+
+            let bytes = std::fs::read(o.run_dir.join(SELECTED_POLICY)).expect("selected policy");
+            let snap = Snapshot::from_bytes(&bytes).expect("snapshot");
+            assert_eq!(snap.version, best.version);
+            let chosen: Policy<f64> = snap.load_policy().expect("policy");
+            let ckpt = std::fs::read(crate::checkpoint::checkpoint_path(
+                &o.run_dir,
+                best.iteration,
+            ))
+            .expect("the chosen iteration's checkpoint");
+            let at_iteration: Policy<f64> = Snapshot::from_bytes(&ckpt)
+                .expect("snapshot")
+                .load_policy()
+                .expect("policy");
+            assert_eq!(chosen.flat_params(), at_iteration.flat_params());
+            assert_eq!(chosen.global_memory(), at_iteration.global_memory());
+
+            let resolved = cfg.for_algo(Algo::MaGail, false, false, false);
+            let world = resolved.sim.evaluation_world();
+            let track = Arc::new(resolved.sim.build_tracks().expect("track"));
+            let score_on = |seeds: &[u64]| {
+                let reference = expert_frames(&world, &track, seeds).expect("experts");
+                evaluate_episodes(
+                    "check",
+                    Agent::Policy(&chosen),
+                    resolved.eval_actions,
+                    &world,
+                    &track,
+                    seeds,
+                    &reference,
+                )
+                .expect("eval")
+                .0
+            };
+            let held_out = score_on(&eval_seeds(seed, resolved.eval_episodes));
+            assert_eq!(
+                serde_json::to_value(held_out.emergent).expect("json"),
+                serde_json::to_value(summary.eval.emergent).expect("json")
+            );
+            assert_eq!(
+                serde_json::to_value(&held_out.kl).expect("json"),
+                serde_json::to_value(&summary.eval.kl).expect("json")
+            );
+            let validation = score_on(&validation_seeds(seed, 3));
+            assert_eq!(
+                ValidationScore::new(best.iteration, best.version, &validation.emergent),
+                best
+            );
+            if best.iteration != 4 {
+                discriminating += 1;
+            }
+        }
+        // Otherwise every check above would hold for a run that ignored the choice.
+        assert!(
+            discriminating > 0,
+            "no seed chose an iterate before the last"
+        );
+    }
+
+    /// In-process actors that remember what was published to them.
+    #[derive(Default)]
+    struct Recording {
+        published: Vec<(u64, Vec<f64>, bool)>,
+    }
+
+    impl RolloutSource for Recording {
+        fn publish(&mut self, state: &GailState, last: bool) -> Result<(), TrainError> {
+            let entry = (state.version, state.policy.flat_params(), last);
+            self.published.push(entry);
+            Ok(())
+        }
+        fn collect(
+            &mut self,
+            state: &GailState,
+            setup: &Setup,
+        ) -> Result<Option<Vec<Trajectory>>, TrainError> {
+            InProcessActors.collect(state, setup)
+        }
+        fn stop_requested(&self) -> bool {
+            false
+        }
+        fn finished(&mut self, _: usize) {}
+    }
+
+    /// The loop publishes every iterate to the actors and, once training is over, the run's
+    /// result: the chosen policy (the one the service's Evaluate requests then score).
+    #[test]
+    fn the_last_publication_is_the_chosen_policy() {
+        for seed in 0..6 {
+            let base = tempfile::tempdir().expect("tmp");
+            let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+            cfg.seed = seed;
+            cfg.gail.iterations = 4;
+            cfg.selection.every = 1;
+            cfg.selection.episodes = 3;
+            let o = opts(Algo::MaGail, &base.path().join("run"));
+            let mut source = Recording::default();
+            let Outcome::Finished(summary) = run(cfg, &o, &mut source, &mut |_| {}).expect("run")
+            else {
+                panic!("the run was not stopped");
+            };
+            let chosen = summary.selection.expect("selection").chosen;
+            let versions: Vec<(u64, bool)> =
+                source.published.iter().map(|(v, _, l)| (*v, *l)).collect();
+            let mut expected: Vec<(u64, bool)> = (1..=4).map(|v| (v, false)).collect();
+            expected.push((chosen.version, true));
+            assert_eq!(versions, expected, "seed {seed}");
+            // The chosen iterate was published before as the policy of its version.
+            let (_, first, _) = &source.published[chosen.version as usize - 1];
+            let (_, last, _) = &source.published[4];
+            assert_eq!(first, last);
+            if chosen.iteration != 4 {
+                return;
+            }
+        }
+        panic!("no seed chose an iterate before the last");
     }
 
     /// A crash after BC but before the first periodic checkpoint: the BC-pretrained policy
