@@ -597,4 +597,34 @@ fn a_multi_seed_report_aggregates_each_seed_and_is_resumable() {
     let t = text(&again);
     assert!(again.status.success(), "{t}");
     assert!(t.contains("0 trained now, 2 reused"), "{t}");
+    assert!(!md.contains("chosen on validation episodes"), "{md}");
+
+    // With model selection, the report names the iterate each seed's result is.
+    std::fs::write(
+        dir.path().join("sel.toml"),
+        "[selection]\nevery = 1\nepisodes = 2\n",
+    )
+    .expect("toml");
+    let mut args = args.to_vec();
+    args.extend(["--config", "sel.toml"]);
+    let at = args.iter().position(|a| *a == "r").expect("out");
+    args[at] = "s";
+    let out = magail(&args, dir.path());
+    assert!(out.status.success(), "{}", text(&out));
+    let s = dir.path().join("s");
+    let md = std::fs::read_to_string(s.join("report.md")).expect("report.md");
+    let chosen: Vec<String> = ["1", "2"]
+        .iter()
+        .map(|seed| {
+            let eval =
+                std::fs::read(s.join(format!("seed-{seed}/ma-gail/eval.json"))).expect("eval.json");
+            let v: serde_json::Value = serde_json::from_slice(&eval).expect("json");
+            format!("seed {seed}: {}", v["selection"]["chosen"]["iteration"])
+        })
+        .collect();
+    let line = format!("- MA-GAIL (features): {}", chosen.join(", "));
+    assert!(
+        md.contains("chosen on validation episodes") && md.contains(&line),
+        "{line}\n{md}"
+    );
 }

@@ -248,7 +248,44 @@ pub fn write_multi_seed(
     }
     md.push_str("![one dot per seed](figures/seeds.png)\n\n## What holds over seeds\n\n");
     md.push_str(&claims(&kl, &emergent));
+    md.push_str(&chosen_iterates(per_seed));
     write("report.md", &md)
+}
+
+/// Which iterate model selection chose for each GAIL method on each seed (`[selection]`);
+/// empty when no run used it.
+pub fn chosen_iterates(per_seed: &[SeedReport]) -> String {
+    let mut by_method: Vec<(&str, Vec<String>)> = Vec::new();
+    for (seed, results, _) in per_seed {
+        for r in results {
+            let Some(sel) = &r.summary.selection else {
+                continue;
+            };
+            let entry = format!("seed {seed}: {}", sel.chosen.iteration);
+            match by_method.iter_mut().find(|(l, _)| *l == r.method.label) {
+                Some((_, v)) => v.push(entry),
+                None => by_method.push((r.method.label, vec![entry])),
+            }
+        }
+    }
+    let mut s = String::new();
+    if by_method.is_empty() {
+        return s;
+    }
+    let iterations = per_seed
+        .iter()
+        .flat_map(|p| &p.1)
+        .find(|r| r.summary.selection.is_some())
+        .map_or(0, |r| r.summary.iterations);
+    let _ = writeln!(
+        s,
+        "\nThe iterate each GAIL method's result is (of {iterations}; 0 = its BC start), chosen \
+         on validation episodes — never the held-out ones above:\n"
+    );
+    for (label, entries) in by_method {
+        let _ = writeln!(s, "- {label}: {}", entries.join(", "));
+    }
+    s
 }
 
 /// Row index of `label`.
