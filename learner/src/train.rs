@@ -596,6 +596,9 @@ fn start_gail(
             // Resumed with selection turned off: the result is the last iterate.
             state.selection = Selection::default();
         }
+        // The file follows the checkpoint resumed from, not whatever a later, lost
+        // iteration (or an earlier run with selection on) left there.
+        sync_selected_policy(dir, &state)?;
         // A resume from the BC start itself starts the adversarial stage now.
         if state.iteration == 0 {
             scale_exploration(&mut state.policy, scale);
@@ -727,6 +730,41 @@ fn publish(
     }
 }
 
+/// Makes `RUN_DIR/selected.safetensors` hold the policy `state`'s selection chose; without
+/// one, a file there is moved to `RUN_DIR/superseded/` (so `magail eval --run` never scores a
+/// choice this run does not hold).
+fn sync_selected_policy(dir: &Path, state: &GailState) -> Result<(), TrainError> {
+    let path = dir.join(SELECTED_POLICY);
+    match &state.selection.chosen {
+        Some(chosen) => write_selected_policy(&path, &chosen.policy, chosen.score.version),
+        None if path.exists() => {
+            let to = crate::checkpoint::move_aside(&path, &dir.join("superseded"))
+                .map_err(io_err(&path))?;
+            tracing::warn!(
+                "this run holds no selected policy: {} is now {}",
+                path.display(),
+                to.display()
+            );
+            Ok(())
+        }
+        None => Ok(()),
+    }
+}
+
+fn write_selected_policy(
+    path: &Path,
+    policy: &Policy<f64>,
+    version: u64,
+) -> Result<(), TrainError> {
+    let bytes = Snapshot::from_policy(policy, version)
+        .to_bytes()
+        .map_err(|e| TrainError::Fit {
+            what: "snapshot",
+            why: e.to_string(),
+        })?;
+    write_atomic(path, &bytes)
+}
+
 /// Scores the current policy on the validation episodes and offers it to model selection;
 /// a new choice is written to `RUN_DIR/selected.safetensors`.
 fn consider(
@@ -751,13 +789,7 @@ fn consider(
     let chosen = state.selection.offer(score, &state.policy);
     if chosen {
         let path = opts.run_dir.join(SELECTED_POLICY);
-        let bytes = Snapshot::from_policy(&state.policy, state.version)
-            .to_bytes()
-            .map_err(|e| TrainError::Fit {
-                what: "snapshot",
-                why: e.to_string(),
-            })?;
-        write_atomic(&path, &bytes)?;
+        write_selected_policy(&path, &state.policy, state.version)?;
     }
     tracing::info!(
         "validation after {} iterations: {:.3} km, {:.1} off-road frames, {:.2} collisions per \
@@ -1027,6 +1059,13 @@ mod tests {
             cfg.keep_checkpoints = 3;
             let o = opts(algo, &base.path().join("run"));
             let full = train(cfg.clone(), &o, &mut |_| {}).expect("full run");
+            let selected = o.run_dir.join(SELECTED_POLICY);
+            let full_selected = std::fs::read(&selected).ok();
+            assert_eq!(full_selected.is_some(), select);
+            if select {
+                // What a lost later iteration might have left: another policy.
+                std::fs::write(&selected, b"not the checkpoint's choice").expect("write");
+            }
             let ck = o.run_dir.join("checkpoints");
             let final_bytes = std::fs::read(ck.join("ckpt-000003.safetensors")).expect("ckpt 3");
             let full_log = std::fs::read_to_string(o.run_dir.join("metrics.jsonl")).expect("log");
@@ -1067,6 +1106,17 @@ mod tests {
                 select.then_some(4),
                 "the BC start and iterations 1-3, each scored once"
             );
+            assert_eq!(std::fs::read(&selected).ok(), full_selected);
+            if select {
+                // Resumed with selection off, the run's result is its last iterate, and the
+                // earlier choice is moved aside, so `magail eval --run` scores that iterate.
+                let mut off = cfg.clone();
+                off.selection.every = 0;
+                let last = train(off, &r, &mut |_| {}).expect("resumed without selection");
+                assert!(last.selection.is_none());
+                assert!(!selected.exists());
+                assert!(o.run_dir.join("superseded").join(SELECTED_POLICY).exists());
+            }
         }
     }
 
