@@ -468,9 +468,9 @@ impl EvalActions {
 /// (seeds disjoint from the demos', the training rollouts' and the held-out evaluation's), and
 /// the run's result is the candidate with the fewest off-road frames per trajectory there
 /// (ties: the longer distance; then the earlier). Why: GAIL's iterates fluctuate — on 5 quick
-/// seeds 21 of 50 checkpoints at iterations 2–20 left the road for more than 15 frames per
-/// trajectory — so the last iterate is one draw from that sequence (RESULTS.md, session 18).
-/// The training itself is unchanged: selection draws no random number of the run.
+/// seeds 21 of 50 MA-GAIL checkpoints at iterations 2–20 left the road for more than 15 frames
+/// per trajectory — so the last iterate is one draw from that sequence (RESULTS.md, sessions
+/// 18–19). The training itself is unchanged: selection draws no random number of the run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SelectionConfig {
@@ -478,6 +478,10 @@ pub struct SelectionConfig {
     pub every: usize,
     /// Validation episodes per candidate.
     pub episodes: usize,
+    /// Whether this run selects at all. Unset, each method takes its own default
+    /// ([`SelectionConfig::default_for`], applied by [`TrainConfig::for_algo`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub enabled: Option<bool>,
 }
 
 impl Default for SelectionConfig {
@@ -485,18 +489,32 @@ impl Default for SelectionConfig {
         SelectionConfig {
             every: 0,
             episodes: 20,
+            enabled: None,
         }
     }
 }
 
 impl SelectionConfig {
+    /// Each GAIL method's default, by 5 seeds each at quick (RESULTS.md, session 19): on for
+    /// MA-GAIL and InfoGAIL (off-road frames per trajectory, mean over seeds, of the chosen
+    /// against the last iterate: 3.0 against 4.5 and 1.6 against 7.5), off for GAIL-GRU (15.2
+    /// against 5.7: its validation and held-out scores of one checkpoint disagree too often).
+    pub fn default_for(algo: Algo) -> bool {
+        algo != Algo::GailGru
+    }
+
     pub fn is_off(&self) -> bool {
-        self.every == 0
+        self.every == 0 || self.enabled == Some(false)
+    }
+
+    /// Nothing set: not written into `config.json`.
+    pub fn is_unset(&self) -> bool {
+        self.every == 0 && self.enabled.is_none()
     }
 
     /// Whether the policy after `iteration` of `total` iterations is a candidate.
     pub fn due(&self, iteration: usize, total: usize) -> bool {
-        self.every > 0 && (iteration.is_multiple_of(self.every) || iteration == total)
+        !self.is_off() && (iteration.is_multiple_of(self.every) || iteration == total)
     }
 }
 
@@ -525,7 +543,7 @@ pub struct TrainConfig {
     /// `config.json` of a run without it is unchanged; and absent means off (not the quick
     /// preset's value, which a container default would give), so such a file reads back as
     /// written.
-    #[serde(default, skip_serializing_if = "SelectionConfig::is_off")]
+    #[serde(default, skip_serializing_if = "SelectionConfig::is_unset")]
     pub selection: SelectionConfig,
     /// Write a checkpoint every this many GAIL iterations (and at the end).
     pub checkpoint_every: usize,
@@ -672,6 +690,11 @@ impl TrainConfig {
         let (steps, lr) = GailConfig::bc_defaults(algo);
         self.gail.bc_steps.get_or_insert(steps);
         self.gail.bc_lr.get_or_insert(lr);
+        if algo.is_gail() && self.selection.every > 0 {
+            self.selection
+                .enabled
+                .get_or_insert(SelectionConfig::default_for(algo));
+        }
         self.model.use_local = !no_local;
         self.model.use_global = !no_global;
         if let (Some(cam), Some(_)) = (&self.camera, algo.policy_kind()) {
@@ -825,7 +848,7 @@ impl TrainConfig {
         if self.demos_per_style == 0 {
             return Err("demos_per_style must be positive".into());
         }
-        if self.selection.every > 0 && !(1..=1_000).contains(&self.selection.episodes) {
+        if !self.selection.is_off() && !(1..=1_000).contains(&self.selection.episodes) {
             return Err(format!(
                 "selection.episodes must be within 1..=1000 when selection.every is set (got {})",
                 self.selection.episodes
@@ -863,6 +886,35 @@ mod tests {
             TrainConfig::preset("quick").expect("quick").selection.every,
             2
         );
+    }
+
+    #[test]
+    fn selection_defaults_per_method_and_an_explicit_setting_wins() {
+        let quick = TrainConfig::preset("quick").expect("quick");
+        let on = |cfg: &TrainConfig, algo| {
+            !cfg.clone()
+                .for_algo(algo, false, false, false)
+                .selection
+                .is_off()
+        };
+        assert!(on(&quick, Algo::MaGail) && on(&quick, Algo::InfoGail));
+        assert!(!on(&quick, Algo::GailGru));
+        let mut forced = quick.clone();
+        forced.selection.enabled = Some(true);
+        assert!(on(&forced, Algo::GailGru));
+        forced.selection.enabled = Some(false);
+        assert!(!on(&forced, Algo::MaGail));
+        let tiny = TrainConfig::preset("tiny").expect("tiny");
+        assert!(
+            !on(&tiny, Algo::MaGail),
+            "every = 0 is off whatever the method"
+        );
+        // Resolved, the choice is written, so the run's config.json says what it did.
+        let gru = quick.for_algo(Algo::GailGru, false, false, false);
+        let json = serde_json::to_string(&gru).expect("json");
+        let back: TrainConfig = serde_json::from_str(&json).expect("read");
+        assert_eq!(back.selection, gru.selection);
+        assert_eq!(back.selection.enabled, Some(false));
     }
 
     #[test]

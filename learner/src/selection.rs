@@ -156,14 +156,21 @@ mod tests {
         let cfg = SelectionConfig {
             every: 3,
             episodes: 2,
+            enabled: None,
         };
         let due: Vec<usize> = (0..=7).filter(|&n| cfg.due(n, 7)).collect();
         assert_eq!(due, vec![0, 3, 6, 7]);
         let off = SelectionConfig {
             every: 0,
             episodes: 2,
+            enabled: None,
         };
         assert!((0..=7).all(|n| !off.due(n, 7)));
+        let disabled = SelectionConfig {
+            enabled: Some(false),
+            ..cfg.clone()
+        };
+        assert!((0..=7).all(|n| !disabled.due(n, 7)));
         let policy = Policy::<f64>::new(&magail_model::config::ModelConfig::tiny());
         let mut sel = Selection::default();
         assert!(sel.wants(&cfg, 3, 7));
