@@ -476,7 +476,7 @@ impl EvalActions {
 pub struct SelectionConfig {
     /// Score a candidate every this many iterations; 0 = off (the result is the last iterate).
     pub every: usize,
-    /// Validation episodes per candidate.
+    /// Validation episodes per candidate (≈ 1 s each at quick on 2 cores).
     pub episodes: usize,
     /// Whether this run selects at all. Unset, each method takes its own default
     /// ([`SelectionConfig::default_for`], applied by [`TrainConfig::for_algo`]).
@@ -488,7 +488,10 @@ impl Default for SelectionConfig {
     fn default() -> Self {
         SelectionConfig {
             every: 0,
-            episodes: 20,
+            // 40, not 20: the minimum of 11 noisy 20-episode scores chose an iterate above 15
+            // off-road frames on 2 of 15 seeds; on the 10 seeds scored both ways, 40 episodes
+            // chose none above 2.2 (RESULTS.md, session 19).
+            episodes: 40,
             enabled: None,
         }
     }
