@@ -273,7 +273,7 @@ pub fn pretrain(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(Policy<f64>, BcReport), TrainError> {
     let (cfg, data) = (&setup.cfg, &setup.data);
-    start_metrics_log_afresh(run_dir)?;
+    set_aside_an_earlier_runs_outputs(run_dir)?;
     let mut policy = Policy::<f64>::new(&cfg.model);
     if let Some(t) = &setup.trunk {
         policy.set_trunk(t.clone());
@@ -355,7 +355,7 @@ pub fn finish(
 /// A run that starts afresh (from BC, continuing no checkpoint) begins a new
 /// `metrics.jsonl`: lines an earlier run left in the directory are moved to
 /// `RUN_DIR/superseded/`, not appended to; so is an earlier run's selected policy.
-fn start_metrics_log_afresh(dir: &Path) -> Result<(), TrainError> {
+fn set_aside_an_earlier_runs_outputs(dir: &Path) -> Result<(), TrainError> {
     for name in ["metrics.jsonl", SELECTED_POLICY] {
         let path = dir.join(name);
         if std::fs::metadata(&path).is_ok_and(|m| m.len() > 0) {
@@ -549,14 +549,19 @@ pub fn run(
 /// The result of a method without GAIL iterations (SG, MR, BC) as `checkpoints/ckpt-000000`:
 /// the snapshot `magail eval --run` loads.
 fn save_snapshot(dir: &Path, snap: &Snapshot) -> Result<(), TrainError> {
+    write_snapshot(
+        &dir.join("checkpoints").join("ckpt-000000.safetensors"),
+        snap,
+    )
+}
+
+/// Writes `snap` to `path` atomically (a reader sees the old file or the new, never half).
+fn write_snapshot(path: &Path, snap: &Snapshot) -> Result<(), TrainError> {
     let bytes = snap.to_bytes().map_err(|e| TrainError::Fit {
         what: "snapshot",
         why: e.to_string(),
     })?;
-    write_atomic(
-        &dir.join("checkpoints").join("ckpt-000000.safetensors"),
-        &bytes,
-    )
+    write_atomic(path, &bytes)
 }
 
 /// The held-out evaluation of `agent` on the run's seeds, against the experts' frames there.
@@ -756,13 +761,7 @@ fn write_selected_policy(
     policy: &Policy<f64>,
     version: u64,
 ) -> Result<(), TrainError> {
-    let bytes = Snapshot::from_policy(policy, version)
-        .to_bytes()
-        .map_err(|e| TrainError::Fit {
-            what: "snapshot",
-            why: e.to_string(),
-        })?;
-    write_atomic(path, &bytes)
+    write_snapshot(path, &Snapshot::from_policy(policy, version))
 }
 
 /// Scores the current policy on the validation episodes and offers it to model selection;
