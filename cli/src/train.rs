@@ -111,14 +111,15 @@ pub fn print_summary(s: &TrainSummary) {
         let c = &sel.chosen;
         println!(
             "  the policy after iteration {} of {} (version {}), chosen on {} validation episodes \
-             from {} candidates: {:.3} km, {:.1} off-road frames there",
+             from {} candidates: {:.3} km, {:.1} off-road frames there (distance floor {:.3} km)",
             c.iteration,
             s.iterations,
             c.version,
             sel.episodes,
             sel.candidates.len(),
             c.distance_km,
-            c.offroad_frames
+            c.offroad_frames,
+            sel.min_distance_km
         );
     }
     println!(

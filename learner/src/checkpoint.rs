@@ -608,7 +608,7 @@ mod tests {
             offroad_frames,
             collisions: 0.25,
         };
-        s.selection.offer(score(0, 2.0), &earlier);
+        s.selection.offer(score(0, 2.0), &earlier, 0.0);
         let theta: Vec<f64> = s.policy.flat_params().iter().map(|v| v + 0.125).collect();
         s.policy.set_flat_params(&theta).expect("params");
         if let Some(g) = s.policy.global_memory_mut() {
@@ -616,7 +616,7 @@ mod tests {
         }
         s.iteration = 2;
         s.version = 3;
-        assert!(!s.selection.offer(score(2, 3.0), &s.policy.clone()));
+        assert!(!s.selection.offer(score(2, 3.0), &s.policy.clone(), 0.0));
         let r = decode(&encode(&s).expect("encode"), &cfg).expect("decode");
         assert_eq!(r.selection.candidates, s.selection.candidates);
         let chosen = r.selection.chosen.as_ref().expect("chosen");

@@ -466,8 +466,9 @@ impl EvalActions {
 /// Model selection on validation episodes (`[selection]`): every `every` GAIL iterations — and
 /// on the BC start and the last iteration — the policy drives `episodes` validation episodes
 /// (seeds disjoint from the demos', the training rollouts' and the held-out evaluation's), and
-/// the run's result is the candidate with the fewest off-road frames per trajectory there
-/// (ties: the longer distance; then the earlier). Why: GAIL's iterates fluctuate — on 5 quick
+/// the run's result is the candidate with the fewest off-road frames per trajectory there of
+/// those that drive at least `min_distance` of the experts' distance (ties: the longer
+/// distance; then the earlier; if none drives that far, the longest). Why: GAIL's iterates fluctuate — on 5 quick
 /// seeds 21 of 50 MA-GAIL checkpoints at iterations 2–20 left the road for more than 15 frames
 /// per trajectory — so the last iterate is one draw from that sequence (RESULTS.md, sessions
 /// 18–19). The training itself is unchanged: selection draws no random number of the run.
@@ -482,6 +483,10 @@ pub struct SelectionConfig {
     /// ([`SelectionConfig::default_for`], applied by [`TrainConfig::for_algo`]).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub enabled: Option<bool>,
+    /// The distance floor, as a fraction of the experts' mean distance on the same validation
+    /// episodes: a candidate that drives less is chosen only when none drives that far (then
+    /// the longest). 0 = no floor (the fewest off-road frames whatever the distance).
+    pub min_distance: f64,
 }
 
 impl Default for SelectionConfig {
@@ -493,6 +498,11 @@ impl Default for SelectionConfig {
             // chose none above 2.2 (RESULTS.md, session 19).
             episodes: 40,
             enabled: None,
+            // Without a floor the fewest off-road frames chose iterates that crawl (0.61 and
+            // 0.69 km of the experts' 1.01) on 2 of 17 seeds; with 0.85 no seed's choice drove
+            // below 85 % of the experts, at ≤ 5 off-road frames per trajectory over seeds
+            // (RESULTS.md, session 20).
+            min_distance: 0.85,
         }
     }
 }
@@ -851,6 +861,12 @@ impl TrainConfig {
         if self.demos_per_style == 0 {
             return Err("demos_per_style must be positive".into());
         }
+        if !(0.0..=1.5).contains(&self.selection.min_distance) {
+            return Err(format!(
+                "selection.min_distance must be a fraction of the experts' distance within 0..=1.5 (got {})",
+                self.selection.min_distance
+            ));
+        }
         if !self.selection.is_off() && !(1..=1_000).contains(&self.selection.episodes) {
             return Err(format!(
                 "selection.episodes must be within 1..=1000 when selection.every is set (got {})",
@@ -928,6 +944,15 @@ mod tests {
         assert!(err.contains("selection.episodes"), "{err}");
         cfg.selection.every = 0;
         assert_eq!(cfg.validate(), Ok(()), "off: the episode count is not used");
+        let mut cfg = TrainConfig::preset("quick").expect("quick");
+        assert_eq!(cfg.selection.min_distance, 0.85);
+        for bad in [-0.1, f64::NAN, 2.0] {
+            cfg.selection.min_distance = bad;
+            let err = cfg.validate().expect_err("a bad floor");
+            assert!(err.contains("selection.min_distance"), "{bad}: {err}");
+        }
+        cfg.selection.min_distance = 0.0;
+        assert_eq!(cfg.validate(), Ok(()), "0 = no floor");
     }
 
     #[test]

@@ -43,9 +43,18 @@ impl ValidationScore {
         }
     }
 
-    /// The selection rule: fewer off-road frames, then the longer distance. Equal scores
-    /// keep the earlier candidate (a strict order, so the choice never depends on ties).
-    pub fn beats(&self, other: &ValidationScore) -> bool {
+    /// The selection rule, with `floor_km` the distance floor (0 = none): a candidate that
+    /// reaches the floor beats one that does not; of two that do, fewer off-road frames win,
+    /// then the longer distance; of two that do not, the longer distance. Equal scores keep the
+    /// earlier candidate (a strict order, so the choice never depends on ties).
+    pub fn beats(&self, other: &ValidationScore, floor_km: f64) -> bool {
+        let (mine, theirs) = (self.distance_km >= floor_km, other.distance_km >= floor_km);
+        if mine != theirs {
+            return mine;
+        }
+        if !mine {
+            return self.distance_km > other.distance_km;
+        }
         self.offroad_frames < other.offroad_frames
             || (self.offroad_frames == other.offroad_frames && self.distance_km > other.distance_km)
     }
@@ -60,6 +69,12 @@ pub struct Selection {
     pub chosen: Option<Chosen>,
 }
 
+/// The distance floor in km: `min_distance` × the experts' mean distance on the validation
+/// episodes (a fraction of what is drivable there, so one setting serves every world).
+pub fn distance_floor_km(cfg: &SelectionConfig, experts_km: f64) -> f64 {
+    cfg.min_distance * experts_km
+}
+
 /// The best candidate so far.
 #[derive(Clone, Debug)]
 pub struct Chosen {
@@ -68,10 +83,14 @@ pub struct Chosen {
 }
 
 impl Selection {
-    /// Records a candidate; returns whether it is the new choice.
-    pub fn offer(&mut self, score: ValidationScore, policy: &Policy<f64>) -> bool {
+    /// Records a candidate; returns whether it is the new choice under the distance floor
+    /// `floor_km` ([`distance_floor_km`]; the same for every candidate of a run).
+    pub fn offer(&mut self, score: ValidationScore, policy: &Policy<f64>, floor_km: f64) -> bool {
         self.candidates.push(score);
-        let better = self.chosen.as_ref().is_none_or(|c| score.beats(&c.score));
+        let better = self
+            .chosen
+            .as_ref()
+            .is_none_or(|c| score.beats(&c.score, floor_km));
         if better {
             self.chosen = Some(Chosen {
                 score,
@@ -91,11 +110,12 @@ impl Selection {
     }
 
     /// The summary `eval.json` carries.
-    pub fn summary(&self, cfg: &SelectionConfig) -> Option<SelectionSummary> {
+    pub fn summary(&self, cfg: &SelectionConfig, floor_km: f64) -> Option<SelectionSummary> {
         let chosen = self.chosen.as_ref()?;
         Some(SelectionSummary {
             every: cfg.every,
             episodes: cfg.episodes,
+            min_distance_km: floor_km,
             chosen: chosen.score,
             candidates: self.candidates.clone(),
         })
@@ -107,6 +127,10 @@ impl Selection {
 pub struct SelectionSummary {
     pub every: usize,
     pub episodes: usize,
+    /// The distance floor the choice was made under (km per validation trajectory; absent in
+    /// runs before the floor existed, which chose without one).
+    #[serde(default)]
+    pub min_distance_km: f64,
     pub chosen: ValidationScore,
     pub candidates: Vec<ValidationScore>,
 }
@@ -129,26 +153,67 @@ mod tests {
     fn fewer_off_road_frames_win_then_the_longer_distance_then_the_earlier() {
         let policy = Policy::<f64>::new(&magail_model::config::ModelConfig::tiny());
         let mut sel = Selection::default();
-        assert!(sel.offer(score(0, 5.0, 0.9), &policy));
+        assert!(sel.offer(score(0, 5.0, 0.9), &policy, 0.0));
         assert!(
-            !sel.offer(score(2, 6.0, 1.0), &policy),
+            !sel.offer(score(2, 6.0, 1.0), &policy, 0.0),
             "more off-road frames lose"
         );
         assert!(
-            sel.offer(score(4, 1.0, 0.5), &policy),
+            sel.offer(score(4, 1.0, 0.5), &policy, 0.0),
             "fewer off-road frames win"
         );
         assert!(
-            !sel.offer(score(6, 1.0, 0.4), &policy),
+            !sel.offer(score(6, 1.0, 0.4), &policy, 0.0),
             "a tie goes to the longer distance"
         );
-        assert!(sel.offer(score(8, 1.0, 0.6), &policy));
+        assert!(sel.offer(score(8, 1.0, 0.6), &policy, 0.0));
         assert!(
-            !sel.offer(score(10, 1.0, 0.6), &policy),
+            !sel.offer(score(10, 1.0, 0.6), &policy, 0.0),
             "an exact tie keeps the earlier"
         );
         assert_eq!(sel.chosen.as_ref().map(|c| c.score.iteration), Some(8));
         assert_eq!(sel.candidates.len(), 6);
+    }
+
+    /// With a distance floor, a candidate that crawls loses to one that drives far enough
+    /// whatever their off-road frames; below the floor the longer distance wins; at or above
+    /// it the rule without a floor applies.
+    #[test]
+    fn below_the_distance_floor_only_the_distance_counts() {
+        let policy = Policy::<f64>::new(&magail_model::config::ModelConfig::tiny());
+        let floor = 0.85;
+        let mut sel = Selection::default();
+        assert!(sel.offer(score(0, 0.0, 0.6), &policy, floor));
+        assert!(
+            sel.offer(score(2, 0.0, 0.7), &policy, floor),
+            "below the floor the longer distance wins"
+        );
+        assert!(
+            !sel.offer(score(4, 9.0, 0.65), &policy, floor),
+            "below the floor a shorter distance loses"
+        );
+        assert!(
+            sel.offer(score(6, 12.0, 0.85), &policy, floor),
+            "reaching the floor beats crawling clean"
+        );
+        assert!(
+            !sel.offer(score(8, 0.0, 0.84), &policy, floor),
+            "and crawling clean never takes it back"
+        );
+        assert!(
+            sel.offer(score(10, 3.0, 0.9), &policy, floor),
+            "above the floor fewer off-road frames win"
+        );
+        assert!(!sel.offer(score(12, 3.0, 0.88), &policy, floor));
+        assert_eq!(sel.chosen.as_ref().map(|c| c.score.iteration), Some(10));
+        // The floor is a fraction of the experts' distance; 0 is the rule without one.
+        let cfg = SelectionConfig::default();
+        assert_eq!(distance_floor_km(&cfg, 1.0), cfg.min_distance);
+        let none = SelectionConfig {
+            min_distance: 0.0,
+            ..cfg
+        };
+        assert_eq!(distance_floor_km(&none, 1.0), 0.0);
     }
 
     #[test]
@@ -157,6 +222,7 @@ mod tests {
             every: 3,
             episodes: 2,
             enabled: None,
+            ..SelectionConfig::default()
         };
         let due: Vec<usize> = (0..=7).filter(|&n| cfg.due(n, 7)).collect();
         assert_eq!(due, vec![0, 3, 6, 7]);
@@ -164,6 +230,7 @@ mod tests {
             every: 0,
             episodes: 2,
             enabled: None,
+            ..SelectionConfig::default()
         };
         assert!((0..=7).all(|n| !off.due(n, 7)));
         let disabled = SelectionConfig {
@@ -174,7 +241,7 @@ mod tests {
         let policy = Policy::<f64>::new(&magail_model::config::ModelConfig::tiny());
         let mut sel = Selection::default();
         assert!(sel.wants(&cfg, 3, 7));
-        sel.offer(score(3, 1.0, 1.0), &policy);
+        sel.offer(score(3, 1.0, 1.0), &policy, 0.0);
         assert!(
             !sel.wants(&cfg, 3, 7),
             "a resumed run does not score an iterate twice"

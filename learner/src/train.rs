@@ -157,6 +157,8 @@ pub struct Setup {
 pub struct Validation {
     pub seeds: Vec<u64>,
     pub reference: Vec<Vec<magail_sim::FrameInfo>>,
+    /// The selection rule's distance floor (km per trajectory; `selection::distance_floor_km`).
+    pub floor_km: f64,
 }
 
 /// Resolves the config for the algorithm, prepares the run directory (config.json,
@@ -248,7 +250,15 @@ pub fn setup(
         ));
         let seeds = validation_seeds(cfg.seed, cfg.selection.episodes);
         let reference = expert_frames(&cfg.sim.evaluation_world(), &track, &seeds)?;
-        Some(Validation { seeds, reference })
+        let experts_km = score("experts", &reference, &reference)
+            .emergent
+            .distance_km;
+        let floor_km = crate::selection::distance_floor_km(&cfg.selection, experts_km);
+        Some(Validation {
+            seeds,
+            reference,
+            floor_km,
+        })
     } else {
         None
     };
@@ -534,7 +544,8 @@ pub fn run(
             };
             progress(Progress::Stage("evaluating"));
             let evaluated = evaluate(Agent::Policy(state.result_policy().0))?;
-            selection = state.selection.summary(&cfg.selection);
+            let floor_km = setup.validation.as_ref().map_or(0.0, |v| v.floor_km);
+            selection = state.selection.summary(&cfg.selection, floor_km);
             (bc, state.iteration, evaluated)
         }
     };
@@ -785,16 +796,23 @@ fn consider(
         &validation.reference,
     )?;
     let score = ValidationScore::new(state.iteration, state.version, &report.emergent);
-    let chosen = state.selection.offer(score, &state.policy);
+    let chosen = state
+        .selection
+        .offer(score, &state.policy, validation.floor_km);
     if chosen {
         let path = opts.run_dir.join(SELECTED_POLICY);
         write_selected_policy(&path, &state.policy, state.version)?;
     }
     tracing::info!(
-        "validation after {} iterations: {:.3} km, {:.1} off-road frames, {:.2} collisions per \
+        "validation after {} iterations: {:.3} km{}, {:.1} off-road frames, {:.2} collisions per \
          trajectory ({:.1}s){}",
         state.iteration,
         score.distance_km,
+        if score.distance_km < validation.floor_km {
+            format!(" (below the {:.3} km floor)", validation.floor_km)
+        } else {
+            String::new()
+        },
         score.offroad_frames,
         score.collisions,
         started.elapsed().as_secs_f64(),
@@ -1125,7 +1143,7 @@ mod tests {
     /// independent evaluation of the chosen policy on the validation seeds reproduces its score.
     #[test]
     fn selection_delivers_the_best_validation_candidate() {
-        let mut discriminating = 0;
+        let (mut discriminating, mut below_floor) = (0, 0);
         for seed in 0..6 {
             let base = tempfile::tempdir().expect("tmp");
             let mut cfg = TrainConfig::preset("tiny").expect("tiny");
@@ -1135,23 +1153,52 @@ mod tests {
             cfg.keep_checkpoints = 10;
             cfg.selection.every = 1;
             cfg.selection.episodes = 3;
+            // Odd seeds: a floor at the experts' own distance, which some iterates miss.
+            if seed % 2 == 1 {
+                cfg.selection.min_distance = 1.0;
+            }
             let o = opts(Algo::MaGail, &base.path().join("run"));
             let summary = train(cfg.clone(), &o, &mut |_| {}).expect("run");
             let sel = summary.selection.clone().expect("a selection summary");
             let iterations: Vec<usize> = sel.candidates.iter().map(|c| c.iteration).collect();
             assert_eq!(iterations, vec![0, 1, 2, 3, 4]);
-            // The rule, computed independently: fewest off-road frames, then the longest
-            // distance, then the earliest.
+            // The rule, computed independently: of the candidates at or above the distance
+            // floor (the default fraction of the experts' distance on the validation
+            // episodes), the fewest off-road frames, then the longest distance, then the
+            // earliest; below it only the distance counts.
+            let resolved = cfg.clone().for_algo(Algo::MaGail, false, false, false);
+            let world = resolved.sim.evaluation_world();
+            let track = Arc::new(resolved.sim.build_tracks().expect("track"));
+            let val_seeds = validation_seeds(seed, 3);
+            let experts = expert_frames(&world, &track, &val_seeds).expect("experts");
+            let experts_km = magail_sim::metrics::score(&experts, &experts)
+                .emergent
+                .distance_km;
+            let floor = cfg.selection.min_distance * experts_km;
+            assert_eq!(sel.min_distance_km, floor);
             let best = sel
                 .candidates
                 .iter()
                 .copied()
                 .reduce(|a, b| {
-                    let key = |c: &ValidationScore| (c.offroad_frames, -c.distance_km);
+                    let key = |c: &ValidationScore| {
+                        let below = c.distance_km < floor;
+                        let first = if below {
+                            -c.distance_km
+                        } else {
+                            c.offroad_frames
+                        };
+                        (below, first, -c.distance_km)
+                    };
                     if key(&b) < key(&a) { b } else { a }
                 })
                 .expect("candidates");
             assert_eq!(sel.chosen, best);
+            below_floor += sel
+                .candidates
+                .iter()
+                .filter(|c| c.distance_km < floor)
+                .count();
             let log = std::fs::read_to_string(o.run_dir.join("metrics.jsonl")).expect("log");
             let logged: Vec<ValidationScore> = log
                 .lines()
@@ -1178,9 +1225,6 @@ mod tests {
             assert_eq!(chosen.flat_params(), at_iteration.flat_params());
             assert_eq!(chosen.global_memory(), at_iteration.global_memory());
 
-            let resolved = cfg.for_algo(Algo::MaGail, false, false, false);
-            let world = resolved.sim.evaluation_world();
-            let track = Arc::new(resolved.sim.build_tracks().expect("track"));
             let score_on = |seeds: &[u64]| {
                 let reference = expert_frames(&world, &track, seeds).expect("experts");
                 evaluate_episodes(
@@ -1204,7 +1248,7 @@ mod tests {
                 serde_json::to_value(&held_out.kl).expect("json"),
                 serde_json::to_value(&summary.eval.kl).expect("json")
             );
-            let validation = score_on(&validation_seeds(seed, 3));
+            let validation = score_on(&val_seeds);
             assert_eq!(
                 ValidationScore::new(best.iteration, best.version, &validation.emergent),
                 best
@@ -1218,6 +1262,9 @@ mod tests {
             discriminating > 0,
             "no seed chose an iterate before the last"
         );
+        // ... and one that ignored the floor (the rule's cases are `selection`'s unit tests;
+        // tiny iterates never leave the road, so here the floor only orders distances).
+        assert!(below_floor > 0, "no candidate fell below the floor");
     }
 
     /// In-process actors that remember what was published to them.
