@@ -623,10 +623,7 @@ fn a_launch_is_the_run_magail_train_makes_with_the_same_seed() {
     );
     let (_f, rounded) = launch_tiny(&["--actor-precision", "f32"]);
     let (metrics_f, _) = read_run_without_timings(&rounded);
-    assert_ne!(
-        metrics_f, metrics_t,
-        "f32 actors gave magail train's f64 run"
-    );
+    assert_ne!(metrics_f, metrics_t, "f32 actors gave magail train's run");
 }
 
 /// Model selection runs in the one training loop, so a launch with `[selection]` is the run

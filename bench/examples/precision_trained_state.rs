@@ -54,7 +54,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for bc_steps in [Some(0), cfg.gail.bc_steps] {
         let run = |precision: Precision| {
             let mut c = cfg.clone();
-            c.learner.precision = precision;
+            c.learner.precision = Some(precision);
             c.gail.bc_steps = bc_steps;
             let mut s: GailState = state.clone();
             let stats = gail_update(&mut s, &data, &c, &trajs);

@@ -124,7 +124,7 @@ impl LearnerBench {
     /// The same work at another `[learner] precision` (f32 runs the MLP-only work through
     /// [`magail_learner::mlp32`], the memory policies through [`magail_learner::shards32`]).
     pub fn with_precision(mut self, precision: Precision) -> LearnerBench {
-        self.cfg.learner.precision = precision;
+        self.cfg.learner.precision = Some(precision);
         self
     }
 
@@ -145,7 +145,7 @@ impl LearnerBench {
         let batch = PolicyBatch::new(&state.policy, &self.trajs, self.cfg.gail.shard_episodes);
         // The unit of the ratio, in the precision of the iteration.
         let t = Instant::now();
-        let loglik = match self.cfg.learner.precision {
+        let loglik = match self.cfg.learner.precision() {
             Precision::F32 => magail_learner::mlp32::forward_backward(&state.policy, &batch)
                 .or_else(|| magail_learner::shards32::forward_backward(&state.policy, &batch))
                 .unwrap_or_else(|| batch.forward_backward(&state.policy)),

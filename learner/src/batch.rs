@@ -14,7 +14,7 @@ use rayon::prelude::*;
 /// Whether `cfg` updates `policy` in f32 (`[learner] precision = "f32"`, MLP policies; the
 /// other policies are refused by [`TrainConfig::validate_resolved`]).
 pub fn f32_update(cfg: &TrainConfig, policy: &Policy<f64>) -> bool {
-    cfg.learner.precision == Precision::F32 && matches!(policy, Policy::Mlp(_))
+    cfg.learner.precision() == Precision::F32 && matches!(policy, Policy::Mlp(_))
 }
 
 /// Episodes of equal length batched in lockstep, with everything TRPO needs at the old θ.

@@ -405,6 +405,19 @@ pub enum Precision {
 }
 
 impl Precision {
+    /// The method's precision when `[learner] precision` is unset: f32 for MA-GAIL, f64 for
+    /// every other method. MA-GAIL by 8 paired quick seeds with model selection (RESULTS.md,
+    /// session 20): f32 − f64 distance −1.1 points [−3.5, +1.3], off-road frames −1.3 [−6.8,
+    /// +5.0], held-out `dense` −4.9 [−14.7, +4.0] — equal within their intervals — at 1.28× the
+    /// speed of the README launch. Its last iterates are worse (+11.5 off-road frames): f32
+    /// leans on model selection; with selection off, set f64.
+    pub fn default_for(algo: Algo) -> Precision {
+        match algo {
+            Algo::MaGail => Precision::F32,
+            _ => Precision::F64,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Precision::F64 => "f64",
@@ -417,12 +430,20 @@ impl Precision {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
-    pub precision: Precision,
+    /// Unset: the method's default ([`Precision::default_for`]), which resolving the config
+    /// for the method writes in when it is not f64.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub precision: Option<Precision>,
 }
 
 impl LearnerConfig {
     pub fn is_default(&self) -> bool {
         *self == LearnerConfig::default()
+    }
+
+    /// The precision of the policy update (unset: f64; resolved configs set the method's).
+    pub fn precision(&self) -> Precision {
+        self.precision.unwrap_or_default()
     }
 }
 
@@ -703,6 +724,9 @@ impl TrainConfig {
         let (steps, lr) = GailConfig::bc_defaults(algo);
         self.gail.bc_steps.get_or_insert(steps);
         self.gail.bc_lr.get_or_insert(lr);
+        if self.learner.precision.is_none() && Precision::default_for(algo) != Precision::F64 {
+            self.learner.precision = Some(Precision::default_for(algo));
+        }
         if algo.is_gail() && self.selection.every > 0 {
             self.selection
                 .enabled
@@ -1010,9 +1034,39 @@ mod tests {
     }
 
     #[test]
-    fn precision_defaults_to_f64_and_f32_serves_every_policy() {
+    fn precision_defaults_per_method_and_f32_serves_every_policy() {
         let cfg = TrainConfig::preset("tiny").expect("preset");
-        assert_eq!(cfg.learner.precision, Precision::F64);
+        assert_eq!(cfg.learner.precision, None);
+        assert_eq!(cfg.learner.precision(), Precision::F64);
+        // Resolved: f32 for MA-GAIL (its ablations too), f64 (and not written) for the rest; an
+        // explicit setting wins.
+        for (algo, want) in [
+            (Algo::MaGail, Some(Precision::F32)),
+            (Algo::GailGru, None),
+            (Algo::InfoGail, None),
+            (Algo::Bc, None),
+        ] {
+            let r = cfg.clone().for_algo(algo, false, false, false);
+            assert_eq!(r.learner.precision, want, "{}", algo.name());
+            assert_eq!(r.learner.precision(), want.unwrap_or(Precision::F64));
+            let json = serde_json::to_value(&r).expect("json");
+            assert_eq!(
+                json.get("learner").map(|l| l["precision"].clone()),
+                want.map(|p| serde_json::json!(p.name())),
+                "{}",
+                algo.name()
+            );
+        }
+        let ablated = cfg.clone().for_algo(Algo::MaGail, true, true, false);
+        assert_eq!(ablated.learner.precision(), Precision::F32);
+        let mut mine = cfg.clone();
+        mine.learner.precision = Some(Precision::F64);
+        let r = mine.for_algo(Algo::MaGail, false, false, false);
+        assert_eq!(r.learner.precision(), Precision::F64);
+        assert_eq!(
+            serde_json::to_value(&r).expect("json")["learner"]["precision"],
+            "f64"
+        );
         // A config written before the key existed still reads, as f64.
         let mut old = serde_json::to_value(&cfg).expect("json");
         old.as_object_mut().expect("object").remove("learner");
@@ -1029,7 +1083,7 @@ mod tests {
             "learner": { "precision": "f32" }
         }))
         .expect("precision f32");
-        assert_eq!(f32_cfg.learner.precision, Precision::F32);
+        assert_eq!(f32_cfg.learner.precision(), Precision::F32);
         assert_eq!(
             serde_json::to_value(&f32_cfg).expect("json")["learner"]["precision"],
             "f32"

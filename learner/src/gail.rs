@@ -490,7 +490,7 @@ mod tests {
             (s, nll)
         };
         let (s64, n64) = run(&cfg);
-        cfg.learner.precision = crate::config::Precision::F32;
+        cfg.learner.precision = Some(crate::config::Precision::F32);
         let (s32, n32) = run(&cfg);
         assert_eq!(n32, n64);
         assert_eq!(s32.policy.flat_params(), s64.policy.flat_params());

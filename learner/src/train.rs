@@ -299,7 +299,7 @@ pub fn pretrain(
         &mut policy,
         data,
         &cfg.bc,
-        cfg.learner.precision,
+        cfg.learner.precision(),
         cfg.seed,
         |e| {
             progress(match e {

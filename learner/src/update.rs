@@ -208,7 +208,7 @@ impl Kernels {
     pub fn for_update(cfg: &TrainConfig, policy: &Policy<f64>) -> Kernels {
         if f32_update(cfg, policy) {
             Kernels::F32
-        } else if cfg.learner.precision == Precision::F32 {
+        } else if cfg.learner.precision() == Precision::F32 {
             Kernels::F32Shards
         } else {
             Kernels::F64
@@ -611,7 +611,7 @@ mod tests {
             (s, u, batch.inputs_only)
         };
         let (s64, u64, io64) = run(&cfg);
-        cfg.learner.precision = Precision::F32;
+        cfg.learner.precision = Some(Precision::F32);
         let (s32, u32, io32) = run(&cfg);
         assert!(!io64 && io32, "only the f32 path skips the f64 forward");
         assert!(u64.trpo.accepted && u32.trpo.accepted);
@@ -676,7 +676,7 @@ mod tests {
                 (s, u)
             };
             let (s64, u64) = run(&cfg);
-            cfg.learner.precision = Precision::F32;
+            cfg.learner.precision = Some(Precision::F32);
             assert_eq!(Kernels::for_update(&cfg, &start.policy), Kernels::F32Shards);
             let (s32, u32) = run(&cfg);
             let name = algo.name();
