@@ -520,7 +520,7 @@ impl Default for SelectionConfig {
             episodes: 40,
             enabled: None,
             // Without a floor the fewest off-road frames chose iterates that crawl (0.61 and
-            // 0.69 km of the experts' 1.01) on 2 of 17 seeds; with 0.85 no seed's choice drove
+            // 0.69 km of the experts' 1.01) in 2 of 22 runs; with 0.85 no run's choice drove
             // below 85 % of the experts, at ≤ 5 off-road frames per trajectory over seeds
             // (RESULTS.md, session 20).
             min_distance: 0.85,
