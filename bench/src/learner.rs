@@ -154,13 +154,17 @@ impl LearnerBench {
         let forward_backward_seconds = t.elapsed().as_secs_f64();
         drop(batch);
         let t = Instant::now();
-        let trpo = match self.work {
+        let (trpo, bc_steps_seconds) = match self.work {
             LearnerWork::MlpOnly => {
                 let batch = PolicyBatch::for_update(&state.policy, &self.trajs, &self.cfg);
-                policy_update(&mut state, &self.cfg, &batch, &self.rewards).trpo
+                (
+                    policy_update(&mut state, &self.cfg, &batch, &self.rewards).trpo,
+                    0.0,
+                )
             }
             LearnerWork::Magail(_) | LearnerWork::Gru(_) => {
-                gail_update(&mut state, &self.data, &self.cfg, &self.trajs).trpo
+                let stats = gail_update(&mut state, &self.data, &self.cfg, &self.trajs);
+                (stats.trpo, stats.bc_steps_seconds.unwrap_or(0.0))
             }
         };
         let iteration_seconds = t.elapsed().as_secs_f64();
@@ -168,6 +172,7 @@ impl LearnerBench {
         LearnerTiming {
             iteration_seconds,
             forward_backward_seconds,
+            bc_steps_seconds,
             trpo,
         }
     }
@@ -187,6 +192,8 @@ pub struct LearnerTiming {
     pub iteration_seconds: f64,
     /// Wall time of one forward+backward pass of the policy over the same batch.
     pub forward_backward_seconds: f64,
+    /// The part of the iteration spent in GAIL's BC steps after the TRPO step (0 without them).
+    pub bc_steps_seconds: f64,
     /// What the TRPO step did (accepted, KL, CG iterations, backtracks).
     pub trpo: TrpoStats,
 }
@@ -297,6 +304,7 @@ mod tests {
         let a = bench.time_once();
         let b = bench.time_once();
         assert!(a.iteration_seconds > 0.0 && a.forward_backward_seconds > 0.0);
+        assert_eq!(a.bc_steps_seconds, 0.0, "the MLP-only work has no BC steps");
         assert_eq!(a.trpo.cg_iterations, 10);
         assert!(a.trpo.accepted && a.trpo.kl <= 1.5 * 0.01);
         // Every repeat starts from the same state, so it does the same work.

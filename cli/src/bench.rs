@@ -241,6 +241,8 @@ struct LearnerWorkReport {
     value_steps: usize,
     critic_steps: usize,
     iteration_seconds: Figure,
+    /// The part of the iteration in GAIL's BC steps (f64 under either precision).
+    bc_steps_seconds: Figure,
     forward_backward_seconds: Figure,
     samples_per_sec: Figure,
     /// One iteration / one forward+backward pass, per repeat.
@@ -302,6 +304,7 @@ fn bench_learner(
             value_steps: bench.cfg.gail.value_epochs,
             critic_steps: bench.cfg.gail.n_critic,
             iteration_seconds: fig("one TRPO iteration", "s", &|r| r.iteration_seconds),
+            bc_steps_seconds: fig("of which GAIL's BC steps", "s", &|r| r.bc_steps_seconds),
             forward_backward_seconds: fig("one forward+backward pass", "s", &|r| {
                 r.forward_backward_seconds
             }),
@@ -618,12 +621,12 @@ fn print_learner(report: &LearnerReport) {
             w.kl,
             w.backtracks
         );
-        for f in [
-            &w.iteration_seconds,
+        let bc_steps = (w.bc_steps_seconds.median > 0.0).then_some(&w.bc_steps_seconds);
+        for f in [&w.iteration_seconds].into_iter().chain(bc_steps).chain([
             &w.forward_backward_seconds,
             &w.samples_per_sec,
             &w.ratio,
-        ] {
+        ]) {
             println!(
                 "    {:<30} {:>12.4} {} (min {:.4}, max {:.4}, {} repeats)",
                 f.name, f.median, f.unit, f.min, f.max, f.repeats

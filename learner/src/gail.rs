@@ -46,6 +46,10 @@ pub struct IterationStats {
     pub critic_seconds: f64,
     pub policy_seconds: f64,
     pub global_refresh_seconds: f64,
+    /// The part of `policy_seconds` spent in the BC steps after the TRPO step (`gail.bc_steps`;
+    /// absent without them): for MA-GAIL at quick size most of an update.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bc_steps_seconds: Option<f64>,
     /// Mean expert NLL over the iteration's BC steps (`gail.bc_steps`; absent without them).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bc_nll: Option<f64>,
@@ -213,7 +217,9 @@ pub fn gail_update(
     stats.value_loss = update.value_loss;
     stats.trpo = update.trpo;
     if g.bc_steps() > 0 {
+        let t = Instant::now();
         stats.bc_nll = Some(bc_regularisation(state, data, cfg));
+        stats.bc_steps_seconds = Some(t.elapsed().as_secs_f64());
     }
     stats.policy_seconds = t2.elapsed().as_secs_f64();
 
@@ -453,6 +459,12 @@ mod tests {
         let b = gail_update(&mut with_bc, &data, &cfg, &trajs);
         assert_eq!(a.trpo, b.trpo, "the same TRPO step");
         assert!(a.bc_nll.is_none() && b.bc_nll.is_some_and(f64::is_finite));
+        // Their time is reported as a part of the policy update's, only when they run.
+        assert!(a.bc_steps_seconds.is_none());
+        assert!(
+            b.bc_steps_seconds
+                .is_some_and(|t| t > 0.0 && t <= b.policy_seconds)
+        );
         let (na, nb) = (nll(&mut plain.policy), nll(&mut with_bc.policy));
         assert!(
             nb < na - 1e-3,
@@ -461,7 +473,7 @@ mod tests {
         assert_eq!(plain.policy.log_std(), with_bc.policy.log_std());
         let line = serde_json::to_string(&a).expect("json");
         assert!(
-            !line.contains("bc_nll"),
+            !line.contains("bc_nll") && !line.contains("bc_steps_seconds"),
             "no new key without the option: {line}"
         );
         assert!(
