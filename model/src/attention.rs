@@ -216,38 +216,82 @@ fn block_cols(k: usize) -> usize {
     ((1usize << 22) / k.max(1)).clamp(1, 4096)
 }
 
+/// The most attention weights (slots × queries) a shared-memory read keeps for its backward and
+/// tangent passes: 2²² entries, 32 MB in f64 — a quick-size shard (2 000 slots × 1 000 queries)
+/// fits, a paper-size one (25 000 slots) does not and is recomputed block by block instead.
+pub const KEPT_WEIGHTS_MAX: usize = 1 << 22;
+
 /// `m = M softmax(Mᵀ Q)` for many queries at once (all steps of a sequence batch), in column
 /// blocks: each block is two large gemms, so the memory is packed once per block instead of
 /// once per step.
 pub fn attend_many<T: Real>(mem: &DMatrix<T>, q: &DMatrix<T>) -> DMatrix<T> {
+    attend_many_blocks(mem, q, false).0
+}
+
+/// [`attend_many`] that also returns each column block's weights α when all of them fit in
+/// [`KEPT_WEIGHTS_MAX`] (else none): the backward and tangent passes then reuse them instead
+/// of recomputing `softmax(Mᵀ Q)`, with the same bits, since it is the same computation on
+/// the same blocks.
+pub fn attend_many_keeping<T: Real>(
+    mem: &DMatrix<T>,
+    q: &DMatrix<T>,
+) -> (DMatrix<T>, Vec<DMatrix<T>>) {
+    attend_many_blocks(mem, q, mem.ncols() * q.ncols() <= KEPT_WEIGHTS_MAX)
+}
+
+fn attend_many_blocks<T: Real>(
+    mem: &DMatrix<T>,
+    q: &DMatrix<T>,
+    keep: bool,
+) -> (DMatrix<T>, Vec<DMatrix<T>>) {
     let (l, n) = (mem.nrows(), q.ncols());
     let mut out = DMatrix::zeros(l, n);
+    let mut kept = Vec::new();
     let cb = block_cols(mem.ncols());
     let mut c0 = 0;
     while c0 < n {
         let c = cb.min(n - c0);
-        let (_, m) = attend(mem, &q.columns(c0, c).into_owned());
+        let (alpha, m) = attend(mem, &q.columns(c0, c).into_owned());
         out.columns_mut(c0, c).copy_from(&m);
+        if keep {
+            kept.push(alpha);
+        }
         c0 += c;
     }
-    out
+    (out, kept)
+}
+
+/// Block `i`'s weights: the kept ones if [`attend_many_keeping`] kept them, else recomputed.
+fn block_weights<'a, T: Real>(
+    kept: &'a [DMatrix<T>],
+    i: usize,
+    mem: &DMatrix<T>,
+    qb: &DMatrix<T>,
+) -> std::borrow::Cow<'a, DMatrix<T>> {
+    match kept.get(i) {
+        Some(a) => std::borrow::Cow::Borrowed(a),
+        None => std::borrow::Cow::Owned(attention_weights(mem, qb)),
+    }
 }
 
 /// Backward of [`attend_many`]: returns dQ and accumulates dL/dM into `dmem` when given.
+/// `kept` are the forward's weights from [`attend_many_keeping`] (empty: recompute them).
 pub fn attend_many_backward<T: Real>(
     mem: &DMatrix<T>,
     q: &DMatrix<T>,
     dm: &DMatrix<T>,
     mut dmem: Option<&mut DMatrix<T>>,
+    kept: &[DMatrix<T>],
 ) -> DMatrix<T> {
     let n = q.ncols();
     let mut dq = DMatrix::zeros(q.nrows(), n);
     let cb = block_cols(mem.ncols());
     let mut c0 = 0;
+    let mut block = 0;
     while c0 < n {
         let c = cb.min(n - c0);
         let qb = q.columns(c0, c).into_owned();
-        let alpha = attention_weights(mem, &qb);
+        let alpha = block_weights(kept, block, mem, &qb);
         let d = attend_backward(
             mem,
             &qb,
@@ -258,20 +302,27 @@ pub fn attend_many_backward<T: Real>(
         );
         dq.columns_mut(c0, c).copy_from(&d);
         c0 += c;
+        block += 1;
     }
     dq
 }
 
 /// Forward-mode tangent of [`attend_many`] for query tangents dQ (the memory is constant):
-/// `ȧ = Mᵀ q̇`, `α̇ = α ⊙ (ȧ − ⟨α, ȧ⟩)`, `ṁ = M α̇`.
-pub fn attend_many_jvp<T: Real>(mem: &DMatrix<T>, q: &DMatrix<T>, dq: &DMatrix<T>) -> DMatrix<T> {
+/// `ȧ = Mᵀ q̇`, `α̇ = α ⊙ (ȧ − ⟨α, ȧ⟩)`, `ṁ = M α̇`. `kept` as for [`attend_many_backward`].
+pub fn attend_many_jvp<T: Real>(
+    mem: &DMatrix<T>,
+    q: &DMatrix<T>,
+    dq: &DMatrix<T>,
+    kept: &[DMatrix<T>],
+) -> DMatrix<T> {
     let (l, k, n) = (mem.nrows(), mem.ncols(), q.ncols());
     let mut out = DMatrix::zeros(l, n);
     let cb = block_cols(k);
     let mut c0 = 0;
+    let mut block = 0;
     while c0 < n {
         let c = cb.min(n - c0);
-        let alpha = attention_weights(mem, &q.columns(c0, c).into_owned());
+        let alpha = block_weights(kept, block, mem, &q.columns(c0, c).into_owned());
         let mut da = DMatrix::zeros(k, c);
         gemm(
             T::c(0.0),
@@ -288,6 +339,7 @@ pub fn attend_many_jvp<T: Real>(mem: &DMatrix<T>, q: &DMatrix<T>, dq: &DMatrix<T
         gemm(T::c(0.0), &mut dm, T::c(1.0), mem, Tr::N, &da, Tr::N);
         out.columns_mut(c0, c).copy_from(&dm);
         c0 += c;
+        block += 1;
     }
     out
 }
@@ -383,6 +435,45 @@ mod tests {
         assert!(
             eq < 1e-6 && em < 1e-6,
             "attention rel err dq {eq:e} dM {em:e}"
+        );
+    }
+
+    /// The backward and tangent passes give the same bits with the forward's kept weights as
+    /// with recomputed ones — over several column blocks (a wrong block index fails it), in
+    /// f64 and f32 — and a read beyond [`KEPT_WEIGHTS_MAX`] keeps nothing.
+    #[test]
+    fn kept_weights_give_the_bits_of_recomputed_ones() {
+        fn check<T: Real>(mem: &DMatrix<T>, q: &DMatrix<T>, dm: &DMatrix<T>, dq: &DMatrix<T>) {
+            let (m, kept) = attend_many_keeping(mem, q);
+            assert_eq!(kept.len(), q.ncols().div_ceil(block_cols(mem.ncols())));
+            assert_eq!(m, attend_many(mem, q));
+            let mut dmem_kept = DMatrix::zeros(mem.nrows(), mem.ncols());
+            let mut dmem_again = dmem_kept.clone();
+            assert_eq!(
+                attend_many_backward(mem, q, dm, Some(&mut dmem_kept), &kept),
+                attend_many_backward(mem, q, dm, Some(&mut dmem_again), &[])
+            );
+            assert_eq!(dmem_kept, dmem_again);
+            assert_eq!(
+                attend_many_jvp(mem, q, dq, &kept),
+                attend_many_jvp(mem, q, dq, &[])
+            );
+        }
+        let mut rng = Rng::new(32);
+        // 37 slots: blocks of 4 096 queries, so 5 000 queries are two blocks.
+        let (l, k, n) = (4, 37, 5_000);
+        let mut normal = |r: usize, c: usize| DMatrix::from_fn(r, c, |_, _| rng.normal());
+        let (mem, q, dm, dq) = (normal(l, k), normal(l, n), normal(l, n), normal(l, n));
+        assert_eq!(block_cols(k), 4_096);
+        check(&mem, &q, &dm, &dq);
+        let f32s = |m: &DMatrix<f64>| m.map(|v| v as f32);
+        check(&f32s(&mem), &f32s(&q), &f32s(&dm), &f32s(&dq));
+        // Paper-size reads (slots × queries above the budget) are recomputed, not kept.
+        let big = DMatrix::<f64>::zeros(2, KEPT_WEIGHTS_MAX / 64 + 1);
+        assert!(
+            attend_many_keeping(&big, &DMatrix::zeros(2, 64))
+                .1
+                .is_empty()
         );
     }
 }

@@ -89,6 +89,10 @@ pub struct MemTrace<T: Real> {
     pub ctrl: Ctrl<T>,
     /// Memories after the last step (write mode).
     pub final_mems: Vec<DMatrix<T>>,
+    /// Shared mode: the read's attention weights per column block, when they fit
+    /// [`crate::attention::KEPT_WEIGHTS_MAX`] (else empty, and the backward and tangent passes
+    /// recompute them).
+    shared_weights: Vec<DMatrix<T>>,
 }
 
 /// Gradients returned by [`MemoryModule::backward_seq`].
@@ -288,14 +292,13 @@ impl<T: Real> MemoryModule<T> {
                 slot_write(mem.as_mut_slice(), l, col(a, b), col(mw, b));
             }
         }
+        let mut shared_weights = Vec::new();
         if let (Some(sm), false) = (shared, steps.is_empty()) {
             let q_all = crate::lstm::hcat(&steps.iter().map(|st| &st.q).collect::<Vec<_>>());
             let bcols = steps[0].q.ncols();
-            outputs = crate::policy::split_steps(
-                &crate::attention::attend_many(sm, &q_all),
-                steps.len(),
-                bcols,
-            );
+            let (m_all, kept) = crate::attention::attend_many_keeping(sm, &q_all);
+            outputs = crate::policy::split_steps(&m_all, steps.len(), bcols);
+            shared_weights = kept;
         }
         MemTrace {
             steps,
@@ -304,11 +307,13 @@ impl<T: Real> MemoryModule<T> {
             outputs,
             ctrl: Ctrl { h_r, c_r, h_w, c_w },
             final_mems: mems,
+            shared_weights,
         }
     }
 
     /// Backward over a trace. `dms[t]` = dL/dm_t. `shared` must be the memory used in shared
-    /// mode (α is recomputed from it rather than stored: k_G × B per step is too big to keep).
+    /// mode (α comes from the trace when the forward kept it, else it is recomputed from the
+    /// memory: k_G × B per step is too big to keep at paper size).
     /// `d_final_mem` = dL/d(memory after the last step) (write mode, e.g. a built global
     /// memory), `dshared` accumulates dL/d(shared memory) when given.
     pub fn backward_seq(
@@ -342,7 +347,13 @@ impl<T: Real> MemoryModule<T> {
                 let q_all =
                     crate::lstm::hcat(&trace.steps.iter().map(|st| &st.q).collect::<Vec<_>>());
                 let dm_all = crate::lstm::hcat(&dms.iter().collect::<Vec<_>>());
-                let dq = crate::attention::attend_many_backward(sm, &q_all, &dm_all, dshared);
+                let dq = crate::attention::attend_many_backward(
+                    sm,
+                    &q_all,
+                    &dm_all,
+                    dshared,
+                    &trace.shared_weights,
+                );
                 crate::policy::split_steps(&dq, n, bsz)
             }
             _ => Vec::new(),
@@ -583,6 +594,7 @@ impl<T: Real> MemoryModule<T> {
                 sm,
                 &q_all,
                 &crate::lstm::hcat(&dq_shared.iter().collect::<Vec<_>>()),
+                &trace.shared_weights,
             );
             out = crate::policy::split_steps(&dm, n, bsz);
         }
