@@ -217,9 +217,10 @@ fn block_cols(k: usize) -> usize {
 }
 
 /// The most attention weights (slots × queries) a shared-memory read keeps for its backward and
-/// tangent passes: 2²² entries, 32 MB in f64 — a quick-size shard (2 000 slots × 1 000 queries)
-/// fits, a paper-size one (25 000 slots) does not and is recomputed block by block instead.
-pub const KEPT_WEIGHTS_MAX: usize = 1 << 22;
+/// tangent passes: 2²¹ entries, 16 MB in f64 — a quick training shard (2 episodes × 500 frames
+/// × 2 000 slots) fits; a paper-size one (25 000 slots) and the wider forward-only batches
+/// (validation NLL over 4 episodes) do not, and their weights are recomputed if ever needed.
+pub const KEPT_WEIGHTS_MAX: usize = 1 << 21;
 
 /// `m = M softmax(Mᵀ Q)` for many queries at once (all steps of a sequence batch), in column
 /// blocks: each block is two large gemms, so the memory is packed once per block instead of
