@@ -288,11 +288,10 @@ pub fn attend_many_backward<T: Real>(
     let mut dq = DMatrix::zeros(q.nrows(), n);
     let cb = block_cols(mem.ncols());
     let mut c0 = 0;
-    let mut block = 0;
     while c0 < n {
         let c = cb.min(n - c0);
         let qb = q.columns(c0, c).into_owned();
-        let alpha = block_weights(kept, block, mem, &qb);
+        let alpha = block_weights(kept, c0 / cb, mem, &qb);
         let d = attend_backward(
             mem,
             &qb,
@@ -303,7 +302,6 @@ pub fn attend_many_backward<T: Real>(
         );
         dq.columns_mut(c0, c).copy_from(&d);
         c0 += c;
-        block += 1;
     }
     dq
 }
@@ -320,10 +318,9 @@ pub fn attend_many_jvp<T: Real>(
     let mut out = DMatrix::zeros(l, n);
     let cb = block_cols(k);
     let mut c0 = 0;
-    let mut block = 0;
     while c0 < n {
         let c = cb.min(n - c0);
-        let alpha = block_weights(kept, block, mem, &q.columns(c0, c).into_owned());
+        let alpha = block_weights(kept, c0 / cb, mem, &q.columns(c0, c).into_owned());
         let mut da = DMatrix::zeros(k, c);
         gemm(
             T::c(0.0),
@@ -340,7 +337,6 @@ pub fn attend_many_jvp<T: Real>(
         gemm(T::c(0.0), &mut dm, T::c(1.0), mem, Tr::N, &da, Tr::N);
         out.columns_mut(c0, c).copy_from(&dm);
         c0 += c;
-        block += 1;
     }
     out
 }
