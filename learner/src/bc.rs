@@ -104,12 +104,12 @@ fn episode_batches<'a>(
 /// One minibatch as `shards` near-equal parts of its sequences (episodes, or single frames
 /// for feed-forward policies), each with its slice of the codes: the unit of BC's data
 /// parallelism. `items` and `codes` have one entry per sequence.
-pub(crate) fn sharded<I: Copy, T: Real>(
+pub(crate) fn sharded<I: Copy>(
     items: &[I],
     codes: &[usize],
     shards: usize,
-    build: impl Fn(&[I], &[usize]) -> (SeqBatch<T>, DMatrix<T>),
-) -> Vec<(SeqBatch<T>, DMatrix<T>)> {
+    build: impl Fn(&[I], &[usize]) -> (SeqBatch<f64>, DMatrix<f64>),
+) -> Vec<(SeqBatch<f64>, DMatrix<f64>)> {
     let per = items.len().div_ceil(shards.max(1)).max(1);
     items
         .chunks(per)

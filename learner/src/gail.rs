@@ -13,7 +13,6 @@ pub use crate::state::{GailState, critic_state_dim};
 use crate::trpo::TrpoStats;
 use crate::update::policy_update;
 use magail_actor::{RolloutOptions, Trajectory};
-use magail_model::Real;
 use magail_model::Rng;
 use magail_model::config::PolicyKind;
 use magail_model::nets::{Critic, Policy};
@@ -244,26 +243,20 @@ pub fn gail_update(
 /// Adam at `gail.bc_lr`); log σ is left as TRPO set it. Returns the mean NLL of the steps.
 fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig) -> f64 {
     let mut theta = state.policy.flat_params();
-    // Under `[learner] precision = "f32"` a recurrent policy's BC passes run at f32 too (Adam
-    // and θ stay f64; MLP policies keep the f64 passes, too small to gain). From trained
-    // MA-GAIL states the 20 f32 steps land within 2e-5 of the f64 ones (step cosine 1.00000;
-    // bench/examples/bc_steps_precision.rs): the gradients that are exactly zero in f64 (the
-    // global memory's write path, idle here) are exactly zero in f32 too, so Adam's sign-like
-    // first steps have no rounding noise to amplify.
-    let f32_passes = cfg.learner.precision() == crate::config::Precision::F32
-        && !matches!(state.policy, Policy::Mlp(_));
-    let nll = match crate::shards32::policy_f32(&state.policy).filter(|_| f32_passes) {
-        Some(mut p32) => bc_steps(&mut p32, &mut theta, &mut state.rng, data, cfg),
-        None => bc_steps(&mut state.policy, &mut theta, &mut state.rng, data, cfg),
-    };
+    // f64 under either precision, by results: f32 passes land within 2e-5 of the f64 steps
+    // from the same θ (bench/examples/bc_steps_precision.rs) and make a default MA-GAIL
+    // iteration 1.4× faster, but over 7 paired quick seeds the chosen policies left the road
+    // more (+5.9 frames per trajectory [-0.2, +12.9], 2 seeds above 15 against 1) and drove
+    // 2.5 points less far (RESULTS.md, session 22).
+    let nll = bc_steps(&mut state.policy, &mut theta, &mut state.rng, data, cfg);
     let _ = state.policy.set_flat_params(&theta);
     nll
 }
 
-/// `gail.bc_steps` Adam steps of the BC loss on the f64 `theta`, each gradient computed by
-/// `policy` (f64, or an f32 copy that follows θ) at the current θ; log σ is left alone.
-fn bc_steps<T: Real>(
-    policy: &mut Policy<T>,
+/// `gail.bc_steps` Adam steps of the BC loss on `theta`, each gradient computed by `policy`
+/// at the current θ; log σ is left alone.
+fn bc_steps(
+    policy: &mut Policy<f64>,
     theta: &mut [f64],
     rng: &mut Rng,
     data: &ExpertData,
@@ -280,21 +273,17 @@ fn bc_steps<T: Real>(
         idx.truncate(per);
         let codes = crate::bc::random_codes(idx.len(), code_dim, rng);
         let shards = crate::bc::sharded(&idx, &codes, cfg.bc.shards, |e, c| {
-            let (batch, actions) = crate::bc::episode_batch(data, e, code_dim, c);
-            (batch.cast::<T>(), actions.map(T::c))
+            crate::bc::episode_batch(data, e, code_dim, c)
         });
-        let (nll, grad) = magail_model::policy::bc_nll_sharded(policy, &shards);
-        let nll = nll.f();
+        let (nll, mut grad) = magail_model::policy::bc_nll_sharded(policy, &shards);
         if !nll.is_finite() {
             continue;
         }
-        let mut grad: Vec<f64> = grad.iter().map(|g| g.f()).collect();
         let tail = grad.len() - act_dim;
         grad[tail..].iter_mut().for_each(|v| *v = 0.0);
         magail_model::optim::clip_grad_norm(&mut grad, cfg.bc.grad_clip);
         opt.step(theta, &grad);
-        let at: Vec<T> = theta.iter().map(|&v| T::c(v)).collect();
-        let _ = policy.set_flat_params(&at);
+        let _ = policy.set_flat_params(theta);
         total += nll;
     }
     total / cfg.gail.bc_steps().max(1) as f64
@@ -494,71 +483,35 @@ mod tests {
         );
     }
 
-    /// Under `precision = "f32"` a recurrent policy's BC steps run at f32 passes (θ and Adam
-    /// f64): for GAIL-GRU and for MA-GAIL through its global memory they reach the f64 steps'
-    /// NLL to 1e-4 and land next to the f64 θ (step cosine > 0.99999, no entry more than 1e-4
-    /// away: an f32 pass that turned rounding into Adam steps would move entries by ~lr =
-    /// 3e-3), yet are not the f64 steps; log σ stays untouched; MLP policies keep f64 passes.
+    /// GAIL's BC steps run at f64 under either precision (chosen over seeds;
+    /// `bc_regularisation`): the same NLL and the same θ bit for
+    /// bit under `precision = "f32"`, for a recurrent policy, and log σ stays untouched.
     #[test]
-    fn f32_bc_steps_follow_the_f64_steps() {
-        for algo in [
-            crate::config::Algo::GailGru,
-            crate::config::Algo::MaGail,
-            crate::config::Algo::InfoGail,
-        ] {
-            let mut cfg = TrainConfig::preset("tiny").expect("tiny");
-            cfg = cfg.for_algo(algo, false, false, false);
-            cfg.gail.bc_steps = Some(5);
-            cfg.gail.bc_lr = Some(3e-3);
-            cfg.learner.precision = Some(crate::config::Precision::F64);
-            let frames = cfg.sim.episode_frames;
-            let dim = cfg.model.obs_dim();
-            let data = crate::fixtures::synthetic_expert_data(dim, 8, frames, 3);
-            let mut start = GailState::new(Policy::<f64>::new(&cfg.model), &cfg);
-            if start.policy.config().kind == PolicyKind::Magail {
-                let (gobs, n) =
-                    data.global_batch(start.policy.config().global_slots, &mut start.rng);
-                start.policy.rebuild_global(&gobs, n);
-            }
-            let run = |cfg: &TrainConfig| {
-                let mut s = start.clone();
-                let nll = bc_regularisation(&mut s, &data, cfg);
-                (s, nll)
-            };
-            let (s64, n64) = run(&cfg);
-            cfg.learner.precision = Some(crate::config::Precision::F32);
-            let (s32, n32) = run(&cfg);
-            let theta0 = start.policy.flat_params();
-            let (t64, t32) = (s64.policy.flat_params(), s32.policy.flat_params());
-            assert_ne!(t64, theta0, "{algo:?}: BC steps ran");
-            assert_eq!(s32.policy.log_std(), start.policy.log_std(), "{algo:?}");
-            if algo == crate::config::Algo::InfoGail {
-                assert_eq!(
-                    (t32, n32),
-                    (t64, n64),
-                    "{algo:?}: MLP policies keep f64 passes"
-                );
-                continue;
-            }
-            assert_ne!(t32, t64, "{algo:?}: the f32 steps used the f64 passes");
-            assert!(
-                (n32 - n64).abs() < 1e-4 * n64.abs().max(1.0),
-                "{algo:?}: {n32} vs {n64}"
-            );
-            let (mut dot, mut a2, mut b2, mut worst) = (0.0, 0.0, 0.0, 0.0_f64);
-            for ((a, b), o) in t64.iter().zip(&t32).zip(&theta0) {
-                dot += (a - o) * (b - o);
-                a2 += (a - o) * (a - o);
-                b2 += (b - o) * (b - o);
-                worst = worst.max((a - b).abs());
-            }
-            let cos = dot / (a2 * b2).sqrt();
-            assert!(cos > 0.99999, "{algo:?}: step cosine {cos}");
-            assert!(
-                worst < 1e-4,
-                "{algo:?}: an entry moved {worst} away from the f64 step"
-            );
-        }
+    fn gail_bc_steps_stay_f64_under_f32_precision() {
+        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+        cfg = cfg.for_algo(crate::config::Algo::GailGru, false, false, false);
+        cfg.gail.bc_steps = Some(5);
+        cfg.gail.bc_lr = Some(3e-3);
+        let frames = cfg.sim.episode_frames;
+        let dim = cfg.model.obs_dim();
+        let data = crate::fixtures::synthetic_expert_data(dim, 8, frames, 3);
+        let start = GailState::new(Policy::<f64>::new(&cfg.model), &cfg);
+        let run = |cfg: &TrainConfig| {
+            let mut s = start.clone();
+            let nll = bc_regularisation(&mut s, &data, cfg);
+            (s, nll)
+        };
+        let (s64, n64) = run(&cfg);
+        cfg.learner.precision = Some(crate::config::Precision::F32);
+        let (s32, n32) = run(&cfg);
+        assert_eq!(n32, n64);
+        assert_eq!(s32.policy.flat_params(), s64.policy.flat_params());
+        assert_ne!(
+            s64.policy.flat_params(),
+            start.policy.flat_params(),
+            "BC steps ran"
+        );
+        assert_eq!(s32.policy.log_std(), start.policy.log_std());
     }
 
     #[test]
