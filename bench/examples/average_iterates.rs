@@ -4,9 +4,11 @@
 //! memories hold different demos, so they cannot be averaged), and writes a checkpoint that
 //! `magail eval --run RUN_DIR --checkpoint OUT` evaluates.
 //!
-//! With DRAW the memory's demos are drawn by a generator seeded DRAW instead of the state's.
+//! With DRAW the memory's demos are drawn by a generator seeded DRAW instead of the state's;
+//! with DEMOS the memory is written from that many demos (the first k_G / DEMOS frames of
+//! each) instead of training's k_G / 500.
 //!
-//!     cargo run --release -p magail-bench --example average_iterates RUN_DIR FROM TO OUT [DRAW]
+//!     cargo run --release -p magail-bench --example average_iterates RUN_DIR FROM TO OUT [DRAW [DEMOS]]
 
 use magail_learner::checkpoint::{checkpoint_path, decode, encode};
 use magail_learner::config::TrainConfig;
@@ -18,10 +20,18 @@ use std::path::PathBuf;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let (dir, from, to, out, draw) = match args.as_slice() {
-        [d, f, t, o] => (d, f, t, o, None),
-        [d, f, t, o, r] => (d, f, t, o, Some(r.parse::<u64>()?)),
-        _ => return Err("usage: average_iterates RUN_DIR FROM TO OUT [DRAW]".into()),
+    let (dir, from, to, out, draw, demos) = match args.as_slice() {
+        [d, f, t, o] => (d, f, t, o, None, None),
+        [d, f, t, o, r] => (d, f, t, o, Some(r.parse::<u64>()?), None),
+        [d, f, t, o, r, n] => (
+            d,
+            f,
+            t,
+            o,
+            Some(r.parse::<u64>()?),
+            Some(n.parse::<usize>()?),
+        ),
+        _ => return Err("usage: average_iterates RUN_DIR FROM TO OUT [DRAW [DEMOS]]".into()),
     };
     let dir = PathBuf::from(dir);
     let (from, to): (usize, usize) = (from.parse()?, to.parse()?);
@@ -51,8 +61,25 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if config.kind == PolicyKind::Magail && config.use_global {
         let data = ExpertData::from_demos(&DemoSet::load(&dir.join("demos.bin"))?);
         let mut rng = draw.map_or_else(|| state.rng.clone(), magail_rng::Rng::new);
-        let (gobs, demos) = data.global_batch(config.global_slots, &mut rng);
-        state.policy.rebuild_global(&gobs, demos);
+        let (gobs, n) = match demos {
+            None => data.global_batch(config.global_slots, &mut rng),
+            Some(n) => {
+                let n = n.clamp(1, data.episodes.len());
+                let per = config.global_slots / n;
+                let mut picks: Vec<usize> = (0..data.episodes.len()).collect();
+                magail_learner::data::shuffle(&mut picks, &mut rng);
+                let first = &data.episodes[0].obs;
+                let mut gobs = nalgebra::DMatrix::zeros(first.nrows(), per * n);
+                for (k, &i) in picks.iter().take(n).enumerate() {
+                    let e = &data.episodes[i].obs;
+                    for t in 0..per.min(e.ncols()) {
+                        gobs.column_mut(k * per + t).copy_from(&e.column(t));
+                    }
+                }
+                (gobs, n)
+            }
+        };
+        state.policy.rebuild_global(&gobs, n);
     }
     std::fs::write(out, encode(&state)?)?;
     println!(
