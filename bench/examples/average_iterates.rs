@@ -5,8 +5,9 @@
 //! `magail eval --run RUN_DIR --checkpoint OUT` evaluates.
 //!
 //! With DRAW the memory's demos are drawn by a generator seeded DRAW instead of the state's;
-//! with DEMOS the memory is written from that many demos (the first k_G / DEMOS frames of
-//! each) instead of training's k_G / 500.
+//! with DEMOS the memory is written from that many demos (`[model] global_demos`: a window of
+//! k_G / DEMOS frames of each at a random start) instead of the run's own count. (Session 22's
+//! DEMOS figures in RESULTS.md came from c3eca62, where the window was each demo's first frames.)
 //!
 //!     cargo run --release -p magail-bench --example average_iterates RUN_DIR FROM TO OUT [DRAW [DEMOS]]
 
@@ -61,24 +62,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if config.kind == PolicyKind::Magail && config.use_global {
         let data = ExpertData::from_demos(&DemoSet::load(&dir.join("demos.bin"))?);
         let mut rng = draw.map_or_else(|| state.rng.clone(), magail_rng::Rng::new);
-        let (gobs, n) = match demos {
-            None => data.global_batch(config.global_slots, &mut rng),
-            Some(n) => {
-                let n = n.clamp(1, data.episodes.len());
-                let per = config.global_slots / n;
-                let mut picks: Vec<usize> = (0..data.episodes.len()).collect();
-                magail_learner::data::shuffle(&mut picks, &mut rng);
-                let first = &data.episodes[0].obs;
-                let mut gobs = nalgebra::DMatrix::zeros(first.nrows(), per * n);
-                for (k, &i) in picks.iter().take(n).enumerate() {
-                    let e = &data.episodes[i].obs;
-                    for t in 0..per.min(e.ncols()) {
-                        gobs.column_mut(k * per + t).copy_from(&e.column(t));
-                    }
-                }
-                (gobs, n)
-            }
-        };
+        let mut written = config.clone();
+        if demos.is_some() {
+            written.global_demos = demos;
+        }
+        let (gobs, n) = data.global_batch(&written, &mut rng);
         state.policy.rebuild_global(&gobs, n);
     }
     std::fs::write(out, encode(&state)?)?;

@@ -70,7 +70,7 @@ fn main() {
         let mut p64 = Policy::<f64>::new(&cfg.model);
         if cfg.model.use_global && algo == Algo::MaGail {
             let data = synthetic_expert_data(obs_dim, 16, steps, 0xE4);
-            let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut Rng::new(3));
+            let (gobs, n) = data.global_batch(&cfg.model, &mut Rng::new(3));
             p64.rebuild_global(&gobs, n);
         }
         let p32: Policy<f32> = Snapshot::from_policy(&p64, 0)

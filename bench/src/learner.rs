@@ -104,7 +104,7 @@ impl LearnerBench {
         let trajs = synthetic_trajectories(obs_dim, samples, frames, 0xBE0C);
         let data = synthetic_expert_data(obs_dim, cfg.gail.expert_episodes.max(8), frames, 0xE4);
         let mut policy = Policy::<f64>::new(&cfg.model);
-        let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut Rng::new(3));
+        let (gobs, n) = data.global_batch(&cfg.model, &mut Rng::new(3));
         policy.rebuild_global(&gobs, n);
         let state = GailState::new(policy, &cfg);
         let mut rng = Rng::new(0x5E7A);
@@ -226,7 +226,7 @@ impl BcBench {
         let data = synthetic_expert_data(cfg.model.obs_dim(), demos.max(2), frames, 0xBC);
         let mut policy = Policy::<f64>::new(&cfg.model);
         if cfg.model.use_global && cfg.model.kind == PolicyKind::Magail {
-            let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut Rng::new(3));
+            let (gobs, n) = data.global_batch(&cfg.model, &mut Rng::new(3));
             policy.rebuild_global(&gobs, n);
         }
         Ok(BcBench { cfg, policy, data })

@@ -317,7 +317,7 @@ pub fn behavioural_cloning(
             frames += len as f64;
         }
         if global {
-            let (gobs, n) = data.global_batch_of(&train, policy.config().global_slots, &mut rng);
+            let (gobs, n) = data.global_batch_of(&train, policy.config(), &mut rng);
             policy.rebuild_global(&gobs, n);
         }
         let train_nll = epoch_loss / frames.max(1.0);
@@ -369,7 +369,7 @@ fn minibatch_nll_grad<T: Real>(
 ) -> (T, Vec<T>) {
     match (global, policy) {
         (true, Policy::Magail(p)) => {
-            let (gobs, n) = data.global_batch_of(pool, p.cfg.global_slots, rng);
+            let (gobs, n) = data.global_batch_of(pool, &p.cfg, rng);
             let gobs = gobs.map(T::c);
             let window = p.cfg.bptt_window.min(8);
             p.bc_nll_with_build_sharded(parts, &gobs, n, window)

@@ -774,6 +774,35 @@ impl TrainConfig {
         // must not sit in the memory it validates with), so that split must fill it.
         let held_out = crate::data::validation_count(demos, self.bc.val_fraction);
         let training = demos - held_out;
+        if let Some(n) = self.model.global_demos {
+            if n == 0 || !k.is_multiple_of(n) {
+                return Err(format!(
+                    "model.global_demos = {n} must be a positive divisor of \
+                     model.global_slots = {k}: every demo writes the same number of slots"
+                ));
+            }
+            if k / n > len {
+                return Err(format!(
+                    "model.global_slots = {k} over model.global_demos = {n} gives windows of {} \
+                     frames, longer than a demo (sim.episode_frames = {len}): raise \
+                     global_demos to at least {}",
+                    k / n,
+                    k.div_ceil(len)
+                ));
+            }
+            if n > training {
+                return Err(format!(
+                    "model.global_demos = {n} needs {n} demonstrations, and behavioural cloning \
+                     trains on {training} (demos_per_style = {} × {} styles, less the {held_out} \
+                     that bc.val_fraction = {} holds out): raise demos_per_style or lower \
+                     global_demos",
+                    self.demos_per_style,
+                    magail_sim::Style::ALL.len(),
+                    self.bc.val_fraction
+                ));
+            }
+            return Ok(());
+        }
         if k <= len || (k % len == 0 && k / len <= training) {
             return Ok(());
         }
@@ -1155,5 +1184,34 @@ mod tests {
             Ok(()),
             "51 demos, none held out"
         );
+    }
+
+    /// `model.global_demos` windows must divide the slots, fit in a demo, and come from
+    /// distinct training demos.
+    #[test]
+    fn global_demos_must_divide_the_slots_into_windows_of_training_demos() {
+        // tiny: 32 slots, 16-frame demos, 12 demos of which BC trains on 11
+        let with = |n: usize| {
+            let mut c = TrainConfig::preset("tiny").expect("tiny");
+            c.model.global_demos = Some(n);
+            c.for_algo(Algo::MaGail, false, false, false)
+                .validate_resolved()
+        };
+        for n in [2, 4, 8] {
+            assert_eq!(with(n), Ok(()), "{n} windows of {} frames", 32 / n);
+        }
+        let e = with(3).expect_err("32 slots in 3 windows");
+        assert!(
+            e.contains("model.global_demos = 3") && e.contains("global_slots = 32"),
+            "{e}"
+        );
+        assert!(with(0).is_err(), "no demos");
+        let e = with(1).expect_err("a 32-frame window of a 16-frame demo");
+        assert!(
+            e.contains("sim.episode_frames = 16") && e.contains("at least 2"),
+            "{e}"
+        );
+        let e = with(16).expect_err("16 demos of 11");
+        assert!(e.contains("trains on 11"), "{e}");
     }
 }

@@ -1,6 +1,6 @@
 //! Expert demonstrations as training matrices.
 
-use magail_model::Rng;
+use magail_model::{ModelConfig, Rng};
 use magail_sim::demo::DemoSet;
 use nalgebra::DMatrix;
 
@@ -54,24 +54,34 @@ impl ExpertData {
         (idx, val)
     }
 
-    /// The frames the global memory is built from: `slots` frames taken as the first
-    /// `slots / n` frames of `n` sampled demos, `n = max(1, slots / episode_length)`.
-    pub fn global_batch(&self, slots: usize, rng: &mut Rng) -> (DMatrix<f64>, usize) {
+    /// The frames the global memory is written from and how many demos they come from
+    /// (`model.global_slots` frames; [`ExpertData::global_batch_of`] over every demo).
+    pub fn global_batch(&self, model: &ModelConfig, rng: &mut Rng) -> (DMatrix<f64>, usize) {
         let every: Vec<usize> = (0..self.episodes.len()).collect();
-        self.global_batch_of(&every, slots, rng)
+        self.global_batch_of(&every, model, rng)
     }
 
-    /// [`ExpertData::global_batch`] drawing its demos from `pool` only (episode indices):
-    /// behavioural cloning builds M^G from its training split, so the demos it validates on
+    /// `model.global_slots` frames from `n` demos drawn from `pool` (episode indices), laid out
+    /// demo after demo for the lockstep build: a window of `global_slots / n` consecutive
+    /// frames of each. `n` is `model.global_demos`, or by default as many whole demos as fill
+    /// the slots (at least one, whose first `global_slots` frames are used when it is longer).
+    /// A window shorter than its demo starts at a seeded random frame, so every part of a
+    /// demo can reach the memory; a whole demo starts at its first frame and draws nothing.
+    /// Behavioural cloning passes its training split as `pool`, so the demos it validates on
     /// never sit in the memory the policy reads.
     pub fn global_batch_of(
         &self,
         pool: &[usize],
-        slots: usize,
+        model: &ModelConfig,
         rng: &mut Rng,
     ) -> (DMatrix<f64>, usize) {
+        let slots = model.global_slots;
         let len = self.episodes.first().map_or(1, |e| e.obs.ncols()).max(1);
-        let n = (slots / len).clamp(1, pool.len().max(1));
+        let n = model
+            .global_demos
+            .unwrap_or(slots / len)
+            .clamp(1, pool.len().max(1));
+        let random_windows = model.global_demos.is_some();
         let per = slots / n;
         let mut picks = pool.to_vec();
         shuffle(&mut picks, rng);
@@ -79,9 +89,14 @@ impl ExpertData {
         let mut out = DMatrix::zeros(dim, per * n);
         for (k, &i) in picks.iter().take(n).enumerate() {
             let e = &self.episodes[i].obs;
-            for t in 0..per.min(e.ncols()) {
-                out.column_mut(k * per + t).copy_from(&e.column(t));
-            }
+            let start = if random_windows && e.ncols() > per {
+                rng.below(e.ncols() - per + 1)
+            } else {
+                0
+            };
+            let window = per.min(e.ncols() - start);
+            out.columns_mut(k * per, window)
+                .copy_from(&e.columns(start, window));
         }
         (out, n)
     }
@@ -111,5 +126,83 @@ pub fn shuffle<T>(v: &mut [T], rng: &mut Rng) {
     for i in (1..v.len()).rev() {
         let j = rng.below(i + 1);
         v.swap(i, j);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Demos whose observation row 0 names the frame: `1000 × demo + frame`.
+    fn labelled(demos: usize, frames: usize) -> ExpertData {
+        ExpertData {
+            episodes: (0..demos)
+                .map(|d| ExpertEpisode {
+                    obs: DMatrix::from_fn(2, frames, |_, t| (1000 * d + t) as f64),
+                    actions: DMatrix::zeros(3, frames),
+                    style: d % 3,
+                })
+                .collect(),
+        }
+    }
+
+    /// The (demo, first frame) of each window, checking that every window is consecutive
+    /// frames of one demo.
+    fn windows(gobs: &DMatrix<f64>, n: usize) -> Vec<(usize, usize)> {
+        let per = gobs.ncols() / n;
+        (0..n)
+            .map(|k| {
+                let first = gobs[(0, k * per)] as usize;
+                for t in 0..per {
+                    assert_eq!(gobs[(0, k * per + t)] as usize, first + t, "window {k}");
+                }
+                (first / 1000, first % 1000)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn by_default_the_memory_holds_whole_demos_from_their_first_frame() {
+        let data = labelled(6, 10);
+        let mut model = ModelConfig::tiny();
+        model.global_slots = 30;
+        let (gobs, n) = data.global_batch_of(&[0, 2, 3, 5], &model, &mut Rng::new(1));
+        assert_eq!((n, gobs.ncols()), (3, 30));
+        let w = windows(&gobs, n);
+        assert!(
+            w.iter()
+                .all(|&(d, start)| start == 0 && [0, 2, 3, 5].contains(&d)),
+            "{w:?}"
+        );
+        // a memory smaller than a demo is the prefix of one
+        model.global_slots = 4;
+        let (gobs, n) = data.global_batch_of(&[1, 4], &model, &mut Rng::new(1));
+        assert_eq!((n, gobs.ncols()), (1, 4));
+        assert_eq!(windows(&gobs, n)[0].1, 0);
+    }
+
+    #[test]
+    fn global_demos_writes_seeded_random_windows_of_distinct_pool_demos() {
+        let data = labelled(12, 10);
+        let mut model = ModelConfig::tiny();
+        model.global_slots = 20;
+        model.global_demos = Some(5);
+        let pool: Vec<usize> = (0..12).filter(|d| d % 2 == 1).chain([0, 4]).collect();
+        let mut starts = std::collections::BTreeSet::new();
+        for seed in 0..40 {
+            let (gobs, n) = data.global_batch_of(&pool, &model, &mut Rng::new(seed));
+            assert_eq!((n, gobs.ncols()), (5, 20));
+            let w = windows(&gobs, n);
+            let mut demos: Vec<usize> = w.iter().map(|&(d, _)| d).collect();
+            demos.sort_unstable();
+            demos.dedup();
+            assert_eq!(demos.len(), 5, "distinct demos {w:?}");
+            assert!(demos.iter().all(|d| pool.contains(d)), "{w:?}");
+            starts.extend(w.iter().map(|&(_, s)| s));
+            let again = data.global_batch_of(&pool, &model, &mut Rng::new(seed)).0;
+            assert_eq!(gobs, again, "seed {seed}");
+        }
+        // 4-frame windows of 10-frame demos start anywhere in 0..=6, the last frames included
+        assert_eq!(starts, (0..=6).collect(), "window starts");
     }
 }

@@ -232,7 +232,7 @@ pub fn gail_update(
         && state.iteration.is_multiple_of(g.global_refresh)
     {
         let t3 = Instant::now();
-        let (gobs, n) = data.global_batch(state.policy.config().global_slots, &mut state.rng);
+        let (gobs, n) = data.global_batch(state.policy.config(), &mut state.rng);
         state.policy.rebuild_global(&gobs, n);
         stats.global_refresh_seconds = t3.elapsed().as_secs_f64();
     }

@@ -292,7 +292,7 @@ pub fn pretrain(
     norm.hide(&cfg.hidden_feature_indices().map_err(TrainError::Config)?);
     policy.set_normalizer(norm);
     let mut rng = magail_model::Rng::new(cfg.seed ^ 0x61);
-    let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut rng);
+    let (gobs, n) = data.global_batch(&cfg.model, &mut rng);
     policy.rebuild_global(&gobs, n);
     progress(Progress::Stage("behavioural cloning"));
     let report = behavioural_cloning(

@@ -663,7 +663,7 @@ mod tests {
             let mut policy = Policy::<f64>::new(&cfg.model);
             if algo == Algo::MaGail && cfg.model.use_global {
                 let data = crate::fixtures::synthetic_expert_data(obs_dim, 6, frames, 8);
-                let (gobs, n) = data.global_batch(cfg.model.global_slots, &mut Rng::new(3));
+                let (gobs, n) = data.global_batch(&cfg.model, &mut Rng::new(3));
                 policy.rebuild_global(&gobs, n);
             }
             let start = GailState::new(policy, &cfg);

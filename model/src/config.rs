@@ -73,6 +73,11 @@ pub struct ModelConfig {
     pub local_slots: usize,
     /// Global memory slots k_G (500 × demos in the paper).
     pub global_slots: usize,
+    /// How many demonstrations M^G is written from, streamed in lockstep, each contributing a
+    /// window of `global_slots / global_demos` consecutive frames. Absent (and then not
+    /// serialised) = as many whole demos as fill `global_slots`, the paper's construction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub global_demos: Option<usize>,
     /// Width of the augmented state s̀.
     pub aug_dim: usize,
     /// Hidden widths of the policy head.
@@ -118,6 +123,7 @@ impl ModelConfig {
             enc_hidden: vec![16],
             local_slots: 16,
             global_slots: 32,
+            global_demos: None,
             aug_dim: 8,
             head_hidden: vec![16],
             use_local: true,
@@ -142,6 +148,7 @@ impl ModelConfig {
             enc_hidden: vec![128],
             local_slots: 500,
             global_slots: 2_000,
+            global_demos: None,
             aug_dim: 64,
             head_hidden: vec![64],
             gru_hidden: 64,
@@ -160,6 +167,7 @@ impl ModelConfig {
             enc_hidden: vec![256],
             local_slots: 500,
             global_slots: 25_000,
+            global_demos: None,
             aug_dim: 256,
             head_hidden: vec![128],
             gru_hidden: 256,
@@ -214,6 +222,16 @@ impl ModelConfig {
             }
             if self.use_global {
                 pos(self.global_slots, "global_slots")?;
+                if let Some(n) = self.global_demos {
+                    pos(n, "global_demos")?;
+                    if !self.global_slots.is_multiple_of(n) {
+                        return Err(format!(
+                            "global_slots = {} is not a multiple of global_demos = {n}: every \
+                             demo writes the same number of slots",
+                            self.global_slots
+                        ));
+                    }
+                }
             }
         }
         if self.kind == PolicyKind::Gru {
@@ -392,5 +410,24 @@ mod tests {
             width: 8,
         };
         assert!(bad.validate().is_err());
+    }
+
+    /// `global_demos` is absent from the JSON unless set (snapshots written before it existed,
+    /// and today's default, read and write the same bytes), and must divide the slots.
+    #[test]
+    fn global_demos_is_optional_and_divides_the_slots() {
+        let mut c = ModelConfig::tiny();
+        let json = serde_json::to_string(&c).expect("json");
+        assert!(!json.contains("global_demos"), "{json}");
+        assert_eq!(serde_json::from_str::<ModelConfig>(&json).expect("read"), c);
+        c.global_demos = Some(4);
+        let json = serde_json::to_string(&c).expect("json");
+        assert_eq!(serde_json::from_str::<ModelConfig>(&json).expect("read"), c);
+        assert_eq!(c.validate(), Ok(()));
+        c.global_demos = Some(5);
+        let e = c.validate().expect_err("32 slots over 5 demos");
+        assert!(e.contains("global_demos = 5"), "{e}");
+        c.global_demos = Some(0);
+        assert!(c.validate().is_err());
     }
 }

@@ -1243,6 +1243,7 @@ mod tests {
             enc_hidden: vec![5],
             local_slots: 5,
             global_slots: 7,
+            global_demos: None,
             aug_dim: 4,
             head_hidden: vec![5],
             use_local: true,
@@ -1553,6 +1554,7 @@ mod tests {
     ) -> (MagailPolicy<f64>, SeqBatch<f64>, DMatrix<f64>, DMatrix<f64>) {
         let cfg = ModelConfig {
             global_slots: 6,
+            global_demos: None,
             ..micro(PolicyKind::Magail)
         };
         let Policy::Magail(p) = Policy::<f64>::new(&cfg) else {

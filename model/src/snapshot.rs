@@ -727,6 +727,7 @@ mod tests {
     fn every_flipped_byte_and_truncation_is_detected() {
         let p = Policy::<f32>::new(&ModelConfig {
             global_slots: 4,
+            global_demos: None,
             local_slots: 4,
             ..ModelConfig::tiny()
         });
