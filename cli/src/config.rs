@@ -91,6 +91,7 @@ mod tests {
         assert_eq!(cfg.sim.layout, "generated:12");
         assert!(cfg.sim.layouts.is_empty());
         assert_eq!(cfg.gail.bc_steps, Some(20));
+        assert_eq!(cfg.model.global_demos, Some(8));
     }
 
     #[test]
@@ -103,6 +104,12 @@ mod tests {
         std::fs::write(&p, "[sim]\nlanes = 0\n").expect("write");
         let e = format!("{:#}", load("quick", Some(&p)).expect_err("zero lanes"));
         assert!(e.contains("lanes"), "{e}");
+        std::fs::write(&p, "[model]\nglobal_demo = 8\n").expect("write");
+        let e = format!(
+            "{:#}",
+            load("quick", Some(&p)).expect_err("misspelt model key")
+        );
+        assert!(e.contains("global_demo"), "{e}");
         assert!(load("huge", None).is_err());
     }
 

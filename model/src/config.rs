@@ -54,8 +54,10 @@ pub const FEATURES_DIM: usize = 73;
 /// Action width: [steer, accel, brake].
 pub const ACT_DIM: usize = 3;
 
-/// Everything needed to rebuild a model (stored as JSON in snapshots).
+/// Everything needed to rebuild a model (stored as JSON in snapshots). Unknown keys are
+/// refused, so a misspelt `[model]` key in a config file is an error, not a silent default.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ModelConfig {
     /// Preset name this came from (informational).
     pub name: String,
