@@ -245,9 +245,9 @@ fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig
     let mut theta = state.policy.flat_params();
     // f64 under either precision, by results: f32 passes land within 2e-5 of the f64 steps
     // from the same θ (bench/examples/bc_steps_precision.rs) and make a default MA-GAIL
-    // iteration 1.4× faster, but over 7 paired quick seeds the chosen policies left the road
-    // more (+5.9 frames per trajectory [-0.2, +12.9], 2 seeds above 15 against 1) and drove
-    // 2.5 points less far (RESULTS.md, session 22).
+    // iteration 1.4× faster, but over 12 paired quick seeds the chosen policies left the road
+    // more (+5.6 frames per trajectory [+1.3, +10.1], 2 seeds above 15 against 1) and drove
+    // 2.3 points less far (RESULTS.md, sessions 22–23).
     let nll = bc_steps(&mut state.policy, &mut theta, &mut state.rng, data, cfg);
     let _ = state.policy.set_flat_params(&theta);
     nll
