@@ -1,53 +1,64 @@
 #!/usr/bin/env bash
 # Every Nth checkpoint of a run, scored twice with mean actions: on the protocol's episodes
 # (`--seed S`, S the run's seed) and on validation episodes of other seeds (`--seed 100+S`);
-# then which checkpoint the validation episodes choose (the fewest off-road frames per
-# trajectory, ties to the longer distance; the protocol's episodes are never used to choose).
-# The run must keep its checkpoints: train it with `checkpoint_every = 1` and
-# `keep_checkpoints = 30` in its config (checkpointing draws no random number).
+# then which checkpoint the validation episodes choose by `[selection]`'s rule (the fewest
+# off-road frames per trajectory among those driving ≥ FLOOR × the experts' validation
+# distance — all of them if none does —, ties to the longer distance, then the earlier; the
+# protocol's episodes are never used to choose). The run must keep its checkpoints: train it
+# with `checkpoint_every = 1` and `keep_checkpoints = 30` in its config (checkpointing draws no
+# random number).
 #
 #   scripts/checkpoint-sweep.sh RUN_DIR SEED [STEP]     # STEP: every STEP-th checkpoint (2)
+#   VAL_EPISODES=120 FLOOR=0.9 scripts/checkpoint-sweep.sh RUN_DIR SEED   # another rule
 #
-# Writes RUN_DIR/sweep/{protocol,validation}/K.json and prints one line per checkpoint and the
-# choice. Environment: MAGAIL_BIN (default target/release/magail), JOBS (default 2), NICE (19).
+# Writes RUN_DIR/sweep/{protocol,validation-E}/K.json (E validation episodes: the first 40 are
+# the run's own, more extend them) and prints one line per checkpoint and the choice.
+# Environment: MAGAIL_BIN (default target/release/magail), JOBS (default 2), NICE (19),
+# VAL_EPISODES (default 40, the quick preset's `selection.episodes`), FLOOR (default 0.85,
+# `selection.min_distance`; 0 = no floor).
 set -euo pipefail
-[ $# -ge 2 ] || { sed -n '2,12p' "$0" >&2; exit 2; }
+[ $# -ge 2 ] || { sed -n '2,18p' "$0" >&2; exit 2; }
 run=$1 seed=$2 step=${3:-2}
+val_episodes=${VAL_EPISODES:-40} floor=${FLOOR:-0.85}
 bin=${MAGAIL_BIN:-target/release/magail}
 [ -f "$run/config.json" ] || { echo "$run is not a run directory (no config.json)" >&2; exit 1; }
-mkdir -p "$run/sweep/protocol" "$run/sweep/validation"
+validation=validation-$val_episodes
+mkdir -p "$run/sweep/protocol" "$run/sweep/$validation"
 
-one() { # checkpoint-file kind base
+one() { # checkpoint-file kind base episodes
     local k; k=$(basename "$1" .safetensors); k=$((10#${k#ckpt-}))
     local out=$run/sweep/$2/$k.json
     [ -f "$out" ] && return 0
-    nice -n "${NICE:-19}" "$bin" eval --run "$run" --checkpoint "$1" --seed "$3" --actions mean \
-        --json "$out" >"$out.log" 2>&1 || { echo "eval of $1 failed: $out.log" >&2; return 1; }
+    nice -n "${NICE:-19}" "$bin" eval --run "$run" --checkpoint "$1" --seed "$3" --episodes "$4" \
+        --actions mean --json "$out" >"$out.log" 2>&1 || { echo "eval of $1 failed: $out.log" >&2; return 1; }
 }
 export -f one; export run bin
 for f in "$run"/checkpoints/ckpt-*.safetensors; do
     k=$(basename "$f" .safetensors); k=$((10#${k#ckpt-}))
     (( k % step == 0 )) || continue
-    echo "$f protocol $seed"; echo "$f validation $((100 + seed))"
-done | xargs -P "${JOBS:-2}" -L 1 bash -c 'one "$0" "$1" "$2"'
+    echo "$f protocol $seed 20"; echo "$f $validation $((100 + seed)) $val_episodes"
+done | xargs -P "${JOBS:-2}" -L 1 bash -c 'one "$0" "$1" "$2" "$3"'
 
-python3 - "$run/sweep" <<'PY'
+python3 - "$run/sweep" "$validation" "$floor" <<'PY'
 import json, os, sys
-sweep = sys.argv[1]
+sweep, kind, floor = sys.argv[1], sys.argv[2], float(sys.argv[3])
 def scores(kind):
-    out = {}
+    out, experts = {}, {}
     for name in os.listdir(f"{sweep}/{kind}"):
         if name.endswith(".json"):
-            e = json.load(open(f"{sweep}/{kind}/{name}"))["policy"]["emergent"]
-            out[int(name[:-5])] = e
-    return out
-protocol, validation = scores("protocol"), scores("validation")
+            report = json.load(open(f"{sweep}/{kind}/{name}"))
+            out[int(name[:-5])] = report["policy"]["emergent"]
+            experts[int(name[:-5])] = report["experts"]["emergent"]["distance_km"]
+    return out, experts
+protocol, _ = scores("protocol")
+validation, experts = scores(kind)
 for k in sorted(protocol):
     p, v = protocol[k], validation[k]
     print(f"checkpoint {k:3}: protocol {p['distance_km']:.3f} km, {p['offroad_frames']:5.1f} off-road, "
           f"{p['collisions']:.2f} collisions | validation {v['distance_km']:.3f} km, "
           f"{v['offroad_frames']:5.1f} off-road")
-best = min(validation, key=lambda k: (validation[k]["offroad_frames"], -validation[k]["distance_km"]))
+far = [k for k in validation if validation[k]["distance_km"] >= floor * experts[k]] or list(validation)
+best = min(far, key=lambda k: (validation[k]["offroad_frames"], -validation[k]["distance_km"], k))
 last = max(protocol)
 for name, k in [("chosen on validation", best), ("last", last)]:
     p = protocol[k]
