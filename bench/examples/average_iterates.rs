@@ -14,7 +14,7 @@
 use magail_learner::checkpoint::{checkpoint_path, decode, encode};
 use magail_learner::config::TrainConfig;
 use magail_learner::data::ExpertData;
-use magail_model::config::PolicyKind;
+use magail_model::config::{ModelConfig, PolicyKind};
 use magail_model::params::ModuleExt;
 use magail_sim::demo::DemoSet;
 use std::path::PathBuf;
@@ -62,10 +62,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if config.kind == PolicyKind::Magail && config.use_global {
         let data = ExpertData::from_demos(&DemoSet::load(&dir.join("demos.bin"))?);
         let mut rng = draw.map_or_else(|| state.rng.clone(), magail_rng::Rng::new);
-        let mut written = config.clone();
-        if demos.is_some() {
-            written.global_demos = demos;
-        }
+        let written = ModelConfig {
+            global_demos: demos.or(config.global_demos),
+            ..config.clone()
+        };
         let (gobs, n) = data.global_batch(&written, &mut rng);
         state.policy.rebuild_global(&gobs, n);
     }

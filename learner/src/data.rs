@@ -63,10 +63,11 @@ impl ExpertData {
 
     /// `model.global_slots` frames from `n` demos drawn from `pool` (episode indices), laid out
     /// demo after demo for the lockstep build: a window of `global_slots / n` consecutive
-    /// frames of each. `n` is `model.global_demos`, or by default as many whole demos as fill
-    /// the slots (at least one, whose first `global_slots` frames are used when it is longer).
-    /// A window shorter than its demo starts at a seeded random frame, so every part of a
-    /// demo can reach the memory; a whole demo starts at its first frame and draws nothing.
+    /// frames of each. By default `n` is as many whole demos as fill the slots (at least one,
+    /// of which the first `global_slots` frames are used when it is longer: the paper's
+    /// construction, drawing nothing but the demos). With `model.global_demos = n` a window
+    /// shorter than its demo starts at a seeded random frame, so every part of a demo can
+    /// reach the memory.
     /// Behavioural cloning passes its training split as `pool`, so the demos it validates on
     /// never sit in the memory the policy reads.
     pub fn global_batch_of(
