@@ -627,4 +627,69 @@ fn a_multi_seed_report_aggregates_each_seed_and_is_resumable() {
         md.contains("chosen on validation episodes") && md.contains(&line),
         "{line}\n{md}"
     );
+
+    // `magail compare` pairs the two configurations' real run directories seed by seed.
+    let cmp = magail(
+        &[
+            "compare",
+            "r/seed-{seed}/ma-gail",
+            "s/seed-{seed}/ma-gail",
+            "--seeds",
+            "1,2",
+            "--names",
+            "plain,selection",
+        ],
+        dir.path(),
+    );
+    let t = text(&cmp);
+    assert!(cmp.status.success(), "{t}");
+    assert!(t.contains("Paired over 2 seeds (1, 2)"), "{t}");
+    for row in [
+        "| distance (% of the experts') |",
+        "| off-road frames |",
+        "| mean KL |",
+    ] {
+        assert!(t.contains(row), "{row}: {t}");
+    }
+    // Both arms' MA-GAIL runs have a BC start; the selection arm names its chosen iterates.
+    assert!(t.contains("| BC start: off-road frames |"), "{t}");
+    let seed_1 = t
+        .lines()
+        .find(|l| l.starts_with("| 1 |"))
+        .expect("seed 1 row");
+    let chosen_1 = chosen[0].trim_start_matches("seed 1: ");
+    assert!(seed_1.contains(&format!("| {chosen_1}, ")), "{seed_1}");
+    // BC (an MLP, no GAIL stage) has no BC start: those rows are left out, with a note.
+    let cmp = magail(
+        &[
+            "compare",
+            "r/seed-{seed}/bc",
+            "r/seed-{seed}/ma-gail",
+            "--seeds",
+            "1,2",
+        ],
+        dir.path(),
+    );
+    let t = text(&cmp);
+    assert!(cmp.status.success(), "{t}");
+    assert!(
+        !t.contains("| BC start: off-road frames |")
+            && t.contains("not in every run of both arms, left out"),
+        "{t}"
+    );
+    let missing = magail(
+        &[
+            "compare",
+            "r/seed-{seed}/bc",
+            "r/seed-{seed}/ma-gail",
+            "--seeds",
+            "1,3",
+        ],
+        dir.path(),
+    );
+    let t = text(&missing);
+    assert!(
+        !missing.status.success() && t.contains("arm A, seed 3") && t.contains("seed-3/bc"),
+        "{t}"
+    );
 }

@@ -2,6 +2,7 @@
 
 mod args;
 mod bench;
+mod compare;
 mod config;
 mod demos;
 mod eval;
@@ -53,6 +54,9 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Train every method on one demo set and write the paper's tables and figures.
     Report(report::ReportArgs),
+    /// Pair two configurations' runs seed by seed: means, paired differences with bootstrap
+    /// intervals, closeness to the experts.
+    Compare(compare::CompareArgs),
     /// Measure throughput.
     Bench {
         #[command(subcommand)]
@@ -121,5 +125,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Actor(args) => service::actor(args),
         Command::Eval(args) => eval::run(args),
         Command::Report(args) => report::run(args),
+        Command::Compare(args) => compare::run(args),
     }
 }
