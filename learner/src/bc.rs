@@ -341,7 +341,7 @@ pub fn behavioural_cloning(
         if val_nll < best.0 {
             best = (val_nll, policy.flat_params(), epoch);
             best_global = policy.global_memory().cloned();
-        } else if epoch >= best.2 + cfg.patience {
+        } else if epoch + 1 >= cfg.min_epochs && epoch >= best.2 + cfg.patience {
             break;
         }
     }
@@ -412,6 +412,48 @@ mod tests {
         ExpertData { episodes }
     }
 
+    /// `min_epochs` keeps early stopping from ending BC before that many epochs, and changes
+    /// nothing once they have run: with lr = 0 an MLP's validation loss never improves after
+    /// epoch 0, so patience 0 stops after two epochs; `min_epochs = 4` runs four and still
+    /// keeps epoch 0, and a run that reaches `min_epochs` anyway is the same run.
+    #[test]
+    fn min_epochs_holds_off_early_stopping_and_nothing_else() {
+        let mut cfg = ModelConfig::tiny();
+        cfg.kind = PolicyKind::Mlp;
+        let dim = cfg.obs.dim();
+        let data = linear_episodes(dim, 20, 12, &mut Rng::new(3));
+        let run = |lr: f64, patience: usize, min_epochs: usize| {
+            let mut policy = Policy::<f64>::new(&cfg);
+            policy.set_normalizer(Normalizer::identity(dim));
+            let bc = BcConfig {
+                epochs: 6,
+                lr,
+                frame_batch: 32,
+                val_fraction: 0.3,
+                patience,
+                min_epochs,
+                refit_log_std: false,
+                ..BcConfig::default()
+            };
+            let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 1, |_| {});
+            (
+                report.epochs,
+                report.best_epoch,
+                report.val_nll,
+                policy.flat_params(),
+            )
+        };
+        let (epochs, best, val, theta) = run(0.0, 0, 0);
+        assert_eq!((epochs, best), (2, 0), "validation losses {val:?}");
+        let (epochs, best, val4, theta4) = run(0.0, 0, 4);
+        assert_eq!((epochs, best), (4, 0), "validation losses {val4:?}");
+        assert_eq!((&val4[..2], &theta4), (&val[..], &theta));
+        // Training that runs past min_epochs on its own is untouched by it.
+        let plain = run(1e-3, 6, 0);
+        assert_eq!(plain.0, 6);
+        assert_eq!(run(1e-3, 6, 3), plain);
+    }
+
     /// MA-GAIL's global memory is not part of θ: after early stopping restores the best
     /// epoch's θ, the policy must also carry the memory that epoch was validated with, so it
     /// reproduces the best validation loss exactly (not the loss of the best encoder paired
@@ -435,6 +477,7 @@ mod tests {
             grad_clip: 5.0,
             refit_log_std: false,
             shards: 2,
+            min_epochs: 0,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 5, |_| {});
         assert!(
@@ -478,6 +521,7 @@ mod tests {
             grad_clip: 5.0,
             refit_log_std: false,
             shards: 1,
+            min_epochs: 0,
         };
         let (_, val) = data.split(bc.val_fraction, 5);
         let mut altered = data.clone();
@@ -727,6 +771,7 @@ mod tests {
             grad_clip: 10.0,
             refit_log_std: true,
             shards: 2,
+            min_epochs: 0,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 3, |_| {});
         let best = report.val_nll[report.best_epoch];

@@ -113,6 +113,13 @@ pub struct BcConfig {
     pub val_fraction: f64,
     /// Stop after this many epochs without a better validation loss.
     pub patience: usize,
+    /// Early stopping may end BC only once this many epochs have run (0: as soon as `patience`
+    /// says). The validation loss is noisy (MA-GAIL reads it through a freshly drawn M^G each
+    /// epoch), and a first epoch that stays best for `patience` epochs by a few hundredths of a
+    /// nat is an untrained policy, not a converged one (RESULTS.md, session 24). The best epoch
+    /// is still the one kept.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub min_epochs: usize,
     pub grad_clip: f64,
     /// After each epoch, set log σ to its maximum-likelihood value given the means (the RMS
     /// residual on the training split) instead of leaving it to Adam.
@@ -133,11 +140,16 @@ impl Default for BcConfig {
             frame_batch: 256,
             val_fraction: 0.1,
             patience: 5,
+            min_epochs: 0,
             grad_clip: 5.0,
             refit_log_std: true,
             shards: 2,
         }
     }
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// The adversarial stage.
@@ -883,6 +895,12 @@ impl TrainConfig {
                 self.trpo.max_kl
             ));
         }
+        if self.bc.min_epochs > self.bc.epochs {
+            return Err(format!(
+                "bc.min_epochs = {} exceeds bc.epochs = {}: BC runs at most bc.epochs epochs",
+                self.bc.min_epochs, self.bc.epochs
+            ));
+        }
         if self.bc.shards == 0 || self.bc.shards > 1024 {
             return Err(format!(
                 "bc.shards must be within 1..=1024 (got {})",
@@ -1006,6 +1024,28 @@ mod tests {
         }
         cfg.selection.min_distance = 0.0;
         assert_eq!(cfg.validate(), Ok(()), "0 = no floor");
+    }
+
+    #[test]
+    fn bc_min_epochs_is_written_only_when_set_and_bounded_by_the_epochs() {
+        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+        assert_eq!(cfg.bc.min_epochs, 0);
+        let json = serde_json::to_string(&cfg).expect("json");
+        assert!(
+            !json.contains("min_epochs"),
+            "0 is not written: old configs stay byte-equal"
+        );
+        cfg.bc.min_epochs = cfg.bc.epochs;
+        assert_eq!(cfg.validate(), Ok(()));
+        let json = serde_json::to_string(&cfg).expect("json");
+        let back: TrainConfig = serde_json::from_str(&json).expect("read");
+        assert_eq!(back.bc.min_epochs, cfg.bc.epochs);
+        cfg.bc.min_epochs = cfg.bc.epochs + 1;
+        let err = cfg.validate().expect_err("more than the epochs");
+        assert!(
+            err.contains("bc.min_epochs") && err.contains("bc.epochs"),
+            "{err}"
+        );
     }
 
     #[test]
