@@ -671,6 +671,12 @@ impl TrainConfig {
                 // Sized to finish on 2 cores in well under 20 minutes (BENCHMARKS.md).
                 c.bc.epochs = 8;
                 c.bc.patience = 2;
+                // Seed 2's BC kept its first epoch (validation −4.54 against −4.49 for the next
+                // two), and GAIL from that start left the road 38 and 57 frames per
+                // trajectory in two arms; with 4 epochs at least it ran all 8 and left it 2.
+                // No other of 24 MA-GAIL seeds (nor of the report's other methods) stops
+                // before 4, so their runs are unchanged (RESULTS.md, session 24).
+                c.bc.min_epochs = 4;
                 c.bc.lr = 3e-3;
                 c.bc.batch_episodes = 4;
                 c.gail.fvp_fraction = 0.25;
@@ -1045,6 +1051,17 @@ mod tests {
         assert!(
             err.contains("bc.min_epochs") && err.contains("bc.epochs"),
             "{err}"
+        );
+        // The quick preset never keeps a BC stopped before half its epochs.
+        let quick = TrainConfig::preset("quick").expect("quick");
+        assert_eq!(
+            (quick.bc.epochs, quick.bc.patience, quick.bc.min_epochs),
+            (8, 2, 4)
+        );
+        assert!(
+            serde_json::to_string(&quick)
+                .expect("json")
+                .contains("\"min_epochs\":4")
         );
     }
 
