@@ -92,7 +92,7 @@ mod tests {
         assert!(cfg.sim.layouts.is_empty());
         assert_eq!(cfg.gail.bc_steps, Some(20));
         assert_eq!(cfg.model.global_demos, Some(8));
-        assert_eq!((cfg.bc.patience, cfg.bc.min_epochs), (2, 4));
+        assert_eq!((cfg.bc.patience, cfg.bc.min_epochs), (2, Some(4)));
     }
 
     #[test]

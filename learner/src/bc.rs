@@ -341,7 +341,7 @@ pub fn behavioural_cloning(
         if val_nll < best.0 {
             best = (val_nll, policy.flat_params(), epoch);
             best_global = policy.global_memory().cloned();
-        } else if epoch + 1 >= cfg.min_epochs && epoch >= best.2 + cfg.patience {
+        } else if epoch + 1 >= cfg.min_epochs.unwrap_or(0) && epoch >= best.2 + cfg.patience {
             break;
         }
     }
@@ -422,7 +422,7 @@ mod tests {
         cfg.kind = PolicyKind::Mlp;
         let dim = cfg.obs.dim();
         let data = linear_episodes(dim, 20, 12, &mut Rng::new(3));
-        let run = |lr: f64, patience: usize, min_epochs: usize| {
+        let run = |lr: f64, patience: usize, min_epochs: Option<usize>| {
             let mut policy = Policy::<f64>::new(&cfg);
             policy.set_normalizer(Normalizer::identity(dim));
             let bc = BcConfig {
@@ -443,15 +443,15 @@ mod tests {
                 policy.flat_params(),
             )
         };
-        let (epochs, best, val, theta) = run(0.0, 0, 0);
+        let (epochs, best, val, theta) = run(0.0, 0, None);
         assert_eq!((epochs, best), (2, 0), "validation losses {val:?}");
-        let (epochs, best, val4, theta4) = run(0.0, 0, 4);
+        let (epochs, best, val4, theta4) = run(0.0, 0, Some(4));
         assert_eq!((epochs, best), (4, 0), "validation losses {val4:?}");
         assert_eq!((&val4[..2], &theta4), (&val[..], &theta));
         // Training that runs past min_epochs on its own is untouched by it.
-        let plain = run(1e-3, 6, 0);
+        let plain = run(1e-3, 6, None);
         assert_eq!(plain.0, 6);
-        assert_eq!(run(1e-3, 6, 3), plain);
+        assert_eq!(run(1e-3, 6, Some(3)), plain);
     }
 
     /// MA-GAIL's global memory is not part of θ: after early stopping restores the best
@@ -477,7 +477,7 @@ mod tests {
             grad_clip: 5.0,
             refit_log_std: false,
             shards: 2,
-            min_epochs: 0,
+            min_epochs: None,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 5, |_| {});
         assert!(
@@ -521,7 +521,7 @@ mod tests {
             grad_clip: 5.0,
             refit_log_std: false,
             shards: 1,
-            min_epochs: 0,
+            min_epochs: None,
         };
         let (_, val) = data.split(bc.val_fraction, 5);
         let mut altered = data.clone();
@@ -771,7 +771,7 @@ mod tests {
             grad_clip: 10.0,
             refit_log_std: true,
             shards: 2,
-            min_epochs: 0,
+            min_epochs: None,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 3, |_| {});
         let best = report.val_nll[report.best_epoch];

@@ -113,13 +113,13 @@ pub struct BcConfig {
     pub val_fraction: f64,
     /// Stop after this many epochs without a better validation loss.
     pub patience: usize,
-    /// Early stopping may end BC only once this many epochs have run (0: as soon as `patience`
-    /// says). The validation loss is noisy (MA-GAIL reads it through a freshly drawn M^G each
-    /// epoch), and a first epoch that stays best for `patience` epochs by a few hundredths of a
-    /// nat is an untrained policy, not a converged one (RESULTS.md, session 24). The best epoch
-    /// is still the one kept.
-    #[serde(skip_serializing_if = "is_zero")]
-    pub min_epochs: usize,
+    /// Early stopping may end BC only once this many epochs have run; the best epoch is still
+    /// the one kept. Unset: MA-GAIL runs all `epochs` (its validation loss is read through a
+    /// freshly drawn M^G each epoch and is noisy: stopping on it kept a first epoch on one
+    /// seed, and over the 24 quick seeds running every epoch gave better GAIL results;
+    /// RESULTS.md, session 24), every other method stops as soon as `patience` says (0).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub min_epochs: Option<usize>,
     pub grad_clip: f64,
     /// After each epoch, set log σ to its maximum-likelihood value given the means (the RMS
     /// residual on the training split) instead of leaving it to Adam.
@@ -140,16 +140,12 @@ impl Default for BcConfig {
             frame_batch: 256,
             val_fraction: 0.1,
             patience: 5,
-            min_epochs: 0,
+            min_epochs: None,
             grad_clip: 5.0,
             refit_log_std: true,
             shards: 2,
         }
     }
-}
-
-fn is_zero(n: &usize) -> bool {
-    *n == 0
 }
 
 /// The adversarial stage.
@@ -671,12 +667,6 @@ impl TrainConfig {
                 // Sized to finish on 2 cores in well under 20 minutes (BENCHMARKS.md).
                 c.bc.epochs = 8;
                 c.bc.patience = 2;
-                // Seed 2's BC kept its first epoch (validation −4.54 against −4.49 for the next
-                // two), and GAIL from that start left the road 38 and 57 frames per
-                // trajectory in two arms; with 4 epochs at least it ran all 8 and left it 2.
-                // No other of 24 MA-GAIL seeds (nor of the report's other methods) stops
-                // before 4, so their runs are unchanged (RESULTS.md, session 24).
-                c.bc.min_epochs = 4;
                 c.bc.lr = 3e-3;
                 c.bc.batch_episodes = 4;
                 c.gail.fvp_fraction = 0.25;
@@ -738,6 +728,9 @@ impl TrainConfig {
         }
         if algo != Algo::InfoGail {
             self.gail.lambda_info = 0.0;
+        }
+        if algo == Algo::MaGail {
+            self.bc.min_epochs.get_or_insert(self.bc.epochs);
         }
         let (steps, lr) = GailConfig::bc_defaults(algo);
         self.gail.bc_steps.get_or_insert(steps);
@@ -901,10 +894,12 @@ impl TrainConfig {
                 self.trpo.max_kl
             ));
         }
-        if self.bc.min_epochs > self.bc.epochs {
+        if let Some(min) = self.bc.min_epochs
+            && min > self.bc.epochs
+        {
             return Err(format!(
-                "bc.min_epochs = {} exceeds bc.epochs = {}: BC runs at most bc.epochs epochs",
-                self.bc.min_epochs, self.bc.epochs
+                "bc.min_epochs = {min} exceeds bc.epochs = {}: BC runs at most bc.epochs epochs",
+                self.bc.epochs
             ));
         }
         if self.bc.shards == 0 || self.bc.shards > 1024 {
@@ -1033,35 +1028,39 @@ mod tests {
     }
 
     #[test]
-    fn bc_min_epochs_is_written_only_when_set_and_bounded_by_the_epochs() {
-        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
-        assert_eq!(cfg.bc.min_epochs, 0);
+    fn bc_min_epochs_defaults_per_method_is_written_only_when_set_and_is_bounded() {
+        let mut cfg = TrainConfig::preset("quick").expect("quick");
+        assert_eq!(
+            (cfg.bc.epochs, cfg.bc.patience, cfg.bc.min_epochs),
+            (8, 2, None)
+        );
         let json = serde_json::to_string(&cfg).expect("json");
         assert!(
             !json.contains("min_epochs"),
-            "0 is not written: old configs stay byte-equal"
+            "unset is not written: old configs stay byte-equal"
         );
-        cfg.bc.min_epochs = cfg.bc.epochs;
+        // MA-GAIL's BC runs every epoch; the other methods stop by patience alone.
+        let ma = cfg.clone().for_algo(Algo::MaGail, false, false, false);
+        assert_eq!(ma.bc.min_epochs, Some(8));
+        for algo in [Algo::Bc, Algo::InfoGail, Algo::GailGru] {
+            let other = cfg.clone().for_algo(algo, false, false, false);
+            assert_eq!(other.bc.min_epochs, None, "{algo:?}");
+            assert!(
+                !serde_json::to_string(&other)
+                    .expect("json")
+                    .contains("min_epochs")
+            );
+        }
+        // An explicit setting wins, for MA-GAIL too.
+        cfg.bc.min_epochs = Some(4);
+        let ma = cfg.clone().for_algo(Algo::MaGail, false, false, false);
+        assert_eq!(ma.bc.min_epochs, Some(4));
         assert_eq!(cfg.validate(), Ok(()));
-        let json = serde_json::to_string(&cfg).expect("json");
-        let back: TrainConfig = serde_json::from_str(&json).expect("read");
-        assert_eq!(back.bc.min_epochs, cfg.bc.epochs);
-        cfg.bc.min_epochs = cfg.bc.epochs + 1;
+        cfg.bc.min_epochs = Some(cfg.bc.epochs + 1);
         let err = cfg.validate().expect_err("more than the epochs");
         assert!(
             err.contains("bc.min_epochs") && err.contains("bc.epochs"),
             "{err}"
-        );
-        // The quick preset never keeps a BC stopped before half its epochs.
-        let quick = TrainConfig::preset("quick").expect("quick");
-        assert_eq!(
-            (quick.bc.epochs, quick.bc.patience, quick.bc.min_epochs),
-            (8, 2, 4)
-        );
-        assert!(
-            serde_json::to_string(&quick)
-                .expect("json")
-                .contains("\"min_epochs\":4")
         );
     }
 
