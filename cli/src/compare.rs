@@ -313,12 +313,7 @@ fn compare(args: &CompareArgs) -> Result<String> {
             continue;
         };
         let stats = |v: Vec<f64>| {
-            let mean = v.iter().sum::<f64>() / v.len() as f64;
-            let (lo, hi) = v
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| {
-                    (lo.min(x), hi.max(x))
-                });
+            let (mean, lo, hi) = crate::seeds::mean_min_max(&v);
             format!("{mean:.2} [{lo:.2}, {hi:.2}]")
         };
         let diffs: Vec<f64> = both.iter().map(|(a, b)| b.value - a.value).collect();

@@ -22,6 +22,17 @@ pub struct SeedTable {
     pub reference_rows: usize,
 }
 
+/// Mean, min and max of `v` (NaN for none).
+pub fn mean_min_max(v: &[f64]) -> (f64, f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN, f64::NAN);
+    }
+    let mean = v.iter().sum::<f64>() / v.len() as f64;
+    let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (mean, lo, hi)
+}
+
 /// Suffix of the row that holds a GAIL method's BC start.
 const BC_START: &str = " — its BC start";
 
@@ -82,13 +93,7 @@ impl SeedTable {
             .map(|s| s[j])
             .filter(|x| x.is_finite())
             .collect();
-        if v.is_empty() {
-            return (f64::NAN, f64::NAN, f64::NAN);
-        }
-        let mean = v.iter().sum::<f64>() / v.len() as f64;
-        let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
-        let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        (mean, lo, hi)
+        mean_min_max(&v)
     }
 
     /// `method,seeds,<col>_mean,<col>_min,<col>_max,...`
