@@ -98,6 +98,10 @@ pub enum BenchCommand {
         /// Parts each minibatch is split into (`bc.shards`).
         #[arg(long, default_value_t = 2)]
         shards: usize,
+        /// MA-GAIL: minibatches one global-memory build serves (`bc.global_build_reuse`;
+        /// unset: the preset's value for the algorithm).
+        #[arg(long)]
+        global_build_reuse: Option<usize>,
         /// Thread counts of the learner's rayon pool to measure.
         #[arg(long, value_delimiter = ',', default_value = "1,2")]
         threads: Vec<usize>,
@@ -334,6 +338,7 @@ struct BcBenchReport {
     batch_episodes: usize,
     episode_frames: usize,
     policy_params: usize,
+    global_build_reuse: usize,
     forward_backward_seconds: Figure,
     runs: Vec<BcRun>,
 }
@@ -365,7 +370,7 @@ fn bench_bc(
     preset: &str,
     algo: &str,
     demos: usize,
-    shards: usize,
+    (shards, reuse): (usize, Option<usize>),
     threads: &[usize],
     repeats: usize,
     precision: &str,
@@ -377,7 +382,14 @@ fn bench_bc(
     }
     let precisions = parse_precisions(precision)?;
     let algo: magail_learner::config::Algo = algo.parse().map_err(anyhow::Error::msg)?;
-    let bench = BcBench::new(algo, preset, demos).map_err(anyhow::Error::msg)?;
+    let mut bench = BcBench::new(algo, preset, demos).map_err(anyhow::Error::msg)?;
+    if let Some(r) = reuse {
+        if r == 0 {
+            anyhow::bail!("--global-build-reuse must be at least 1 (minibatches per build)");
+        }
+        bench.cfg.bc.global_build_reuse = r;
+    }
+    let bench = bench;
     let one = |threads: usize, f: &(dyn Fn() -> f64 + Sync)| -> Result<Vec<f64>> {
         with_threads(threads, || {
             f(); // warm-up
@@ -425,6 +437,7 @@ fn bench_bc(
         batch_episodes: bench.cfg.bc.batch_episodes,
         episode_frames: bench.cfg.sim.episode_frames,
         policy_params: magail_model::params::ModuleExt::num_params(&bench.policy),
+        global_build_reuse: bench.cfg.bc.global_build_reuse,
         forward_backward_seconds: Figure::from_samples("one forward+backward pass", "s", unit),
         runs,
     })
@@ -432,7 +445,7 @@ fn bench_bc(
 
 fn print_bc(r: &BcBenchReport) {
     println!(
-        "machine: {} cores, {}\nBC epoch, {} at the {} preset ({} policy parameters): {} synthetic demos of {} frames, minibatches of {} episodes (90 % train, 10 % validation)",
+        "machine: {} cores, {}\nBC epoch, {} at the {} preset ({} policy parameters): {} synthetic demos of {} frames, minibatches of {} episodes (90 % train, 10 % validation), {} minibatch(es) per global-memory build",
         r.machine.cores,
         r.machine.cpu,
         r.algo,
@@ -440,7 +453,8 @@ fn print_bc(r: &BcBenchReport) {
         r.policy_params,
         r.demos,
         r.episode_frames,
-        r.batch_episodes
+        r.batch_episodes,
+        r.global_build_reuse
     );
     let f = &r.forward_backward_seconds;
     println!(
@@ -762,12 +776,21 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
             algo,
             demos,
             shards,
+            global_build_reuse,
             threads,
             repeats,
             precision,
             json,
         } => {
-            let report = bench_bc(&preset, &algo, demos, shards, &threads, repeats, &precision)?;
+            let report = bench_bc(
+                &preset,
+                &algo,
+                demos,
+                (shards, global_build_reuse),
+                &threads,
+                repeats,
+                &precision,
+            )?;
             print_bc(&report);
             write_json(json, &report)
         }
@@ -941,7 +964,8 @@ mod tests {
             BenchCommand::Bc { precision, .. } => assert_eq!(precision, "both"),
             other => panic!("parsed as {other:?}"),
         }
-        let r = bench_bc("tiny", "ma-gail", 4, 2, &[1, 2], 1, "both").unwrap();
+        let r = bench_bc("tiny", "ma-gail", 4, (2, None), &[1, 2], 1, "both").unwrap();
+        assert_eq!(r.global_build_reuse, 1, "the preset's value");
         let runs: Vec<(usize, usize, &str)> = r
             .runs
             .iter()
@@ -958,7 +982,11 @@ mod tests {
             ]
         );
         assert!(r.runs.iter().all(|x| x.epoch_seconds.median > 0.0));
-        assert!(bench_bc("tiny", "ma-gail", 4, 2, &[1], 1, "f16").is_err());
+        assert!(bench_bc("tiny", "ma-gail", 4, (2, None), &[1], 1, "f16").is_err());
+        let r = bench_bc("tiny", "ma-gail", 4, (2, Some(3)), &[1], 1, "f64").unwrap();
+        assert_eq!(r.global_build_reuse, 3);
+        let err = bench_bc("tiny", "ma-gail", 4, (2, Some(0)), &[1], 1, "f64").unwrap_err();
+        assert!(err.to_string().contains("--global-build-reuse"), "{err}");
     }
 
     #[test]

@@ -3,7 +3,8 @@
 use crate::config::{BcConfig, Precision};
 use crate::data::{ExpertData, shuffle};
 use magail_model::Rng;
-use magail_model::nets::Policy;
+use magail_model::memory::BuildPrefix;
+use magail_model::nets::{GlobalBuild, Policy};
 use magail_model::optim::{Adam, clip_grad_norm};
 use magail_model::params::ModuleExt;
 use magail_model::policy::{GaussianPolicy, SeqBatch, bc_nll_sharded};
@@ -20,6 +21,14 @@ pub struct BcReport {
     pub train_nll: Vec<f64>,
     pub val_nll: Vec<f64>,
     pub seconds: f64,
+    /// MA-GAIL: whole builds of M^G the minibatch steps trained through (one per minibatch,
+    /// or one per `bc.global_build_reuse` minibatches); 0 for the other policies.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub global_builds: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 /// Episodes `idx` as one lockstep batch (all episodes must have the same length), with a
@@ -246,6 +255,7 @@ pub fn behavioural_cloning(
     let mut passes32 = (precision == Precision::F32 && !feed_forward)
         .then(|| crate::shards32::policy_f32(policy))
         .flatten();
+    let reuse = cfg.global_build_reuse.max(1);
     for epoch in 0..cfg.epochs {
         shuffle(&mut order, &mut rng);
         let mut epoch_loss = 0.0;
@@ -253,6 +263,9 @@ pub fn behavioural_cloning(
         // Feed-forward policies learn from shuffled frames (many small steps); recurrent ones
         // from whole episodes, since every sequence must start at an episode start.
         let shards = cfg.shards.max(1);
+        // Each epoch's first minibatch makes a whole build (`bc.global_build_reuse`).
+        let mut reused64: Option<ReusedBuild<f64>> = None;
+        let mut reused32: Option<ReusedBuild<f32>> = None;
         let minibatches: Vec<Vec<(SeqBatch<f64>, DMatrix<f64>)>> = if feed_forward {
             let mut pairs: Vec<(usize, usize)> = order
                 .iter()
@@ -296,14 +309,18 @@ pub fn behavioural_cloning(
                         .iter()
                         .map(|(sb, a)| (sb.cast(), a.map(|v| v as f32)))
                         .collect();
+                    let build = (global, reuse, &mut reused32, &mut report.global_builds);
                     let (loss, grad) =
-                        minibatch_nll_grad(p32, &parts, global, (data, &train), &mut rng);
+                        minibatch_nll_grad(p32, &parts, build, (data, &train), &mut rng);
                     (
                         f64::from(loss),
                         grad.iter().map(|&g| f64::from(g)).collect(),
                     )
                 }
-                None => minibatch_nll_grad(policy, &parts, global, (data, &train), &mut rng),
+                None => {
+                    let build = (global, reuse, &mut reused64, &mut report.global_builds);
+                    minibatch_nll_grad(policy, &parts, build, (data, &train), &mut rng)
+                }
             };
             if !loss.is_finite() {
                 continue;
@@ -359,23 +376,71 @@ pub fn behavioural_cloning(
 /// One minibatch's mean NLL and its gradient by `policy`, in the policy's own precision.
 /// MA-GAIL with a global memory also trains the global write controller: M^G is rebuilt with
 /// gradient over a truncated window of its last writes (the expert episodes for the build are
-/// drawn from the training split `pool` by `rng`, in either precision alike).
+/// drawn from the training split `pool` by `rng`, in either precision alike) — or, while the
+/// last build has served fewer than `reuse` minibatches, only that window is rerun from the
+/// state the build reached before it (no draw).
 fn minibatch_nll_grad<T: Real>(
     policy: &mut Policy<T>,
     parts: &[(SeqBatch<T>, DMatrix<T>)],
-    global: bool,
+    (global, reuse, reused, builds): (bool, usize, &mut Option<ReusedBuild<T>>, &mut usize),
     (data, pool): (&ExpertData, &[usize]),
     rng: &mut Rng,
 ) -> (T, Vec<T>) {
     match (global, policy) {
         (true, Policy::Magail(p)) => {
+            if let Some(r) = reused.as_mut().filter(|r| r.uses < reuse) {
+                r.uses += 1;
+                let build = GlobalBuild::FromPrefix {
+                    prefix: &r.prefix,
+                    window_obs: &r.window_obs,
+                };
+                let (loss, grad, _) = p.bc_nll_through_build(parts, build);
+                return (loss, grad);
+            }
             let (gobs, n) = data.global_batch_of(pool, &p.cfg, rng);
             let gobs = gobs.map(T::c);
             let window = p.cfg.bptt_window.min(8);
-            p.bc_nll_with_build_sharded(parts, &gobs, n, window)
+            *builds += 1;
+            if reuse <= 1 {
+                return p.bc_nll_with_build_sharded(parts, &gobs, n, window);
+            }
+            let build = GlobalBuild::Full {
+                expert_obs: &gobs,
+                n_demos: n,
+                window,
+                keep_prefix: true,
+            };
+            let (loss, grad, prefix) = p.bc_nll_through_build(parts, build);
+            *reused = prefix.map(|prefix| ReusedBuild {
+                window_obs: window_columns(&gobs, prefix.demos(), prefix.first(), prefix.len()),
+                prefix,
+                uses: 1,
+            });
+            (loss, grad)
         }
         (_, p) => bc_nll_sharded(p, parts),
     }
+}
+
+/// A build's untraced head kept for the next minibatches (`bc.global_build_reuse`), with the
+/// observations of the frames its traced tail writes and the minibatches it has served.
+struct ReusedBuild<T: Real> {
+    prefix: BuildPrefix<T>,
+    window_obs: DMatrix<T>,
+    uses: usize,
+}
+
+/// The columns of `obs` (`n` demos of `len` frames side by side) that a build's steps
+/// `first..len` write, in [`GlobalBuild::FromPrefix`]'s layout: demo `b`'s step `first + t`
+/// in column `b · (len − first) + t`.
+fn window_columns<T: Real>(obs: &DMatrix<T>, n: usize, first: usize, len: usize) -> DMatrix<T> {
+    let w = len - first;
+    let mut out = DMatrix::zeros(obs.nrows(), n * w);
+    for b in 0..n {
+        out.columns_mut(b * w, w)
+            .copy_from(&obs.columns(b * len + first, w));
+    }
+    out
 }
 
 /// Columns of `m` at `idx`.
@@ -478,6 +543,7 @@ mod tests {
             refit_log_std: false,
             shards: 2,
             min_epochs: None,
+            global_build_reuse: 1,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 5, |_| {});
         assert!(
@@ -501,6 +567,64 @@ mod tests {
         );
     }
 
+    /// `bc.global_build_reuse = R`: one whole build serves R consecutive minibatches (each
+    /// epoch starts afresh), so an epoch of 5 minibatches makes 5, 3 (R = 2) or 1 (R ≥ 5)
+    /// builds; 1 is the run without the option; reuse changes the run, repeats it exactly,
+    /// and still learns (the validation loss falls), in f64 and on the f32 passes.
+    #[test]
+    fn global_build_reuse_serves_r_minibatches_per_build_and_still_learns() {
+        let cfg = ModelConfig::tiny();
+        assert!(cfg.kind == PolicyKind::Magail && cfg.use_global);
+        let dim = cfg.obs.dim();
+        let data = linear_episodes(dim, 12, 12, &mut Rng::new(17));
+        let run = |reuse: usize, precision: Precision| {
+            let mut policy = Policy::<f64>::new(&cfg);
+            policy.set_normalizer(Normalizer::identity(dim));
+            let bc = BcConfig {
+                epochs: 3,
+                lr: 0.01,
+                batch_episodes: 2,
+                val_fraction: 1.0 / 6.0,
+                patience: 3,
+                refit_log_std: false,
+                global_build_reuse: reuse,
+                ..BcConfig::default()
+            };
+            let report = behavioural_cloning(&mut policy, &data, &bc, precision, 9, |_| {});
+            (
+                report,
+                policy.flat_params(),
+                policy.global_memory().cloned(),
+            )
+        };
+        for precision in [Precision::F64, Precision::F32] {
+            let (exact, theta1, mem1) = run(1, precision);
+            assert_eq!(exact.epochs, 3);
+            // 10 training demos in minibatches of 2: 5 per epoch
+            assert_eq!(exact.global_builds, 15, "{precision:?}");
+            let (r2, theta2, _) = run(2, precision);
+            assert_eq!(r2.global_builds, 9, "{precision:?}: ⌈5 / 2⌉ per epoch");
+            let (all, theta5, mem5) = run(5, precision);
+            assert_eq!(all.global_builds, 3, "{precision:?}: one per epoch");
+            assert_eq!(run(64, precision).0.global_builds, 3);
+            assert_ne!(theta1, theta2, "{precision:?}: reuse is another run");
+            assert_ne!(theta1, theta5);
+            assert_ne!(mem1, mem5);
+            let (again, theta5b, mem5b) = run(5, precision);
+            assert_eq!(
+                (theta5, mem5, again.val_nll),
+                (theta5b, mem5b, all.val_nll.clone())
+            );
+            for r in [&exact, &r2, &all] {
+                assert!(
+                    r.val_nll.iter().all(|v| v.is_finite()) && r.val_nll[2] < r.val_nll[0],
+                    "{precision:?}: {:?}",
+                    r.val_nll
+                );
+            }
+        }
+    }
+
     /// The demos BC validates on never enter the global memory: M^G is built from the
     /// training split (for the minibatches' write-controller gradient and for the epoch's
     /// validation alike), so changing every held-out demo changes neither θ nor M^G.
@@ -522,6 +646,7 @@ mod tests {
             refit_log_std: false,
             shards: 1,
             min_epochs: None,
+            global_build_reuse: 1,
         };
         let (_, val) = data.split(bc.val_fraction, 5);
         let mut altered = data.clone();
@@ -772,6 +897,7 @@ mod tests {
             refit_log_std: true,
             shards: 2,
             min_epochs: None,
+            global_build_reuse: 1,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 3, |_| {});
         let best = report.val_nll[report.best_epoch];

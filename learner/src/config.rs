@@ -129,6 +129,18 @@ pub struct BcConfig {
     /// gradient to rounding and does not depend on the thread count; 1 reproduces the
     /// unsharded arithmetic bit for bit. More parts than cores only adds overhead.
     pub shards: usize,
+    /// MA-GAIL: minibatches one global-memory build serves. Every minibatch trains the global
+    /// controllers through the last writes of a build of M^G; with 1 each builds its own
+    /// (from its own draw of demos), with R > 1 the first of R consecutive minibatches builds
+    /// and the next R − 1 rerun only its traced window from the state the first one reached,
+    /// with their own controllers and encoder (the untraced head, almost all of a build's
+    /// work, then comes from parameters up to R − 1 Adam steps old). 1 is the exact build.
+    #[serde(skip_serializing_if = "is_one")]
+    pub global_build_reuse: usize,
+}
+
+fn is_one(v: &usize) -> bool {
+    *v == 1
 }
 
 impl Default for BcConfig {
@@ -144,6 +156,7 @@ impl Default for BcConfig {
             grad_clip: 5.0,
             refit_log_std: true,
             shards: 2,
+            global_build_reuse: 1,
         }
     }
 }
@@ -902,6 +915,12 @@ impl TrainConfig {
                 self.bc.epochs
             ));
         }
+        if self.bc.global_build_reuse == 0 || self.bc.global_build_reuse > 1024 {
+            return Err(format!(
+                "bc.global_build_reuse must be within 1..=1024 minibatches per build (got {})",
+                self.bc.global_build_reuse
+            ));
+        }
         if self.bc.shards == 0 || self.bc.shards > 1024 {
             return Err(format!(
                 "bc.shards must be within 1..=1024 (got {})",
@@ -1025,6 +1044,27 @@ mod tests {
         }
         cfg.selection.min_distance = 0.0;
         assert_eq!(cfg.validate(), Ok(()), "0 = no floor");
+    }
+
+    #[test]
+    fn bc_global_build_reuse_is_written_only_when_set_and_is_bounded() {
+        let mut cfg = TrainConfig::preset("quick").expect("quick");
+        assert_eq!(cfg.bc.global_build_reuse, 1, "the exact build");
+        let json = |c: &TrainConfig| serde_json::to_string(c).expect("json");
+        assert!(
+            !json(&cfg).contains("global_build_reuse"),
+            "1 is not written: old configs stay byte-equal"
+        );
+        let parsed: TrainConfig = toml::from_str("[bc]\nglobal_build_reuse = 4\n").expect("toml");
+        assert_eq!(parsed.bc.global_build_reuse, 4);
+        cfg.bc.global_build_reuse = 4;
+        assert!(json(&cfg).contains("\"global_build_reuse\":4"));
+        assert_eq!(cfg.validate(), Ok(()));
+        for bad in [0, 1025] {
+            cfg.bc.global_build_reuse = bad;
+            let err = cfg.validate().expect_err("out of range");
+            assert!(err.contains("bc.global_build_reuse"), "{bad}: {err}");
+        }
     }
 
     #[test]

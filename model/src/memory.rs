@@ -678,13 +678,32 @@ pub struct BuildTrace<T: Real> {
     qs: Vec<DMatrix<T>>,
     alphas: Vec<DMatrix<T>>,
     mws: Vec<DMatrix<T>>,
-    /// Step index of the first traced step and frames per demo (to map input gradients back
-    /// to embedding columns `b·len + t`).
+    /// Step index of the first traced step; demo `b`'s step `t` maps its input gradient to
+    /// the embedding column `b·stride + t − offset` of a dL/dE `width` columns wide (the whole
+    /// build's embeddings: stride = len, offset 0; a continuation's window only: stride = the
+    /// window, offset = its first step).
     first: usize,
-    len: usize,
+    stride: usize,
+    offset: usize,
+    width: usize,
 }
 
 impl<T: Real> BuildTrace<T> {
+    fn empty(first: usize, stride: usize, offset: usize, width: usize) -> Self {
+        BuildTrace {
+            mems: Vec::new(),
+            reads: Vec::new(),
+            writes: Vec::new(),
+            qs: Vec::new(),
+            alphas: Vec::new(),
+            mws: Vec::new(),
+            first,
+            stride,
+            offset,
+            width,
+        }
+    }
+
     /// Number of traced (differentiable) steps.
     pub fn window(&self) -> usize {
         self.mems.len()
@@ -897,6 +916,207 @@ pub fn build_global_traced<T: Real>(
     n_demos: usize,
     window: usize,
 ) -> (DMatrix<T>, BuildTrace<T>) {
+    let (mem, tr, _) = build_traced(module, e, n_demos, window, false);
+    (mem, tr)
+}
+
+/// The untraced head of a build: the memory and controller states entering its traced window
+/// (lockstep step `first` of `len`), for [`build_from_prefix_traced`] to continue from with
+/// other controllers. Why: the head is almost all of a build's work, and the controllers a
+/// BC minibatch trains move little between a few consecutive minibatches.
+#[derive(Clone, Debug)]
+pub struct BuildPrefix<T: Real> {
+    mem: DMatrix<T>,
+    ctrl: Ctrl<T>,
+    first: usize,
+    len: usize,
+}
+
+impl<T: Real> BuildPrefix<T> {
+    /// Lockstep steps the prefix has run (the first traced step of a continuation).
+    pub fn first(&self) -> usize {
+        self.first
+    }
+
+    /// Frames per demo of the whole build.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether the prefix covers no step at all (never made by this module: a build whose
+    /// window covers all its steps has no prefix).
+    pub fn is_empty(&self) -> bool {
+        self.first == 0
+    }
+
+    /// Demos built in lockstep.
+    pub fn demos(&self) -> usize {
+        self.ctrl.h_r.ncols()
+    }
+}
+
+/// [`build_global_traced`] that also returns its [`BuildPrefix`] (`None` when the window covers
+/// the whole build, which then has no untraced head). Same bits as [`build_global_traced`].
+pub fn build_global_traced_with_prefix<T: Real>(
+    module: &MemoryModule<T>,
+    e: &DMatrix<T>,
+    n_demos: usize,
+    window: usize,
+) -> (DMatrix<T>, BuildTrace<T>, Option<BuildPrefix<T>>) {
+    build_traced(module, e, n_demos, window, true)
+}
+
+/// The traced tail of a build continued from `prefix` (made by possibly other controllers):
+/// `e_window` holds only the embeddings the tail writes, demo `b`'s step `prefix.first() + t`
+/// in column `b · w + t` (w = `len − first`). Returns the built memory and a trace whose
+/// [`build_backward`] gives dL/dE in that same compact layout (l × n·w).
+pub fn build_from_prefix_traced<T: Real>(
+    module: &MemoryModule<T>,
+    prefix: &BuildPrefix<T>,
+    e_window: &DMatrix<T>,
+) -> (DMatrix<T>, BuildTrace<T>) {
+    let l = module.dim();
+    let k = prefix.mem.ncols();
+    let n_demos = prefix.demos();
+    let w = prefix.len - prefix.first;
+    assert_eq!(
+        e_window.shape(),
+        (l, n_demos * w),
+        "build_from_prefix_traced: the window's embeddings are l × demos·(len − first)"
+    );
+    let mut mem = prefix.mem.clone();
+    let mut ctrl = prefix.ctrl.clone();
+    let mut scratch = BuildScratch::new(l, k, n_demos);
+    let mut tr = BuildTrace::empty(prefix.first, w, prefix.first, n_demos * w);
+    for t in 0..w {
+        for b in 0..n_demos {
+            scratch
+                .x
+                .column_mut(b)
+                .copy_from(&e_window.column(b * w + t));
+        }
+        scratch.traced_step(module, &mem, &mut ctrl, &mut tr);
+        scratch.write(&mut mem, &ctrl);
+    }
+    (mem, tr)
+}
+
+/// Working buffers of one build's lockstep steps.
+struct BuildScratch<T: Real> {
+    x: DMatrix<T>,
+    z: DMatrix<T>,
+    tc: DMatrix<T>,
+    alpha: DMatrix<T>,
+    m: DMatrix<T>,
+    wgt: DMatrix<T>,
+    keep: Vec<T>,
+    halves: BuildHalves<T>,
+}
+
+impl<T: Real> BuildScratch<T> {
+    fn new(l: usize, k: usize, n_demos: usize) -> Self {
+        BuildScratch {
+            x: DMatrix::zeros(l, n_demos),
+            z: DMatrix::zeros(4 * l, n_demos),
+            tc: DMatrix::zeros(l, n_demos),
+            alpha: DMatrix::zeros(k, n_demos),
+            m: DMatrix::zeros(l, n_demos),
+            wgt: DMatrix::zeros(k, n_demos),
+            keep: vec![T::c(1.0); k],
+            halves: BuildHalves::new(l, k, n_demos),
+        }
+    }
+
+    /// The controllers' step on `self.x` (read, attend, write controller), recorded in `tr`.
+    fn traced_step(
+        &mut self,
+        module: &MemoryModule<T>,
+        mem: &DMatrix<T>,
+        ctrl: &mut Ctrl<T>,
+        tr: &mut BuildTrace<T>,
+    ) {
+        tr.mems.push(mem.clone());
+        let (h, c, rc) = module.read.step(&self.x, &ctrl.h_r, &ctrl.c_r);
+        ctrl.h_r = h;
+        ctrl.c_r = c;
+        self.halves
+            .attend(mem, &ctrl.h_r, &mut self.alpha, &mut self.m);
+        let (h, c, wc) = module.write.step(&self.m, &ctrl.h_w, &ctrl.c_w);
+        ctrl.h_w = h;
+        ctrl.c_w = c;
+        tr.reads.push(rc);
+        tr.writes.push(wc);
+        tr.qs.push(ctrl.h_r.clone());
+        tr.alphas.push(self.alpha.clone());
+        tr.mws.push(ctrl.h_w.clone());
+    }
+
+    /// The controllers' step on `self.x`, in place and unrecorded.
+    fn untraced_step(&mut self, module: &MemoryModule<T>, mem: &DMatrix<T>, ctrl: &mut Ctrl<T>) {
+        module.read.step_inplace(
+            &self.x,
+            &mut ctrl.h_r,
+            &mut ctrl.c_r,
+            &mut self.z,
+            &mut self.tc,
+        );
+        self.halves
+            .attend(mem, &ctrl.h_r, &mut self.alpha, &mut self.m);
+        module.write.step_inplace(
+            &self.m,
+            &mut ctrl.h_w,
+            &mut ctrl.c_w,
+            &mut self.z,
+            &mut self.tc,
+        );
+    }
+
+    /// The step's composed write of the write controller's output into `mem`.
+    fn write(&mut self, mem: &mut DMatrix<T>, ctrl: &Ctrl<T>) {
+        let (l, k) = mem.shape();
+        let n_demos = self.alpha.ncols();
+        if self
+            .halves
+            .write(mem, &self.alpha, &ctrl.h_w, &mut self.keep)
+        {
+            return;
+        }
+        // Sequential composition of the n_demos writes, last writer first.
+        write_weights(&self.alpha, &mut self.wgt, &mut self.keep);
+        if crate::thin_gemm::available() && crate::linalg::wide_product_in_one_block(l, k, n_demos)
+        {
+            crate::thin_gemm::scale_and_add_outer(
+                mem.as_mut_slice(),
+                l,
+                &self.keep,
+                ctrl.h_w.as_slice(),
+                self.wgt.as_slice(),
+                n_demos,
+            );
+            return;
+        }
+        for (j, &c) in self.keep.iter().enumerate() {
+            mem.column_mut(j).scale_mut(c);
+        }
+        gemm(
+            T::c(1.0),
+            mem,
+            T::c(1.0),
+            &ctrl.h_w,
+            Tr::N,
+            &self.wgt,
+            Tr::T,
+        );
+    }
+}
+
+fn build_traced<T: Real>(
+    module: &MemoryModule<T>,
+    e: &DMatrix<T>,
+    n_demos: usize,
+    window: usize,
+    keep_prefix: bool,
+) -> (DMatrix<T>, BuildTrace<T>, Option<BuildPrefix<T>>) {
     let l = module.dim();
     let k = e.ncols();
     let n_demos = n_demos.clamp(1, k.max(1));
@@ -904,82 +1124,29 @@ pub fn build_global_traced<T: Real>(
     let first_traced = len.saturating_sub(window);
     let mut mem = e.clone();
     let mut ctrl = Ctrl::zeros(l, n_demos);
-    let mut x = DMatrix::zeros(l, n_demos);
-    let mut z = DMatrix::zeros(4 * l, n_demos);
-    let mut tc = DMatrix::zeros(l, n_demos);
-    let mut alpha = DMatrix::zeros(k, n_demos);
-    let mut m = DMatrix::zeros(l, n_demos);
-    let mut wgt = DMatrix::zeros(k, n_demos);
-    let mut keep = vec![T::c(1.0); k];
-    let mut halves = BuildHalves::new(l, k, n_demos);
-    let mut tr = BuildTrace {
-        mems: Vec::new(),
-        reads: Vec::new(),
-        writes: Vec::new(),
-        qs: Vec::new(),
-        alphas: Vec::new(),
-        mws: Vec::new(),
-        first: first_traced,
-        len,
-    };
+    let mut scratch = BuildScratch::new(l, k, n_demos);
+    let mut tr = BuildTrace::empty(first_traced, len, 0, k);
+    let mut prefix = None;
     for t in 0..len {
         for b in 0..n_demos {
-            x.column_mut(b).copy_from(&e.column(b * len + t));
+            scratch.x.column_mut(b).copy_from(&e.column(b * len + t));
         }
         if t >= first_traced {
-            tr.mems.push(mem.clone());
-            let (h, c, rc) = module.read.step(&x, &ctrl.h_r, &ctrl.c_r);
-            ctrl.h_r = h;
-            ctrl.c_r = c;
-            halves.attend(&mem, &ctrl.h_r, &mut alpha, &mut m);
-            let (h, c, wc) = module.write.step(&m, &ctrl.h_w, &ctrl.c_w);
-            ctrl.h_w = h;
-            ctrl.c_w = c;
-            tr.reads.push(rc);
-            tr.writes.push(wc);
-            tr.qs.push(ctrl.h_r.clone());
-            tr.alphas.push(alpha.clone());
-            tr.mws.push(ctrl.h_w.clone());
+            if keep_prefix && t == first_traced && t > 0 {
+                prefix = Some(BuildPrefix {
+                    mem: mem.clone(),
+                    ctrl: ctrl.clone(),
+                    first: first_traced,
+                    len,
+                });
+            }
+            scratch.traced_step(module, &mem, &mut ctrl, &mut tr);
         } else {
-            module
-                .read
-                .step_inplace(&x, &mut ctrl.h_r, &mut ctrl.c_r, &mut z, &mut tc);
-            halves.attend(&mem, &ctrl.h_r, &mut alpha, &mut m);
-            module
-                .write
-                .step_inplace(&m, &mut ctrl.h_w, &mut ctrl.c_w, &mut z, &mut tc);
+            scratch.untraced_step(module, &mem, &mut ctrl);
         }
-        if halves.write(&mut mem, &alpha, &ctrl.h_w, &mut keep) {
-            continue;
-        }
-        // Sequential composition of the n_demos writes, last writer first.
-        write_weights(&alpha, &mut wgt, &mut keep);
-        if crate::thin_gemm::available() && crate::linalg::wide_product_in_one_block(l, k, n_demos)
-        {
-            crate::thin_gemm::scale_and_add_outer(
-                mem.as_mut_slice(),
-                l,
-                &keep,
-                ctrl.h_w.as_slice(),
-                wgt.as_slice(),
-                n_demos,
-            );
-            continue;
-        }
-        for (j, &c) in keep.iter().enumerate() {
-            mem.column_mut(j).scale_mut(c);
-        }
-        gemm(
-            T::c(1.0),
-            &mut mem,
-            T::c(1.0),
-            &ctrl.h_w,
-            Tr::N,
-            &wgt,
-            Tr::T,
-        );
+        scratch.write(&mut mem, &ctrl);
     }
-    (mem, tr)
+    (mem, tr, prefix)
 }
 
 /// Back-propagate dL/d(built memory) through the traced steps of a build into the global
@@ -992,10 +1159,10 @@ pub fn build_backward<T: Real>(
     d_mem: &DMatrix<T>,
 ) -> DMatrix<T> {
     let Some(first) = tr.mems.first() else {
-        return DMatrix::zeros(d_mem.nrows(), d_mem.ncols());
+        return DMatrix::zeros(d_mem.nrows(), tr.width);
     };
     let (l, k) = first.shape();
-    let mut de = DMatrix::zeros(l, k);
+    let mut de = DMatrix::zeros(l, tr.width);
     let n = tr.qs.first().map_or(0, |q| q.ncols());
     let one = T::c(1.0);
     let zero = T::c(0.0);
@@ -1054,11 +1221,12 @@ pub fn build_backward<T: Real>(
         dm = dm_prev;
         let step = tr.first + t;
         for b in 0..n {
-            let mut c = de.column_mut(b * tr.len + step);
+            let mut c = de.column_mut(b * tr.stride + step - tr.offset);
             c += dx.column(b);
         }
     }
-    if tr.first == 0 {
+    // A window over the whole build reaches its initial memory: the embeddings themselves.
+    if tr.first == 0 && tr.offset == 0 && tr.width == k {
         de += &dm;
     }
     de
@@ -1451,5 +1619,86 @@ mod tests {
         for split in shared {
             assert_eq!(split.is_some(), crate::thin_gemm::available());
         }
+    }
+
+    /// A build continued from its own prefix is the build: the same memory bits and the same
+    /// dL/dE on the window's columns (in the compact layout), at the quick shape and a small
+    /// one, in f64 and f32; continued by other controllers it differs. A wrong window column
+    /// or a prefix taken one step late fails it.
+    #[test]
+    fn a_build_continued_from_its_own_prefix_is_the_build() {
+        fn case<T: Real>(l: usize, n: usize, len: usize, window: usize, seed: u64) {
+            let mut rng = Rng::new(seed);
+            let module = MemoryModule::<T>::new(l, &mut rng);
+            let k = n * len;
+            let e = DMatrix::from_fn(l, k, |_, _| T::c(rng.normal()));
+            let d_mem = DMatrix::from_fn(l, k, |_, _| T::c(rng.normal()));
+            let bits = |m: &DMatrix<T>| m.iter().map(|v| v.f().to_bits()).collect::<Vec<_>>();
+            let (whole, wt) = build_global_traced(&module, &e, n, window);
+            let (kept, kt, prefix) = build_global_traced_with_prefix(&module, &e, n, window);
+            assert_eq!(
+                bits(&whole),
+                bits(&kept),
+                "keeping the prefix moves nothing"
+            );
+            assert_eq!(wt.window(), kt.window());
+            let prefix = prefix.expect("a window shorter than the build leaves a prefix");
+            assert_eq!(
+                (prefix.first(), prefix.len(), prefix.demos()),
+                (len - window, len, n)
+            );
+            let w = window;
+            let cols: Vec<usize> = (0..n)
+                .flat_map(|b| (len - w..len).map(move |t| b * len + t))
+                .collect();
+            let e_window = e.select_columns(cols.iter());
+            let (cont, ct) = build_from_prefix_traced(&module, &prefix, &e_window);
+            assert_eq!(bits(&whole), bits(&cont), "l={l} n={n} len={len} w={w}");
+            let mut m1 = module.clone();
+            let full_de = build_backward(&mut m1, &wt, &d_mem);
+            let mut m2 = module.clone();
+            let window_de = build_backward(&mut m2, &ct, &d_mem);
+            assert_eq!(window_de.shape(), (l, n * w));
+            assert_eq!(
+                bits(&full_de.select_columns(cols.iter())),
+                bits(&window_de),
+                "dL/dE on the window"
+            );
+            // the untraced columns get nothing in the whole build either
+            let rest: f64 = (0..k)
+                .filter(|c| !cols.contains(c))
+                .map(|c| full_de.column(c).iter().map(|v| v.f().abs()).sum::<f64>())
+                .sum();
+            assert_eq!(rest, 0.0);
+            let g = |m: &MemoryModule<T>| {
+                let mut out = Vec::new();
+                crate::params::Module::visit(m, &mut |_, p: &crate::params::Param<T>| {
+                    out.extend(p.grad.iter().map(|v| v.f().to_bits()))
+                });
+                out
+            };
+            assert_eq!(g(&m1), g(&m2), "controller gradients");
+            let mut other = MemoryModule::<T>::new(l, &mut Rng::new(seed + 1));
+            let (moved, _) = build_from_prefix_traced(&other, &prefix, &e_window);
+            assert_ne!(
+                bits(&whole),
+                bits(&moved),
+                "other controllers write otherwise"
+            );
+            other.zero_grad();
+        }
+        case::<f64>(64, 4, 500, 8, 11);
+        case::<f32>(64, 4, 500, 8, 12);
+        case::<f64>(6, 2, 5, 2, 13);
+        case::<f64>(9, 3, 7, 6, 14);
+        // a window over the whole build leaves no prefix
+        let mut rng = Rng::new(15);
+        let module = MemoryModule::<f64>::new(6, &mut rng);
+        let e = DMatrix::from_fn(6, 6, |_, _| rng.normal());
+        assert!(
+            build_global_traced_with_prefix(&module, &e, 2, 3)
+                .2
+                .is_none()
+        );
     }
 }

@@ -483,15 +483,38 @@ impl<T: Real> MagailPolicy<T> {
     /// the encoder cache of the expert frames (None without a global memory).
     fn rebuild_global_traced(
         &mut self,
-        expert_obs: &DMatrix<T>,
-        n_demos: usize,
-        window: usize,
-    ) -> Option<(crate::memory::BuildTrace<T>, EncCache<T>)> {
-        let g = self.global.as_ref()?;
-        let (e, ec) = self.enc.forward(&normalised(&self.norm, expert_obs));
-        let (mem, tr) = crate::memory::build_global_traced(g, &e, n_demos, window);
+        build: GlobalBuild<'_, T>,
+    ) -> (
+        Option<TracedBuild<T>>,
+        Option<crate::memory::BuildPrefix<T>>,
+    ) {
+        let Some(g) = self.global.as_ref() else {
+            return (None, None);
+        };
+        let (mem, tr, ec, prefix) = match build {
+            GlobalBuild::Full {
+                expert_obs,
+                n_demos,
+                window,
+                keep_prefix,
+            } => {
+                let (e, ec) = self.enc.forward(&normalised(&self.norm, expert_obs));
+                let (mem, tr, prefix) = if keep_prefix {
+                    crate::memory::build_global_traced_with_prefix(g, &e, n_demos, window)
+                } else {
+                    let (mem, tr) = crate::memory::build_global_traced(g, &e, n_demos, window);
+                    (mem, tr, None)
+                };
+                (mem, tr, ec, prefix)
+            }
+            GlobalBuild::FromPrefix { prefix, window_obs } => {
+                let (e, ec) = self.enc.forward(&normalised(&self.norm, window_obs));
+                let (mem, tr) = crate::memory::build_from_prefix_traced(g, prefix, &e);
+                (mem, tr, ec, None)
+            }
+        };
         self.global_mem = mem;
-        Some((tr, ec))
+        (Some((tr, ec)), prefix)
     }
 
     /// BC step that also trains the global controllers through the build: rebuilds M^G from
@@ -506,8 +529,24 @@ impl<T: Real> MagailPolicy<T> {
         n_demos: usize,
         window: usize,
     ) -> (T, Vec<T>) {
+        let build = GlobalBuild::Full {
+            expert_obs,
+            n_demos,
+            window,
+            keep_prefix: false,
+        };
+        let (nll, grad, _) = self.bc_nll_through_one_build(batch, actions, build);
+        (nll, grad)
+    }
+
+    fn bc_nll_through_one_build(
+        &mut self,
+        batch: &SeqBatch<T>,
+        actions: &DMatrix<T>,
+        build: GlobalBuild<'_, T>,
+    ) -> (T, Vec<T>, Option<crate::memory::BuildPrefix<T>>) {
         use crate::params::ModuleExt;
-        let trace = self.rebuild_global_traced(expert_obs, n_demos, window);
+        let (trace, prefix) = self.rebuild_global_traced(build);
         let nf = T::c(batch.len().max(1) as f64);
         let (lp, dg) = self.nll_grad_and_global_grad(batch, actions, nf);
         if let (Some(g), Some((tr, ec)), Some(dg)) =
@@ -519,7 +558,7 @@ impl<T: Real> MagailPolicy<T> {
             self.enc.backward(ec, &de);
         }
 
-        (-lp / nf, self.flat_grad())
+        (-lp / nf, self.flat_grad(), prefix)
     }
 
     /// Zeroes the gradients, then accumulates ∂(Σ NLL / `frames`)/∂θ over `batch` (M^G held
@@ -555,11 +594,30 @@ impl<T: Real> MagailPolicy<T> {
         n_demos: usize,
         window: usize,
     ) -> (T, Vec<T>) {
+        let build = GlobalBuild::Full {
+            expert_obs,
+            n_demos,
+            window,
+            keep_prefix: false,
+        };
+        let (nll, grad, _) = self.bc_nll_through_build(shards, build);
+        (nll, grad)
+    }
+
+    /// [`MagailPolicy::bc_nll_with_build_sharded`] with M^G from `build`: a full build (which
+    /// can also hand back its untraced prefix, returned here) or the traced tail of an earlier
+    /// build's prefix continued by the current controllers, whose gradient reaches the
+    /// controllers and the encoder through that tail only, as a full build's does.
+    pub fn bc_nll_through_build(
+        &mut self,
+        shards: &[(SeqBatch<T>, DMatrix<T>)],
+        build: GlobalBuild<'_, T>,
+    ) -> (T, Vec<T>, Option<crate::memory::BuildPrefix<T>>) {
         use crate::params::ModuleExt;
         if let [(batch, actions)] = shards {
-            return self.bc_nll_with_build(batch, actions, expert_obs, n_demos, window);
+            return self.bc_nll_through_one_build(batch, actions, build);
         }
-        let trace = self.rebuild_global_traced(expert_obs, n_demos, window);
+        let (trace, prefix) = self.rebuild_global_traced(build);
         let frames = shards.iter().map(|(b, _)| b.len()).sum::<usize>();
         let nf = T::c(frames.max(1) as f64);
         let parts = crate::policy::par_shards(self, shards, |q, (batch, actions)| {
@@ -588,8 +646,30 @@ impl<T: Real> MagailPolicy<T> {
                 *o += x;
             }
         }
-        (nll, grad)
+        (nll, grad, prefix)
     }
+}
+
+/// A differentiated build's trace and the encoder cache of the embeddings it consumed.
+type TracedBuild<T> = (crate::memory::BuildTrace<T>, EncCache<T>);
+
+/// Where a BC step's global memory comes from ([`MagailPolicy::bc_nll_through_build`]).
+#[derive(Clone, Copy, Debug)]
+pub enum GlobalBuild<'a, T: Real> {
+    /// A whole build from `expert_obs` (`n_demos` demos side by side), its last `window`
+    /// lockstep steps traced; with `keep_prefix` its untraced head is handed back for reuse.
+    Full {
+        expert_obs: &'a DMatrix<T>,
+        n_demos: usize,
+        window: usize,
+        keep_prefix: bool,
+    },
+    /// The traced tail continued from `prefix` over `window_obs`, the observations of the
+    /// frames the tail writes (demo `b`'s step `prefix.first() + t` in column `b · w + t`).
+    FromPrefix {
+        prefix: &'a crate::memory::BuildPrefix<T>,
+        window_obs: &'a DMatrix<T>,
+    },
 }
 
 /// GAIL-GRU policy: s = enc(o), h_t = GRU(s_t, h_{t−1}), μ = head([h; c]).
@@ -1588,6 +1668,65 @@ mod tests {
         let err = rel_err(&g, &num);
         eprintln!("GRADCHECK BC loss through the global build (all params incl. encoder): {err:e}");
         assert!(err < 1e-6, "BC-through-build rel err {err:e}");
+    }
+
+    /// BC through a build continued from a kept prefix (`bc.global_build_reuse`): from the
+    /// prefix θ itself made, the whole build's loss and gradient; from a prefix made by other
+    /// parameters, the exact gradient of the loss with that prefix held fixed (finite
+    /// differences over every parameter, encoder included), sharded or not.
+    #[test]
+    fn bc_through_a_continued_build_prefix_matches_finite_differences() {
+        let (p, b, act, expert) = magail_with_experts(2, 27);
+        // 2 demos of 3 frames, the last 2 lockstep steps traced: a one-step prefix
+        let full = GlobalBuild::Full {
+            expert_obs: &expert,
+            n_demos: 2,
+            window: 2,
+            keep_prefix: true,
+        };
+        let one = [(b.clone(), act.clone())];
+        let (l_full, g_full, prefix) = p.clone().bc_nll_through_build(&one, full);
+        let (l_ref, g_ref) = p.clone().bc_nll_with_build(&b, &act, &expert, 2, 2);
+        assert_eq!(
+            (l_full, &g_full),
+            (l_ref, &g_ref),
+            "keeping the prefix moves nothing"
+        );
+        let prefix = prefix.expect("window 2 of 3 leaves a prefix");
+        let window_obs = expert.select_columns([1, 2, 4, 5].iter());
+        let cont = GlobalBuild::FromPrefix {
+            prefix: &prefix,
+            window_obs: &window_obs,
+        };
+        let (l_cont, g_cont, _) = p.clone().bc_nll_through_build(&one, cont);
+        assert!((l_cont - l_full).abs() < 1e-12, "{l_cont} vs {l_full}");
+        assert!(
+            rel_err(&g_cont, &g_full) < 1e-10,
+            "same θ: the whole build's gradient"
+        );
+        // θ moves after the prefix was made
+        let mut moved = p.clone();
+        let theta: Vec<f64> = p
+            .flat_params()
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + 0.05 * ((i * 7919 % 13) as f64 / 13.0 - 0.5))
+            .collect();
+        moved.set_flat_params(&theta).expect("len");
+        let (loss, g, _) = moved.clone().bc_nll_through_build(&one, cont);
+        assert!((loss - l_full).abs() > 1e-6, "the moved θ changes the loss");
+        let mut probe = moved.clone();
+        let num = numeric(&theta, 1e-5, |t| {
+            probe.set_flat_params(t).expect("len");
+            probe.bc_nll_through_build(&one, cont).0
+        });
+        let err = rel_err(&g, &num);
+        eprintln!("GRADCHECK BC loss through a continued build prefix: {err:e}");
+        assert!(err < 1e-6, "continued-prefix rel err {err:e}");
+        let shards = [sequences(&b, &act, &[0]), sequences(&b, &act, &[1])];
+        let (l_sh, g_sh, _) = moved.clone().bc_nll_through_build(&shards, cont);
+        assert!((l_sh - loss).abs() < 1e-12);
+        assert!(rel_err(&g_sh, &g) < 1e-10, "sharded");
     }
 
     /// Sequences `seqs` of a lockstep batch (and the matching action columns).
