@@ -93,6 +93,7 @@ mod tests {
         assert_eq!(cfg.gail.bc_steps, Some(20));
         assert_eq!(cfg.model.global_demos, Some(8));
         assert_eq!((cfg.bc.patience, cfg.bc.min_epochs), (2, Some(4)));
+        assert_eq!(cfg.bc.global_build_reuse, 1);
     }
 
     #[test]
@@ -102,6 +103,12 @@ mod tests {
         std::fs::write(&p, "[sim]\ntraffic_kars = 40\n").expect("write");
         let e = format!("{:#}", load("quick", Some(&p)).expect_err("unknown key"));
         assert!(e.contains("traffic_kars"), "{e}");
+        std::fs::write(&p, "[bc]\nglobal_build_reuse = 0\n").expect("write");
+        let e = format!(
+            "{:#}",
+            load("quick", Some(&p)).expect_err("no minibatch per build")
+        );
+        assert!(e.contains("bc.global_build_reuse"), "{e}");
         std::fs::write(&p, "[sim]\nlanes = 0\n").expect("write");
         let e = format!("{:#}", load("quick", Some(&p)).expect_err("zero lanes"));
         assert!(e.contains("lanes"), "{e}");
