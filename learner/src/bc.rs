@@ -412,7 +412,12 @@ fn minibatch_nll_grad<T: Real>(
             };
             let (loss, grad, prefix) = p.bc_nll_through_build(parts, build);
             *reused = prefix.map(|prefix| ReusedBuild {
-                window_obs: window_columns(&gobs, prefix.demos(), prefix.first(), prefix.len()),
+                window_obs: window_columns(
+                    &gobs,
+                    prefix.demos(),
+                    prefix.first(),
+                    prefix.frames_per_demo(),
+                ),
                 prefix,
                 uses: 1,
             });

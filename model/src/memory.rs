@@ -939,14 +939,8 @@ impl<T: Real> BuildPrefix<T> {
     }
 
     /// Frames per demo of the whole build.
-    pub fn len(&self) -> usize {
+    pub fn frames_per_demo(&self) -> usize {
         self.len
-    }
-
-    /// Whether the prefix covers no step at all (never made by this module: a build whose
-    /// window covers all its steps has no prefix).
-    pub fn is_empty(&self) -> bool {
-        self.first == 0
     }
 
     /// Demos built in lockstep.
@@ -1644,7 +1638,7 @@ mod tests {
             assert_eq!(wt.window(), kt.window());
             let prefix = prefix.expect("a window shorter than the build leaves a prefix");
             assert_eq!(
-                (prefix.first(), prefix.len(), prefix.demos()),
+                (prefix.first(), prefix.frames_per_demo(), prefix.demos()),
                 (len - window, len, n)
             );
             let w = window;
