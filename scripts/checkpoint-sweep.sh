@@ -10,38 +10,46 @@
 #
 #   scripts/checkpoint-sweep.sh RUN_DIR SEED [STEP]     # STEP: every STEP-th checkpoint (2)
 #   VAL_EPISODES=120 FLOOR=0.9 scripts/checkpoint-sweep.sh RUN_DIR SEED   # another rule
+#   HELD_OUT=technical scripts/checkpoint-sweep.sh RUN_DIR SEED    # + the held-out ceiling
 #
 # Writes RUN_DIR/sweep/{protocol,validation-E}/K.json (E validation episodes: the first 40 are
-# the run's own, more extend them) and prints one line per checkpoint and the choice.
+# the run's own, more extend them) and prints one line per checkpoint and the choice. With
+# HELD_OUT=SCENARIO every scored checkpoint also drives that scenario's protocol episodes
+# (RUN_DIR/sweep/held-out-SCENARIO/K.json), and the last line says how far the best of them
+# gets there against the chosen one: the most any choice among these iterates could reach (it
+# looks at the held-out world, so it is a ceiling, never a rule).
 # Environment: MAGAIL_BIN (default target/release/magail), JOBS (default 2), NICE (19),
 # VAL_EPISODES (default 40, the quick preset's `selection.episodes`), FLOOR (default 0.85,
-# `selection.min_distance`; 0 = no floor).
+# `selection.min_distance`; 0 = no floor), HELD_OUT (unset: none).
 set -euo pipefail
-[ $# -ge 2 ] || { sed -n '2,18p' "$0" >&2; exit 2; }
+[ $# -ge 2 ] || { sed -n '2,24p' "$0" >&2; exit 2; }
 run=$1 seed=$2 step=${3:-2}
 val_episodes=${VAL_EPISODES:-40} floor=${FLOOR:-0.85}
 bin=${MAGAIL_BIN:-target/release/magail}
 [ -f "$run/config.json" ] || { echo "$run is not a run directory (no config.json)" >&2; exit 1; }
+held_out=${HELD_OUT:-}
 validation=validation-$val_episodes
 mkdir -p "$run/sweep/protocol" "$run/sweep/$validation"
+[ -z "$held_out" ] || mkdir -p "$run/sweep/held-out-$held_out"
 
-one() { # checkpoint-file kind base episodes
+one() { # checkpoint-file kind base episodes scenario
     local k; k=$(basename "$1" .safetensors); k=$((10#${k#ckpt-}))
     local out=$run/sweep/$2/$k.json
     [ -f "$out" ] && return 0
     nice -n "${NICE:-19}" "$bin" eval --run "$run" --checkpoint "$1" --seed "$3" --episodes "$4" \
-        --actions mean --json "$out" >"$out.log" 2>&1 || { echo "eval of $1 failed: $out.log" >&2; return 1; }
+        --scenario "$5" --actions mean --json "$out" >"$out.log" 2>&1 || { echo "eval of $1 failed: $out.log" >&2; return 1; }
 }
 export -f one; export run bin
 for f in "$run"/checkpoints/ckpt-*.safetensors; do
     k=$(basename "$f" .safetensors); k=$((10#${k#ckpt-}))
     (( k % step == 0 )) || continue
-    echo "$f protocol $seed 20"; echo "$f $validation $((100 + seed)) $val_episodes"
-done | xargs -P "${JOBS:-2}" -L 1 bash -c 'one "$0" "$1" "$2" "$3"'
+    echo "$f protocol $seed 20 default"; echo "$f $validation $((100 + seed)) $val_episodes default"
+    [ -z "$held_out" ] || echo "$f held-out-$held_out $seed 20 $held_out"
+done | xargs -P "${JOBS:-2}" -L 1 bash -c 'one "$0" "$1" "$2" "$3" "$4"'
 
-python3 - "$run/sweep" "$validation" "$floor" <<'PY'
+python3 - "$run/sweep" "$validation" "$floor" "$held_out" <<'PY'
 import json, os, sys
-sweep, kind, floor = sys.argv[1], sys.argv[2], float(sys.argv[3])
+sweep, kind, floor, held_out = sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4]
 def scores(kind):
     out, experts = {}, {}
     for name in os.listdir(f"{sweep}/{kind}"):
@@ -64,4 +72,11 @@ for name, k in [("chosen on validation", best), ("last", last)]:
     p = protocol[k]
     print(f"{name}: checkpoint {k}: protocol {p['distance_km']:.3f} km, {p['offroad_frames']:.1f} "
           f"off-road frames, {p['collisions']:.2f} collisions")
+if held_out:
+    scored, held_experts = scores(f"held-out-{held_out}")
+    share = {k: 100 * scored[k]["distance_km"] / held_experts[k] for k in scored}
+    print(f"{held_out} (% of the experts' distance): " + ", ".join(f"{k} {share[k]:.1f}" for k in sorted(share)))
+    top = max(share, key=lambda k: (share[k], -k))
+    print(f"{held_out} ceiling: checkpoint {top} {share[top]:.1f} %; chosen (checkpoint {best}) "
+          f"{share[best]:.1f} %; last {share[last]:.1f} %")
 PY

@@ -188,6 +188,11 @@ pub struct GailConfig {
     /// crosses a checkpoint). Unset: the method's default, as `bc_steps`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bc_lr: Option<f64>,
+    /// Expert episodes per BC step (unset: `bc.batch_episodes`, the BC stage's minibatch).
+    /// The BC steps are most of a memory policy's update, and their cost is proportional to
+    /// this; unset keeps the BC stage's minibatch, so config.json gains the key only when set.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bc_batch_episodes: Option<usize>,
     /// Which policy actions the critic compares with the experts' recorded commands.
     pub critic_actions: CriticActions,
     pub critic_lr: f64,
@@ -261,6 +266,11 @@ impl GailConfig {
     pub fn bc_lr(&self) -> f64 {
         self.bc_lr.unwrap_or(GailConfig::bc_defaults(Algo::Bc).1)
     }
+
+    /// Expert episodes per BC step: `bc_batch_episodes`, else the BC stage's `bc_stage_batch`.
+    pub fn bc_batch_episodes(&self, bc_stage_batch: usize) -> usize {
+        self.bc_batch_episodes.unwrap_or(bc_stage_batch)
+    }
 }
 
 impl Default for GailConfig {
@@ -272,6 +282,7 @@ impl Default for GailConfig {
             critic_warmup: 0,
             bc_steps: None,
             bc_lr: None,
+            bc_batch_episodes: None,
             critic_actions: CriticActions::Executed,
             critic_lr: 5e-5,
             critic_batch: 512,
@@ -895,6 +906,9 @@ impl TrainConfig {
         {
             return Err(format!("gail.bc_lr must be positive (got {lr})"));
         }
+        if g.bc_batch_episodes == Some(0) {
+            return Err("gail.bc_batch_episodes must be at least 1 episode per BC step".into());
+        }
         if !(g.exploration_scale > 0.0 && g.exploration_scale.is_finite()) {
             return Err(format!(
                 "gail.exploration_scale must be positive (got {})",
@@ -1044,6 +1058,30 @@ mod tests {
         }
         cfg.selection.min_distance = 0.0;
         assert_eq!(cfg.validate(), Ok(()), "0 = no floor");
+    }
+
+    #[test]
+    fn gail_bc_batch_episodes_defaults_to_the_bc_stages_and_is_written_only_when_set() {
+        let mut cfg = TrainConfig::preset("quick").expect("quick").for_algo(
+            Algo::MaGail,
+            false,
+            false,
+            false,
+        );
+        assert_eq!(cfg.gail.bc_batch_episodes(cfg.bc.batch_episodes), 4);
+        let json = |c: &TrainConfig| serde_json::to_string(c).expect("json");
+        assert!(
+            !json(&cfg).contains("bc_batch_episodes"),
+            "unset: not written"
+        );
+        let parsed: TrainConfig = toml::from_str("[gail]\nbc_batch_episodes = 2\n").expect("toml");
+        assert_eq!(parsed.gail.bc_batch_episodes(parsed.bc.batch_episodes), 2);
+        cfg.gail.bc_batch_episodes = Some(2);
+        assert!(json(&cfg).contains("\"bc_batch_episodes\":2"));
+        assert_eq!(cfg.validate(), Ok(()));
+        cfg.gail.bc_batch_episodes = Some(0);
+        let err = cfg.validate().expect_err("zero episodes");
+        assert!(err.contains("gail.bc_batch_episodes"), "{err}");
     }
 
     #[test]

@@ -239,8 +239,8 @@ pub fn gail_update(
     stats
 }
 
-/// `gail.bc_steps` Adam steps of the BC loss on random minibatches of expert episodes (a fresh
-/// Adam at `gail.bc_lr`); log σ is left as TRPO set it. Returns the mean NLL of the steps.
+/// `gail.bc_steps` Adam steps of the BC loss on random minibatches of `gail.bc_batch_episodes`
+/// expert episodes (a fresh Adam at `gail.bc_lr`); log σ is left as TRPO set it. Returns the mean NLL of the steps.
 fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig) -> f64 {
     let mut theta = state.policy.flat_params();
     // f64 under either precision, by results: f32 passes land within 2e-5 of the f64 steps
@@ -265,7 +265,10 @@ fn bc_steps(
     let code_dim = policy.config().code_dim;
     let act_dim = policy.act_dim();
     let mut opt = magail_model::optim::Adam::new(theta.len(), cfg.gail.bc_lr());
-    let per = cfg.bc.batch_episodes.clamp(1, data.episodes.len().max(1));
+    let per = cfg
+        .gail
+        .bc_batch_episodes(cfg.bc.batch_episodes)
+        .clamp(1, data.episodes.len().max(1));
     let mut total = 0.0;
     for _ in 0..cfg.gail.bc_steps() {
         let mut idx: Vec<usize> = (0..data.episodes.len()).collect();
@@ -512,6 +515,37 @@ mod tests {
             "BC steps ran"
         );
         assert_eq!(s32.policy.log_std(), start.policy.log_std());
+    }
+
+    /// `gail.bc_batch_episodes` sets the BC steps' minibatch and nothing else: set to k it
+    /// gives the steps of `bc.batch_episodes = k` bit for bit, unset it is `bc.batch_episodes`,
+    /// and another size moves θ elsewhere.
+    #[test]
+    fn bc_steps_take_their_minibatch_from_gail_bc_batch_episodes() {
+        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+        cfg = cfg.for_algo(crate::config::Algo::GailGru, false, false, false);
+        cfg.gail.bc_steps = Some(3);
+        cfg.gail.bc_lr = Some(3e-3);
+        let frames = cfg.sim.episode_frames;
+        let data = crate::fixtures::synthetic_expert_data(cfg.model.obs_dim(), 8, frames, 3);
+        let start = GailState::new(Policy::<f64>::new(&cfg.model), &cfg);
+        let theta_after = |bc_stage: usize, gail: Option<usize>| {
+            let mut c = cfg.clone();
+            c.bc.batch_episodes = bc_stage;
+            c.gail.bc_batch_episodes = gail;
+            let mut s = start.clone();
+            bc_regularisation(&mut s, &data, &c);
+            s.policy.flat_params()
+        };
+        let two = theta_after(2, None);
+        assert_eq!(theta_after(4, Some(2)), two, "the GAIL option wins");
+        assert_eq!(theta_after(4, None), theta_after(6, Some(4)));
+        assert_ne!(
+            theta_after(4, None),
+            two,
+            "4 episodes per step are other steps"
+        );
+        assert_ne!(two, start.policy.flat_params(), "the steps ran");
     }
 
     #[test]
