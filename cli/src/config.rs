@@ -109,6 +109,9 @@ mod tests {
             load("quick", Some(&p)).expect_err("no minibatch per build")
         );
         assert!(e.contains("bc.global_build_reuse"), "{e}");
+        std::fs::write(&p, "[gail]\nbc_batch_episodes = 0\n").expect("write");
+        let e = format!("{:#}", load("quick", Some(&p)).expect_err("empty BC steps"));
+        assert!(e.contains("gail.bc_batch_episodes"), "{e}");
         std::fs::write(&p, "[sim]\nlanes = 0\n").expect("write");
         let e = format!("{:#}", load("quick", Some(&p)).expect_err("zero lanes"));
         assert!(e.contains("lanes"), "{e}");
