@@ -3,7 +3,7 @@
 # (`--seed S`, S the run's seed) and on validation episodes of other seeds (`--seed 100+S`);
 # then which checkpoint the validation episodes choose by `[selection]`'s rule (the fewest
 # off-road frames per trajectory among those driving ≥ FLOOR × the experts' validation
-# distance — all of them if none does —, ties to the longer distance, then the earlier; the
+# distance — the longest if none does —, ties to the longer distance, then the earlier; the
 # protocol's episodes are never used to choose). The run must keep its checkpoints: train it
 # with `checkpoint_every = 1` and `keep_checkpoints = 30` in its config (checkpointing draws no
 # random number).
@@ -11,6 +11,7 @@
 #   scripts/checkpoint-sweep.sh RUN_DIR SEED [STEP]     # STEP: every STEP-th checkpoint (2)
 #   VAL_EPISODES=120 FLOOR=0.9 scripts/checkpoint-sweep.sh RUN_DIR SEED   # another rule
 #   HELD_OUT=technical scripts/checkpoint-sweep.sh RUN_DIR SEED    # + the held-out ceiling
+#   VAL_START=anywhere scripts/checkpoint-sweep.sh RUN_DIR SEED     # as `[selection] start`
 #
 # Writes RUN_DIR/sweep/{protocol,validation-E}/K.json (E validation episodes: the first 40 are
 # the run's own, more extend them) and prints one line per checkpoint and the choice. With
@@ -20,32 +21,36 @@
 # looks at the held-out world, so it is a ceiling, never a rule).
 # Environment: MAGAIL_BIN (default target/release/magail), JOBS (default 2), NICE (19),
 # VAL_EPISODES (default 40, the quick preset's `selection.episodes`), FLOOR (default 0.85,
-# `selection.min_distance`; 0 = no floor), HELD_OUT (unset: none).
+# `selection.min_distance`; 0 = no floor), HELD_OUT (unset: none), VAL_START (where the
+# validation episodes start, `selection.start`; unset: before-merge, the protocol's).
 set -euo pipefail
-[ $# -ge 2 ] || { sed -n '2,24p' "$0" >&2; exit 2; }
+[ $# -ge 2 ] || { sed -n '2,27p' "$0" >&2; exit 2; }
 run=$1 seed=$2 step=${3:-2}
 val_episodes=${VAL_EPISODES:-40} floor=${FLOOR:-0.85}
 bin=${MAGAIL_BIN:-target/release/magail}
 [ -f "$run/config.json" ] || { echo "$run is not a run directory (no config.json)" >&2; exit 1; }
 held_out=${HELD_OUT:-}
+val_start=${VAL_START:-before-merge}
 validation=validation-$val_episodes
+[ "$val_start" = before-merge ] || validation=$validation-$val_start
 mkdir -p "$run/sweep/protocol" "$run/sweep/$validation"
 [ -z "$held_out" ] || mkdir -p "$run/sweep/held-out-$held_out"
 
-one() { # checkpoint-file kind base episodes scenario
+one() { # checkpoint-file kind base episodes scenario start
     local k; k=$(basename "$1" .safetensors); k=$((10#${k#ckpt-}))
     local out=$run/sweep/$2/$k.json
     [ -f "$out" ] && return 0
     nice -n "${NICE:-19}" "$bin" eval --run "$run" --checkpoint "$1" --seed "$3" --episodes "$4" \
-        --scenario "$5" --actions mean --json "$out" >"$out.log" 2>&1 || { echo "eval of $1 failed: $out.log" >&2; return 1; }
+        --scenario "$5" --start "$6" --actions mean --json "$out" >"$out.log" 2>&1 || { echo "eval of $1 failed: $out.log" >&2; return 1; }
 }
 export -f one; export run bin
 for f in "$run"/checkpoints/ckpt-*.safetensors; do
     k=$(basename "$f" .safetensors); k=$((10#${k#ckpt-}))
     (( k % step == 0 )) || continue
-    echo "$f protocol $seed 20 default"; echo "$f $validation $((100 + seed)) $val_episodes default"
-    [ -z "$held_out" ] || echo "$f held-out-$held_out $seed 20 $held_out"
-done | xargs -P "${JOBS:-2}" -L 1 bash -c 'one "$0" "$1" "$2" "$3" "$4"'
+    echo "$f protocol $seed 20 default before-merge"
+    echo "$f $validation $((100 + seed)) $val_episodes default $val_start"
+    [ -z "$held_out" ] || echo "$f held-out-$held_out $seed 20 $held_out before-merge"
+done | xargs -P "${JOBS:-2}" -L 1 bash -c 'one "$0" "$1" "$2" "$3" "$4" "$5"'
 
 python3 - "$run/sweep" "$validation" "$floor" "$held_out" <<'PY'
 import json, os, sys
@@ -65,8 +70,11 @@ for k in sorted(protocol):
     print(f"checkpoint {k:3}: protocol {p['distance_km']:.3f} km, {p['offroad_frames']:5.1f} off-road, "
           f"{p['collisions']:.2f} collisions | validation {v['distance_km']:.3f} km, "
           f"{v['offroad_frames']:5.1f} off-road")
-far = [k for k in validation if validation[k]["distance_km"] >= floor * experts[k]] or list(validation)
-best = min(far, key=lambda k: (validation[k]["offroad_frames"], -validation[k]["distance_km"], k))
+far = [k for k in validation if validation[k]["distance_km"] >= floor * experts[k]]
+if far:
+    best = min(far, key=lambda k: (validation[k]["offroad_frames"], -validation[k]["distance_km"], k))
+else:  # none reaches the floor: the longest, as `[selection]` does
+    best = min(validation, key=lambda k: (-validation[k]["distance_km"], k))
 last = max(protocol)
 for name, k in [("chosen on validation", best), ("last", last)]:
     p = protocol[k]

@@ -4,7 +4,7 @@ use crate::trpo::TrpoConfig;
 use magail_model::baselines::BaselineSpec;
 use magail_model::config::{ModelConfig, ObsSpec, PolicyKind};
 use magail_model::trunk::{AUX_FEATURES, TrunkSpec};
-use magail_sim::SimConfig;
+use magail_sim::{SimConfig, StartPosition};
 use serde::{Deserialize, Serialize};
 
 /// The algorithms of the paper's comparison: the non-neural baselines of
@@ -540,6 +540,11 @@ pub struct SelectionConfig {
     /// episodes: a candidate that drives less is chosen only when none drives that far (then
     /// the longest). 0 = no floor (the fewest off-road frames whatever the distance).
     pub min_distance: f64,
+    /// Where the validation episodes start (unset: before the merge, as the held-out
+    /// evaluation's). `anywhere` scores each candidate on episodes that meet every corner of
+    /// the loop at every speed and time, not only the protocol's first kilometre.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub start: Option<StartPosition>,
 }
 
 impl Default for SelectionConfig {
@@ -556,6 +561,7 @@ impl Default for SelectionConfig {
             // below 85 % of the experts, at ≤ 5 off-road frames per trajectory over seeds
             // (RESULTS.md, session 20).
             min_distance: 0.85,
+            start: None,
         }
     }
 }
@@ -576,6 +582,16 @@ impl SelectionConfig {
     /// Nothing set: not written into `config.json`.
     pub fn is_unset(&self) -> bool {
         self.every == 0 && self.enabled.is_none()
+    }
+
+    /// The world the validation episodes drive: the held-out evaluation's (`sim`'s
+    /// [`SimConfig::evaluation_world`]), started where `start` says.
+    pub fn validation_world(&self, sim: &SimConfig) -> SimConfig {
+        let mut world = sim.evaluation_world();
+        if let Some(start) = self.start {
+            world.start = start;
+        }
+        world
     }
 
     /// Whether the policy after `iteration` of `total` iterations is a candidate.
@@ -1039,6 +1055,38 @@ mod tests {
         let back: TrainConfig = serde_json::from_str(&json).expect("read");
         assert_eq!(back.selection, gru.selection);
         assert_eq!(back.selection.enabled, Some(false));
+    }
+
+    #[test]
+    fn selection_start_moves_only_the_validation_world_and_is_written_only_when_set() {
+        let cfg = TrainConfig::preset("quick").expect("quick");
+        assert_eq!(cfg.selection.start, None);
+        assert_eq!(
+            cfg.selection.validation_world(&cfg.sim),
+            cfg.sim.evaluation_world(),
+            "unset: the held-out evaluation's world"
+        );
+        let json = |c: &TrainConfig| serde_json::to_string(c).expect("json");
+        assert!(!json(&cfg).contains("\"start\":\"anywhere\""));
+        let parsed: TrainConfig =
+            toml::from_str("[selection]\nstart = \"anywhere\"\n").expect("toml");
+        assert_eq!(parsed.selection.start, Some(StartPosition::Anywhere));
+        let world = parsed.selection.validation_world(&parsed.sim);
+        assert_eq!(world.start, StartPosition::Anywhere);
+        assert_eq!(
+            SimConfig {
+                start: StartPosition::BeforeMerge,
+                ..world
+            },
+            parsed.sim.evaluation_world(),
+            "nothing else moves"
+        );
+        let mut anywhere = cfg.clone();
+        anywhere.selection.start = parsed.selection.start;
+        assert!(json(&anywhere).contains("\"start\":\"anywhere\""));
+        let err = toml::from_str::<TrainConfig>("[selection]\nstart = \"somewhere\"\n")
+            .expect_err("an unknown start");
+        assert!(err.to_string().contains("somewhere"), "{err}");
     }
 
     #[test]

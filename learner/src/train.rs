@@ -155,6 +155,8 @@ pub struct Setup {
 /// The validation episodes model selection scores candidates on, and the experts' frames there.
 #[derive(Debug)]
 pub struct Validation {
+    /// `[selection]`'s validation world (`SelectionConfig::validation_world`).
+    pub world: magail_sim::SimConfig,
     pub seeds: Vec<u64>,
     pub reference: Vec<Vec<magail_sim::FrameInfo>>,
     /// The selection rule's distance floor (km per trajectory; `selection::distance_floor_km`).
@@ -249,12 +251,14 @@ pub fn setup(
             "expert reference on the validation episodes",
         ));
         let seeds = validation_seeds(cfg.seed, cfg.selection.episodes);
-        let reference = expert_frames(&cfg.sim.evaluation_world(), &track, &seeds)?;
+        let world = cfg.selection.validation_world(&cfg.sim);
+        let reference = expert_frames(&world, &track, &seeds)?;
         let experts_km = score("experts", &reference, &reference)
             .emergent
             .distance_km;
         let floor_km = crate::selection::distance_floor_km(&cfg.selection, experts_km);
         Some(Validation {
+            world,
             seeds,
             reference,
             floor_km,
@@ -790,7 +794,7 @@ fn consider(
         "validation",
         Agent::Policy(&state.policy),
         setup.cfg.eval_actions,
-        &setup.cfg.sim.evaluation_world(),
+        &validation.world,
         &setup.track,
         &validation.seeds,
         &validation.reference,
@@ -1265,6 +1269,75 @@ mod tests {
         // ... and one that ignored the floor (the rule's cases are `selection`'s unit tests;
         // tiny iterates never leave the road, so here the floor only orders distances).
         assert!(below_floor > 0, "no candidate fell below the floor");
+    }
+
+    /// `[selection] start = "anywhere"`: every candidate is scored, and the floor set, on
+    /// validation episodes that start anywhere on the loop — an independent evaluation of each
+    /// iteration's checkpoint there reproduces its score, and the protocol's start scores the
+    /// same checkpoints otherwise.
+    #[test]
+    fn validation_episodes_start_where_selection_says() {
+        let base = tempfile::tempdir().expect("tmp");
+        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+        cfg.gail.iterations = 2;
+        cfg.checkpoint_every = 1;
+        cfg.keep_checkpoints = 10;
+        cfg.selection.every = 1;
+        cfg.selection.episodes = 4;
+        cfg.selection.start = Some(magail_sim::StartPosition::Anywhere);
+        let o = opts(Algo::MaGail, &base.path().join("run"));
+        let sel = train(cfg.clone(), &o, &mut |_| {})
+            .expect("run")
+            .selection
+            .expect("a selection summary");
+        let written: TrainConfig = serde_json::from_slice(
+            &std::fs::read(o.run_dir.join("config.json")).expect("config.json"),
+        )
+        .expect("config.json parses");
+        assert_eq!(written.selection.start, cfg.selection.start);
+        let resolved = cfg.clone().for_algo(Algo::MaGail, false, false, false);
+        let track = Arc::new(resolved.sim.build_tracks().expect("track"));
+        let seeds = validation_seeds(resolved.seed, 4);
+        let anywhere = resolved.selection.validation_world(&resolved.sim);
+        assert_eq!(anywhere.start, magail_sim::StartPosition::Anywhere);
+        let protocol = resolved.sim.evaluation_world();
+        let score = |world: &magail_sim::SimConfig, policy: &Policy<f64>, c: &ValidationScore| {
+            let reference = expert_frames(world, &track, &seeds).expect("experts");
+            let (report, _) = evaluate_episodes(
+                "check",
+                Agent::Policy(policy),
+                resolved.eval_actions,
+                world,
+                &track,
+                &seeds,
+                &reference,
+            )
+            .expect("eval");
+            let experts_km = magail_sim::metrics::score(&reference, &reference)
+                .emergent
+                .distance_km;
+            (
+                ValidationScore::new(c.iteration, c.version, &report.emergent),
+                experts_km,
+            )
+        };
+        let mut moved = 0;
+        for c in &sel.candidates {
+            let ckpt = std::fs::read(crate::checkpoint::checkpoint_path(&o.run_dir, c.iteration))
+                .expect("the iteration's checkpoint");
+            let policy: Policy<f64> = Snapshot::from_bytes(&ckpt)
+                .expect("snapshot")
+                .load_policy()
+                .expect("policy");
+            let (there, experts_km) = score(&anywhere, &policy, c);
+            assert_eq!(&there, c, "iteration {}", c.iteration);
+            assert_eq!(sel.min_distance_km, cfg.selection.min_distance * experts_km);
+            if score(&protocol, &policy, c).0 != there {
+                moved += 1;
+            }
+        }
+        assert_eq!(sel.candidates.len(), 3);
+        assert!(moved > 0, "the protocol's start scores them the same");
     }
 
     /// In-process actors that remember what was published to them.
