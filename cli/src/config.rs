@@ -94,6 +94,11 @@ mod tests {
         assert_eq!(cfg.model.global_demos, Some(8));
         assert_eq!((cfg.bc.patience, cfg.bc.min_epochs), (2, Some(4)));
         assert_eq!(cfg.bc.global_build_reuse, 1);
+        assert_eq!(cfg.gail.bc_batch_episodes, Some(4));
+        assert_eq!(
+            cfg.selection.start,
+            Some(magail_sim::StartPosition::BeforeMerge)
+        );
     }
 
     #[test]
