@@ -240,7 +240,8 @@ pub fn gail_update(
 }
 
 /// `gail.bc_steps` Adam steps of the BC loss on random minibatches of `gail.bc_batch_episodes`
-/// expert episodes (a fresh Adam at `gail.bc_lr`); log σ is left as TRPO set it. Returns the mean NLL of the steps.
+/// expert episodes (a fresh Adam at `gail.bc_lr`); log σ is left as TRPO set it. Returns the
+/// mean NLL of the steps.
 fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig) -> f64 {
     let mut theta = state.policy.flat_params();
     // f64 under either precision, by results: f32 passes land within 2e-5 of the f64 steps

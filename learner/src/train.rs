@@ -954,6 +954,32 @@ fn truncate_metrics_log(dir: &Path, iterations: usize) -> Result<(), TrainError>
 mod tests {
     use super::*;
 
+    /// `policy` driven on `seeds` in `world` as training's evaluations drive it, and the
+    /// experts' mean distance on the same episodes.
+    fn drive(
+        policy: &Policy<f64>,
+        actions: crate::config::EvalActions,
+        world: &magail_sim::SimConfig,
+        track: &Arc<magail_sim::Tracks>,
+        seeds: &[u64],
+    ) -> (EvalReport, f64) {
+        let reference = expert_frames(world, track, seeds).expect("experts");
+        let experts_km = magail_sim::metrics::score(&reference, &reference)
+            .emergent
+            .distance_km;
+        let (report, _) = evaluate_episodes(
+            "check",
+            Agent::Policy(policy),
+            actions,
+            world,
+            track,
+            seeds,
+            &reference,
+        )
+        .expect("eval");
+        (report, experts_km)
+    }
+
     fn opts(algo: Algo, dir: &Path) -> TrainOptions {
         TrainOptions {
             algo,
@@ -1229,20 +1255,8 @@ mod tests {
             assert_eq!(chosen.flat_params(), at_iteration.flat_params());
             assert_eq!(chosen.global_memory(), at_iteration.global_memory());
 
-            let score_on = |seeds: &[u64]| {
-                let reference = expert_frames(&world, &track, seeds).expect("experts");
-                evaluate_episodes(
-                    "check",
-                    Agent::Policy(&chosen),
-                    resolved.eval_actions,
-                    &world,
-                    &track,
-                    seeds,
-                    &reference,
-                )
-                .expect("eval")
-                .0
-            };
+            let score_on =
+                |seeds: &[u64]| drive(&chosen, resolved.eval_actions, &world, &track, seeds).0;
             let held_out = score_on(&eval_seeds(seed, resolved.eval_episodes));
             assert_eq!(
                 serde_json::to_value(held_out.emergent).expect("json"),
@@ -1302,20 +1316,7 @@ mod tests {
         assert_eq!(anywhere.start, magail_sim::StartPosition::Anywhere);
         let protocol = resolved.sim.evaluation_world();
         let score = |world: &magail_sim::SimConfig, policy: &Policy<f64>, c: &ValidationScore| {
-            let reference = expert_frames(world, &track, &seeds).expect("experts");
-            let (report, _) = evaluate_episodes(
-                "check",
-                Agent::Policy(policy),
-                resolved.eval_actions,
-                world,
-                &track,
-                &seeds,
-                &reference,
-            )
-            .expect("eval");
-            let experts_km = magail_sim::metrics::score(&reference, &reference)
-                .emergent
-                .distance_km;
+            let (report, experts_km) = drive(policy, resolved.eval_actions, world, &track, &seeds);
             (
                 ValidationScore::new(c.iteration, c.version, &report.emergent),
                 experts_km,
