@@ -487,19 +487,25 @@ mod tests {
         );
     }
 
+    /// A tiny GAIL-GRU run's config with `steps` BC steps at 3e-3, 8 synthetic expert demos and
+    /// the state the steps start from.
+    fn gru_bc_steps_fixture(steps: usize) -> (TrainConfig, ExpertData, GailState) {
+        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+        cfg = cfg.for_algo(crate::config::Algo::GailGru, false, false, false);
+        cfg.gail.bc_steps = Some(steps);
+        cfg.gail.bc_lr = Some(3e-3);
+        let frames = cfg.sim.episode_frames;
+        let data = crate::fixtures::synthetic_expert_data(cfg.model.obs_dim(), 8, frames, 3);
+        let start = GailState::new(Policy::<f64>::new(&cfg.model), &cfg);
+        (cfg, data, start)
+    }
+
     /// GAIL's BC steps run at f64 under either precision (chosen over seeds;
     /// `bc_regularisation`): the same NLL and the same θ bit for
     /// bit under `precision = "f32"`, for a recurrent policy, and log σ stays untouched.
     #[test]
     fn gail_bc_steps_stay_f64_under_f32_precision() {
-        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
-        cfg = cfg.for_algo(crate::config::Algo::GailGru, false, false, false);
-        cfg.gail.bc_steps = Some(5);
-        cfg.gail.bc_lr = Some(3e-3);
-        let frames = cfg.sim.episode_frames;
-        let dim = cfg.model.obs_dim();
-        let data = crate::fixtures::synthetic_expert_data(dim, 8, frames, 3);
-        let start = GailState::new(Policy::<f64>::new(&cfg.model), &cfg);
+        let (mut cfg, data, start) = gru_bc_steps_fixture(5);
         let run = |cfg: &TrainConfig| {
             let mut s = start.clone();
             let nll = bc_regularisation(&mut s, &data, cfg);
@@ -523,13 +529,7 @@ mod tests {
     /// and another size moves θ elsewhere.
     #[test]
     fn bc_steps_take_their_minibatch_from_gail_bc_batch_episodes() {
-        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
-        cfg = cfg.for_algo(crate::config::Algo::GailGru, false, false, false);
-        cfg.gail.bc_steps = Some(3);
-        cfg.gail.bc_lr = Some(3e-3);
-        let frames = cfg.sim.episode_frames;
-        let data = crate::fixtures::synthetic_expert_data(cfg.model.obs_dim(), 8, frames, 3);
-        let start = GailState::new(Policy::<f64>::new(&cfg.model), &cfg);
+        let (cfg, data, start) = gru_bc_steps_fixture(3);
         let theta_after = |bc_stage: usize, gail: Option<usize>| {
             let mut c = cfg.clone();
             c.bc.batch_episodes = bc_stage;
