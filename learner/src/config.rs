@@ -2,7 +2,7 @@
 
 use crate::trpo::TrpoConfig;
 use magail_model::baselines::BaselineSpec;
-use magail_model::config::{ModelConfig, ObsSpec, PolicyKind};
+use magail_model::config::{GlobalRead, ModelConfig, ObsSpec, PolicyKind};
 use magail_model::trunk::{AUX_FEATURES, TrunkSpec};
 use magail_sim::{SimConfig, StartPosition};
 use serde::{Deserialize, Serialize};
@@ -785,6 +785,11 @@ impl TrainConfig {
         }
         self.model.use_local = !no_local;
         self.model.use_global = !no_global;
+        if self.model.kind != PolicyKind::Magail || !self.model.use_global {
+            // How M^G is read means nothing to a policy without one: one config file serves
+            // every method of a report, the /M^G ablation included.
+            self.model.global_read = GlobalRead::Recurrent;
+        }
         if let (Some(cam), Some(_)) = (&self.camera, algo.policy_kind()) {
             let spec = TrunkSpec {
                 channels: 3,

@@ -992,6 +992,53 @@ mod tests {
         }
     }
 
+    /// `[model] global_read = "stateless"` reaches the policy MA-GAIL trains, its checkpoints
+    /// and config.json, and changes what it learns; methods without a global memory resolve
+    /// the same config to the recurrent default (one config serves a whole report).
+    #[test]
+    fn a_stateless_global_read_is_trained_saved_and_only_for_ma_gail() {
+        use magail_model::config::GlobalRead;
+        let base = tempfile::tempdir().expect("tmp");
+        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+        cfg.gail.iterations = 2;
+        cfg.checkpoint_every = 1;
+        let load = |dir: &Path, iteration: usize| -> Policy<f64> {
+            let bytes = std::fs::read(crate::checkpoint::checkpoint_path(dir, iteration))
+                .expect("checkpoint");
+            Snapshot::from_bytes(&bytes)
+                .expect("snapshot")
+                .load_policy()
+                .expect("policy")
+        };
+        let recurrent = opts(Algo::MaGail, &base.path().join("recurrent"));
+        train(cfg.clone(), &recurrent, &mut |_| {}).expect("recurrent run");
+        cfg.model.global_read = GlobalRead::Stateless;
+        let stateless = opts(Algo::MaGail, &base.path().join("stateless"));
+        train(cfg.clone(), &stateless, &mut |_| {}).expect("stateless run");
+        let written: TrainConfig = serde_json::from_slice(
+            &std::fs::read(stateless.run_dir.join("config.json")).expect("config.json"),
+        )
+        .expect("config.json parses");
+        assert_eq!(written.model.global_read, GlobalRead::Stateless);
+        let (a, b) = (load(&recurrent.run_dir, 2), load(&stateless.run_dir, 2));
+        assert_eq!(a.config().global_read, GlobalRead::Recurrent);
+        assert_eq!(b.config().global_read, GlobalRead::Stateless);
+        assert_ne!(
+            a.flat_params(),
+            b.flat_params(),
+            "the read changes what is learned"
+        );
+        for (algo, no_global) in [
+            (Algo::Bc, false),
+            (Algo::GailGru, false),
+            (Algo::MaGail, true),
+        ] {
+            let r = cfg.clone().for_algo(algo, false, false, no_global);
+            assert_eq!(r.model.global_read, GlobalRead::Recurrent, "{algo:?}");
+            assert_eq!(r.validate_resolved(), Ok(()), "{algo:?}");
+        }
+    }
+
     #[test]
     fn every_algorithm_and_ablation_trains_on_the_tiny_preset() {
         let base = tempfile::tempdir().expect("tmp");

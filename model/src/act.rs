@@ -7,6 +7,7 @@
 //! (`A = M^Gᵀ Q`, `m = M^G α`).
 
 use crate::attention::{FusedScratch, attend_shared_fused, softmax_slice};
+use crate::config::GlobalRead;
 use crate::layers::{Act, MlpBuf};
 use crate::linalg::vstack_into;
 use crate::memory::{slot_read, slot_scores, slot_write_then_scores};
@@ -261,6 +262,10 @@ impl<T: Real> Policy<T> {
                     st.pending_write.iter_mut().for_each(|p| *p = true);
                 }
                 if let Some(g) = &p.global {
+                    if p.cfg.global_read == GlobalRead::Stateless {
+                        st.gh_r.fill(T::c(0.0));
+                        st.gc_r.fill(T::c(0.0));
+                    }
                     g.read
                         .step_inplace(&st.s, &mut st.gh_r, &mut st.gc_r, &mut st.z, &mut st.tc);
                     attend_shared_fused(&p.global_mem, &st.gh_r, &mut st.mg, &mut st.g_scratch);
@@ -319,6 +324,9 @@ mod tests {
         let mut c = ModelConfig::tiny();
         c.use_global = false;
         c.code_dim = 2;
+        variants.push(c);
+        let mut c = ModelConfig::tiny();
+        c.global_read = GlobalRead::Stateless;
         variants.push(c);
         let mut c = ModelConfig::tiny();
         c.obs = ObsSpec::Camera {

@@ -54,6 +54,25 @@ pub const FEATURES_DIM: usize = 73;
 /// Action width: [steer, accel, brake].
 pub const ACT_DIM: usize = 3;
 
+/// How the policy's global read controller forms its query q_t into M^G.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GlobalRead {
+    /// The paper's: an LSTM carried across the episode, q_t = h_t(s_1..s_t). Its state can
+    /// count frames since the start, so the read can look up "the demo frame at this time".
+    #[default]
+    Recurrent,
+    /// The same LSTM cell restarted from zero state at every frame, q_t = f(s_t): the read
+    /// retrieves by what the car observes now, never by how long it has been driving.
+    Stateless,
+}
+
+impl GlobalRead {
+    fn is_recurrent(&self) -> bool {
+        *self == GlobalRead::Recurrent
+    }
+}
+
 /// Everything needed to rebuild a model (stored as JSON in snapshots). Unknown keys are
 /// refused, so a misspelt `[model]` key in a config file is an error, not a silent default.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -80,6 +99,10 @@ pub struct ModelConfig {
     /// serialised) = as many whole demos as fill `global_slots`, the paper's construction.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub global_demos: Option<usize>,
+    /// How the policy queries M^G (the build that writes it is unchanged). Absent (and then
+    /// not serialised) = recurrent, the paper's.
+    #[serde(default, skip_serializing_if = "GlobalRead::is_recurrent")]
+    pub global_read: GlobalRead,
     /// Width of the augmented state s̀.
     pub aug_dim: usize,
     /// Hidden widths of the policy head.
@@ -126,6 +149,7 @@ impl ModelConfig {
             local_slots: 16,
             global_slots: 32,
             global_demos: None,
+            global_read: GlobalRead::Recurrent,
             aug_dim: 8,
             head_hidden: vec![16],
             use_local: true,
@@ -151,6 +175,7 @@ impl ModelConfig {
             local_slots: 500,
             global_slots: 2_000,
             global_demos: None,
+            global_read: GlobalRead::Recurrent,
             aug_dim: 64,
             head_hidden: vec![64],
             gru_hidden: 64,
@@ -170,6 +195,7 @@ impl ModelConfig {
             local_slots: 500,
             global_slots: 25_000,
             global_demos: None,
+            global_read: GlobalRead::Recurrent,
             aug_dim: 256,
             head_hidden: vec![128],
             gru_hidden: 256,
@@ -235,6 +261,15 @@ impl ModelConfig {
                     }
                 }
             }
+        }
+        if self.global_read != GlobalRead::Recurrent
+            && !(self.kind == PolicyKind::Magail && self.use_global)
+        {
+            return Err(
+                "global_read = \"stateless\" needs the MA-GAIL policy with its global memory \
+                 (it says how that memory is read)"
+                    .into(),
+            );
         }
         if self.kind == PolicyKind::Gru {
             pos(self.gru_hidden, "gru_hidden")?;
@@ -416,6 +451,27 @@ mod tests {
 
     /// `global_demos` is absent from the JSON unless set (snapshots written before it existed,
     /// and today's default, read and write the same bytes), and must divide the slots.
+    #[test]
+    fn global_read_is_written_only_when_stateless_and_needs_a_global_memory() {
+        let mut c = ModelConfig::tiny();
+        let json = serde_json::to_string(&c).expect("json");
+        assert!(!json.contains("global_read"), "{json}");
+        c.global_read = GlobalRead::Stateless;
+        let json = serde_json::to_string(&c).expect("json");
+        assert!(json.contains(r#""global_read":"stateless""#), "{json}");
+        assert_eq!(serde_json::from_str::<ModelConfig>(&json).expect("read"), c);
+        assert_eq!(c.validate(), Ok(()));
+        let e = serde_json::from_str::<ModelConfig>(&json.replace("stateless", "sometimes"))
+            .expect_err("unknown read");
+        assert!(e.to_string().contains("sometimes"), "{e}");
+        c.use_global = false;
+        let e = c.validate().expect_err("no global memory to read");
+        assert!(e.contains("global_read"), "{e}");
+        let mut g = ModelConfig::tiny().with_kind(PolicyKind::Gru);
+        g.global_read = GlobalRead::Stateless;
+        assert!(g.validate().is_err());
+    }
+
     #[test]
     fn global_demos_is_optional_and_divides_the_slots() {
         let mut c = ModelConfig::tiny();

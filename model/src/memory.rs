@@ -64,6 +64,11 @@ pub enum MemMode<'a, T: Real> {
     Write(Vec<DMatrix<T>>),
     /// One memory shared by the batch, read-only.
     Shared(&'a DMatrix<T>),
+    /// [`MemMode::Shared`] with the read controller restarted from zero state at every step
+    /// (`[model] global_read = "stateless"`): q_t depends on x_t alone. The trace's window is
+    /// then 1 whatever the caller asks, so the truncated backward and tangent passes, which
+    /// drop the state entering each window, are exact.
+    SharedStateless(&'a DMatrix<T>),
 }
 
 #[derive(Clone, Debug)]
@@ -197,7 +202,8 @@ impl<T: Real> MemoryModule<T> {
     ) -> MemTrace<T> {
         let l = self.dim();
         let n = xs.len();
-        let window = window.max(1);
+        let stateless = matches!(mode, MemMode::SharedStateless(_));
+        let window = if stateless { 1 } else { window.max(1) };
         let ck = window.min(((n as f64).sqrt().ceil() as usize).max(1));
         let Ctrl {
             mut h_r,
@@ -207,7 +213,7 @@ impl<T: Real> MemoryModule<T> {
         } = ctrl0.clone();
         let (mut mems, shared) = match mode {
             MemMode::Write(m) => (m, None),
-            MemMode::Shared(m) => (Vec::new(), Some(m)),
+            MemMode::Shared(m) | MemMode::SharedStateless(m) => (Vec::new(), Some(m)),
         };
         let mut steps = Vec::with_capacity(n);
         let mut outputs = Vec::with_capacity(n);
@@ -223,6 +229,10 @@ impl<T: Real> MemoryModule<T> {
         for (t, x) in xs.iter().enumerate() {
             let bsz = x.ncols();
             let zx = zx_all.columns(t * bcols, bsz).into_owned();
+            if stateless {
+                h_r.fill(T::c(0.0));
+                c_r.fill(T::c(0.0));
+            }
             let (hn, cn, rc) = self.read.step_pre(zx, x, &h_r, &c_r);
             h_r = hn;
             c_r = cn;
@@ -1358,6 +1368,76 @@ mod tests {
         assert!(
             err < 1e-6 && e_gm < 1e-6,
             "shared params {err:e} memory {e_gm:e}"
+        );
+    }
+
+    /// A stateless read: step t's output is the one-step read of x_t alone (earlier inputs
+    /// change nothing), unlike the recurrent read; its gradients (controllers, memory content,
+    /// inputs) match finite differences although the caller asks for a window of n steps.
+    #[test]
+    fn stateless_shared_reads_depend_on_the_current_input_only() {
+        let mut rng = Rng::new(54);
+        let (l, k, b, n) = (4, 9, 3, 6);
+        let module = MemoryModule::<f64>::new(l, &mut rng);
+        let s = setup(l, k, b, n, &mut rng);
+        let gm = rand(l, k, &mut rng);
+        let stateless = |m: &MemoryModule<f64>, xs: &[DMatrix<f64>], gm: &DMatrix<f64>| {
+            m.forward_seq(xs, &Ctrl::zeros(l, b), MemMode::SharedStateless(gm), n)
+        };
+        let tr = stateless(&module, &s.xs, &gm);
+        assert_eq!(tr.window, 1);
+        let recurrent = module.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Shared(&gm), n);
+        for t in 0..n {
+            let alone =
+                module.forward_seq(&s.xs[t..t + 1], &Ctrl::zeros(l, b), MemMode::Shared(&gm), 1);
+            let err = (&tr.outputs[t] - &alone.outputs[0]).abs().max();
+            assert!(err < 1e-14, "step {t}: {err:e}");
+            let apart = (&tr.outputs[t] - &recurrent.outputs[t]).abs().max();
+            assert_eq!(
+                apart == 0.0,
+                t == 0,
+                "step {t}: recurrent and stateless {apart:e}"
+            );
+        }
+        let loss = |m: &MemoryModule<f64>, xs: &[DMatrix<f64>], gm: &DMatrix<f64>| {
+            stateless(m, xs, gm)
+                .outputs
+                .iter()
+                .zip(&s.rs)
+                .map(|(o, r)| o.component_mul(r).sum())
+                .sum::<f64>()
+        };
+        let err = check_params(
+            &module,
+            |m| loss(m, &s.xs, &gm),
+            |m| {
+                let tr = stateless(m, &s.xs, &gm);
+                m.backward_seq(&tr, Some(&gm), &s.rs, None, None);
+            },
+        );
+        let mut m2 = module.clone();
+        let tr = stateless(&m2, &s.xs, &gm);
+        let mut dgm = DMatrix::zeros(l, k);
+        let g = m2.backward_seq(&tr, Some(&gm), &s.rs, None, Some(&mut dgm));
+        let num = numeric(gm.as_slice(), 1e-5, |v| {
+            loss(&module, &s.xs, &DMatrix::from_column_slice(l, k, v))
+        });
+        let e_gm = rel_err(dgm.as_slice(), &num);
+        let flat: Vec<f64> = s.xs.iter().flat_map(|x| x.iter().copied()).collect();
+        let num = numeric(&flat, 1e-5, |v| {
+            let xs: Vec<_> = (0..n)
+                .map(|t| DMatrix::from_column_slice(l, b, &v[t * l * b..(t + 1) * l * b]))
+                .collect();
+            loss(&module, &xs, &gm)
+        });
+        let an: Vec<f64> = g.dxs.iter().flat_map(|x| x.iter().copied()).collect();
+        let e_in = rel_err(&an, &num);
+        eprintln!(
+            "GRADCHECK memory (stateless shared) params {err:e} memory {e_gm:e} inputs {e_in:e}"
+        );
+        assert!(
+            err < 1e-6 && e_gm < 1e-6 && e_in < 1e-6,
+            "stateless params {err:e} memory {e_gm:e} inputs {e_in:e}"
         );
     }
 

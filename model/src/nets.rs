@@ -1,7 +1,7 @@
 //! The networks: encoders, the MA-GAIL / GRU / MLP Gaussian policies, WGAN critic, value net
 //! and InfoGAIL posterior.
 
-use crate::config::{ModelConfig, ObsSpec, PolicyKind};
+use crate::config::{GlobalRead, ModelConfig, ObsSpec, PolicyKind};
 use crate::conv::{Conv2d, ConvCache, ConvShape};
 use crate::layers::{Act, Linear, Mlp, MlpCache};
 use crate::linalg::vstack;
@@ -352,12 +352,11 @@ impl<T: Real> GaussianPolicy<T> for MagailPolicy<T> {
             )
         });
         let global = self.global.as_ref().map(|g| {
-            g.forward_seq(
-                &s_steps,
-                &Ctrl::zeros(l, bsz),
-                MemMode::Shared(&self.global_mem),
-                w,
-            )
+            let mode = match self.cfg.global_read {
+                GlobalRead::Recurrent => MemMode::Shared(&self.global_mem),
+                GlobalRead::Stateless => MemMode::SharedStateless(&self.global_mem),
+            };
+            g.forward_seq(&s_steps, &Ctrl::zeros(l, bsz), mode, w)
         });
         let ml = local.as_ref().map(|t| join_steps(&t.outputs));
         let mg = global.as_ref().map(|t| join_steps(&t.outputs));
@@ -1324,6 +1323,7 @@ mod tests {
             local_slots: 5,
             global_slots: 7,
             global_demos: None,
+            global_read: crate::config::GlobalRead::Recurrent,
             aug_dim: 4,
             head_hidden: vec![5],
             use_local: true,
@@ -1412,6 +1412,9 @@ mod tests {
         c.code_dim = 2;
         variants.push(("infogail code", c));
         let mut c = micro(PolicyKind::Magail);
+        c.global_read = GlobalRead::Stateless;
+        variants.push(("stateless global read", c));
+        let mut c = micro(PolicyKind::Magail);
         c.obs = ObsSpec::Camera {
             channels: 2,
             height: 8,
@@ -1480,8 +1483,15 @@ mod tests {
 
     #[test]
     fn exact_tangents_match_central_differences() {
-        for kind in [PolicyKind::Mlp, PolicyKind::Gru, PolicyKind::Magail] {
-            let mut cfg = micro(kind);
+        let mut cases: Vec<ModelConfig> = [PolicyKind::Mlp, PolicyKind::Gru, PolicyKind::Magail]
+            .into_iter()
+            .map(micro)
+            .collect();
+        let mut c = micro(PolicyKind::Magail);
+        c.global_read = GlobalRead::Stateless;
+        cases.push(c);
+        for mut cfg in cases {
+            let kind = cfg.kind;
             cfg.code_dim = 2;
             let mut p = Policy::<f64>::new(&cfg);
             nonzero_global(&mut p);
@@ -1492,8 +1502,9 @@ mod tests {
             let exact = p.jvp(&b, &cache, &v);
             let cd = crate::policy::central_difference_jvp(&p, &b, &v);
             let err = rel_err(exact.as_slice(), cd.as_slice());
-            eprintln!("TANGENT {kind:?} policy J v exact vs central difference: {err:e}");
-            assert!(err < 1e-6, "{kind:?} jvp rel err {err:e}");
+            let read = cfg.global_read;
+            eprintln!("TANGENT {kind:?} ({read:?}) J v exact vs central difference: {err:e}");
+            assert!(err < 1e-6, "{kind:?} {read:?} jvp rel err {err:e}");
         }
     }
 
@@ -1635,6 +1646,7 @@ mod tests {
         let cfg = ModelConfig {
             global_slots: 6,
             global_demos: None,
+            global_read: crate::config::GlobalRead::Recurrent,
             ..micro(PolicyKind::Magail)
         };
         let Policy::Magail(p) = Policy::<f64>::new(&cfg) else {

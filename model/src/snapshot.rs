@@ -728,6 +728,7 @@ mod tests {
         let p = Policy::<f32>::new(&ModelConfig {
             global_slots: 4,
             global_demos: None,
+            global_read: crate::config::GlobalRead::Recurrent,
             local_slots: 4,
             ..ModelConfig::tiny()
         });
