@@ -110,6 +110,26 @@ fn episode_batches<'a>(
     })
 }
 
+/// BC's global-read dropout (`bc.global_read_dropout` = `p`): marks every frame of the parts
+/// as reading M^G or not (dropped with probability `p`, one draw from `rng` per frame, in
+/// order). With `p` = 0 nothing is drawn or marked, so the run is the one without dropout.
+pub(crate) fn drop_global_reads(
+    parts: Vec<(SeqBatch<f64>, DMatrix<f64>)>,
+    p: f64,
+    rng: &mut Rng,
+) -> Vec<(SeqBatch<f64>, DMatrix<f64>)> {
+    if p <= 0.0 {
+        return parts;
+    }
+    parts
+        .into_iter()
+        .map(|(sb, act)| {
+            let keep = (0..sb.len()).map(|_| rng.uniform() >= p).collect();
+            (sb.with_global_keep(keep), act)
+        })
+        .collect()
+}
+
 /// One minibatch as `shards` near-equal parts of its sequences (episodes, or single frames
 /// for feed-forward policies), each with its slice of the codes: the unit of BC's data
 /// parallelism. `items` and `codes` have one entry per sequence.
@@ -286,9 +306,11 @@ pub fn behavioural_cloning(
                 .chunks(cfg.batch_episodes.max(1))
                 .map(|chunk| {
                     let codes = random_codes(chunk.len(), code_dim, &mut rng);
-                    sharded(chunk, &codes, shards, |part, codes| {
+                    let parts = sharded(chunk, &codes, shards, |part, codes| {
                         episode_batch(data, part, code_dim, codes)
-                    })
+                    });
+                    let p = if global { cfg.global_read_dropout } else { 0.0 };
+                    drop_global_reads(parts, p, &mut rng)
                 })
                 .collect()
         };
@@ -549,6 +571,7 @@ mod tests {
             shards: 2,
             min_epochs: None,
             global_build_reuse: 1,
+            global_read_dropout: 0.0,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 5, |_| {});
         assert!(
@@ -576,6 +599,60 @@ mod tests {
     /// epoch starts afresh), so an epoch of 5 minibatches makes 5, 3 (R = 2) or 1 (R ≥ 5)
     /// builds; 1 is the run without the option; reuse changes the run, repeats it exactly,
     /// and still learns (the validation loss falls), in f64 and on the f32 passes.
+    /// `bc.global_read_dropout`: p = 0 draws and marks nothing; p > 0 marks each frame, about
+    /// a share p dropped, the same for the same stream; BC with it is another run, the same
+    /// run for the same seed at either precision's passes, and still learns.
+    #[test]
+    fn global_read_dropout_marks_frames_and_bc_still_learns() {
+        let cfg = ModelConfig::tiny();
+        let dim = cfg.obs.dim();
+        let data = linear_episodes(dim, 12, 12, &mut Rng::new(19));
+        let parts = || sharded(&[0, 1, 2, 3], &[0; 4], 2, |e, c| episode_batch(&data, e, 0, c));
+        let mut rng = Rng::new(3);
+        let untouched = rng.state();
+        let none = drop_global_reads(parts(), 0.0, &mut rng);
+        assert!(none.iter().all(|(sb, _)| sb.global_keep.is_none()));
+        assert_eq!(rng.state(), untouched, "nothing drawn at p = 0");
+        let marked = drop_global_reads(parts(), 0.3, &mut Rng::new(3));
+        let keep: Vec<bool> = marked
+            .iter()
+            .flat_map(|(sb, _)| sb.global_keep.clone().expect("marked"))
+            .collect();
+        assert_eq!(keep.len(), 4 * 12);
+        let dropped = keep.iter().filter(|k| !**k).count();
+        assert!((5..=25).contains(&dropped), "{dropped} of 48 dropped at p = 0.3");
+        let again = drop_global_reads(parts(), 0.3, &mut Rng::new(3));
+        assert_eq!(
+            again.iter().map(|(sb, _)| sb.global_keep.clone()).collect::<Vec<_>>(),
+            marked.iter().map(|(sb, _)| sb.global_keep.clone()).collect::<Vec<_>>()
+        );
+        let run = |p: f64, precision: Precision| {
+            let mut policy = Policy::<f64>::new(&cfg);
+            policy.set_normalizer(Normalizer::identity(dim));
+            let bc = BcConfig {
+                epochs: 3,
+                lr: 0.01,
+                batch_episodes: 2,
+                val_fraction: 1.0 / 6.0,
+                patience: 3,
+                refit_log_std: false,
+                global_read_dropout: p,
+                ..BcConfig::default()
+            };
+            let report = behavioural_cloning(&mut policy, &data, &bc, precision, 9, |_| {});
+            (report.val_nll, policy.flat_params())
+        };
+        for precision in [Precision::F64, Precision::F32] {
+            let (v0, theta0) = run(0.0, precision);
+            let (v5, theta5) = run(0.5, precision);
+            assert_ne!(theta0, theta5, "{precision:?}: dropout is another run");
+            assert_eq!(run(0.5, precision), (v5.clone(), theta5), "{precision:?}");
+            for v in [&v0, &v5] {
+                assert!(v.iter().all(|x| x.is_finite()) && v[2] < v[0], "{precision:?} {v:?}");
+            }
+        }
+    }
+
     #[test]
     fn global_build_reuse_serves_r_minibatches_per_build_and_still_learns() {
         let cfg = ModelConfig::tiny();
@@ -652,6 +729,7 @@ mod tests {
             shards: 1,
             min_epochs: None,
             global_build_reuse: 1,
+            global_read_dropout: 0.0,
         };
         let (_, val) = data.split(bc.val_fraction, 5);
         let mut altered = data.clone();
@@ -903,6 +981,7 @@ mod tests {
             shards: 2,
             min_epochs: None,
             global_build_reuse: 1,
+            global_read_dropout: 0.0,
         };
         let report = behavioural_cloning(&mut policy, &data, &bc, Precision::F64, 3, |_| {});
         let best = report.val_nll[report.best_epoch];

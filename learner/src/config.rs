@@ -137,6 +137,16 @@ pub struct BcConfig {
     /// work, then comes from parameters up to R − 1 Adam steps old). 1 is the exact build.
     #[serde(skip_serializing_if = "is_one")]
     pub global_build_reuse: usize,
+    /// MA-GAIL: share p of the training frames, drawn afresh for every minibatch, whose
+    /// global read m^G enters the augmented state as zeros (here and in GAIL's BC steps), so
+    /// the head cannot lean on the read alone. Validation losses, rollouts, TRPO and
+    /// evaluation always read. 0 (the default, not written) = no dropout; within [0, 1).
+    #[serde(skip_serializing_if = "is_zero_f64")]
+    pub global_read_dropout: f64,
+}
+
+fn is_zero_f64(v: &f64) -> bool {
+    *v == 0.0
 }
 
 fn is_one(v: &usize) -> bool {
@@ -157,6 +167,7 @@ impl Default for BcConfig {
             refit_log_std: true,
             shards: 2,
             global_build_reuse: 1,
+            global_read_dropout: 0.0,
         }
     }
 }
@@ -950,6 +961,13 @@ impl TrainConfig {
                 self.bc.epochs
             ));
         }
+        if !(0.0..1.0).contains(&self.bc.global_read_dropout) {
+            return Err(format!(
+                "bc.global_read_dropout must be within [0, 1): the share of frames whose global \
+                 read is dropped (got {})",
+                self.bc.global_read_dropout
+            ));
+        }
         if self.bc.global_build_reuse == 0 || self.bc.global_build_reuse > 1024 {
             return Err(format!(
                 "bc.global_build_reuse must be within 1..=1024 minibatches per build (got {})",
@@ -1155,6 +1173,24 @@ mod tests {
             cfg.bc.global_build_reuse = bad;
             let err = cfg.validate().expect_err("out of range");
             assert!(err.contains("bc.global_build_reuse"), "{bad}: {err}");
+        }
+    }
+
+    #[test]
+    fn bc_global_read_dropout_is_written_only_when_set_and_is_a_share() {
+        let mut cfg = TrainConfig::preset("quick").expect("quick");
+        let json = |c: &TrainConfig| serde_json::to_string(c).expect("json");
+        assert!(!json(&cfg).contains("global_read_dropout"));
+        let parsed: TrainConfig =
+            toml::from_str("[bc]\nglobal_read_dropout = 0.25\n").expect("toml");
+        assert_eq!(parsed.bc.global_read_dropout, 0.25);
+        cfg.bc.global_read_dropout = 0.25;
+        assert!(json(&cfg).contains("\"global_read_dropout\":0.25"));
+        assert_eq!(cfg.validate(), Ok(()));
+        for bad in [1.0, -0.1, f64::NAN] {
+            cfg.bc.global_read_dropout = bad;
+            let err = cfg.validate().expect_err("outside [0, 1)");
+            assert!(err.contains("bc.global_read_dropout"), "{bad}: {err}");
         }
     }
 

@@ -265,6 +265,13 @@ fn bc_steps(
 ) -> f64 {
     let code_dim = policy.config().code_dim;
     let act_dim = policy.act_dim();
+    let reads_global = policy.config().kind == magail_model::config::PolicyKind::Magail
+        && policy.config().use_global;
+    let dropout = if reads_global {
+        cfg.bc.global_read_dropout
+    } else {
+        0.0
+    };
     let mut opt = magail_model::optim::Adam::new(theta.len(), cfg.gail.bc_lr());
     let per = cfg
         .gail
@@ -279,6 +286,7 @@ fn bc_steps(
         let shards = crate::bc::sharded(&idx, &codes, cfg.bc.shards, |e, c| {
             crate::bc::episode_batch(data, e, code_dim, c)
         });
+        let shards = crate::bc::drop_global_reads(shards, dropout, rng);
         let (nll, mut grad) = magail_model::policy::bc_nll_sharded(policy, &shards);
         if !nll.is_finite() {
             continue;
@@ -498,6 +506,36 @@ mod tests {
         let data = crate::fixtures::synthetic_expert_data(cfg.model.obs_dim(), 8, frames, 3);
         let start = GailState::new(Policy::<f64>::new(&cfg.model), &cfg);
         (cfg, data, start)
+    }
+
+    /// `bc.global_read_dropout` reaches GAIL's BC steps for MA-GAIL (another θ, the same for
+    /// the same state) and changes nothing for a policy without a global memory.
+    #[test]
+    fn gail_bc_steps_drop_global_reads_only_for_ma_gail() {
+        let (mut cfg, data, start) = gru_bc_steps_fixture(3);
+        let run = |cfg: &TrainConfig, start: &GailState| {
+            let mut s = start.clone();
+            bc_regularisation(&mut s, &data, cfg);
+            s.policy.flat_params()
+        };
+        let gru = run(&cfg, &start);
+        cfg.bc.global_read_dropout = 0.5;
+        assert_eq!(run(&cfg, &start), gru, "a GRU policy has no global read to drop");
+        let mut ma = TrainConfig::preset("tiny")
+            .expect("tiny")
+            .for_algo(crate::config::Algo::MaGail, false, false, false);
+        ma.gail.bc_steps = Some(3);
+        let mut policy = Policy::<f64>::new(&ma.model);
+        if let Some(g) = policy.global_memory_mut() {
+            let mut rng = Rng::new(2);
+            g.iter_mut().for_each(|v| *v = rng.normal());
+        }
+        let ma_start = GailState::new(policy, &ma);
+        let reading = run(&ma, &ma_start);
+        ma.bc.global_read_dropout = 0.5;
+        let dropping = run(&ma, &ma_start);
+        assert_ne!(dropping, reading);
+        assert_eq!(run(&ma, &ma_start), dropping);
     }
 
     /// GAIL's BC steps run at f64 under either precision (chosen over seeds;

@@ -226,6 +226,15 @@ pub struct MagailCache<T: Real> {
     head: MlpCache<T>,
     steps: usize,
     batch: usize,
+    global_keep: Option<Vec<bool>>,
+}
+
+/// Zeroes the columns of `m` whose `keep` entry is false (the dropped global reads, or their
+/// gradients and tangents).
+fn drop_columns<T: Real>(m: &mut DMatrix<T>, keep: Option<&Vec<bool>>) {
+    for (j, _) in keep.into_iter().flatten().enumerate().filter(|(_, k)| !**k) {
+        m.column_mut(j).fill(T::c(0.0));
+    }
 }
 
 impl<T: Real> MagailCache<T> {
@@ -359,7 +368,10 @@ impl<T: Real> GaussianPolicy<T> for MagailPolicy<T> {
             g.forward_seq(&s_steps, &Ctrl::zeros(l, bsz), mode, w)
         });
         let ml = local.as_ref().map(|t| join_steps(&t.outputs));
-        let mg = global.as_ref().map(|t| join_steps(&t.outputs));
+        let mut mg = global.as_ref().map(|t| join_steps(&t.outputs));
+        if let Some(m) = mg.as_mut() {
+            drop_columns(m, batch.global_keep.as_ref());
+        }
         let mut parts = vec![&s];
         parts.extend(ml.as_ref());
         parts.extend(mg.as_ref());
@@ -380,6 +392,7 @@ impl<T: Real> GaussianPolicy<T> for MagailPolicy<T> {
                 head,
                 steps,
                 batch: bsz,
+                global_keep: batch.global_keep.clone(),
             },
         )
     }
@@ -410,13 +423,9 @@ impl<T: Real> GaussianPolicy<T> for MagailPolicy<T> {
         }
         if let (Some(g), Some(tr)) = (&self.global, &c.global) {
             let tm = tg.take_module(g);
-            parts.push(join_steps(&g.jvp_seq(
-                tr,
-                Some(&self.global_mem),
-                &ds_steps,
-                &tm,
-                None,
-            )));
+            let mut dmg = join_steps(&g.jvp_seq(tr, Some(&self.global_mem), &ds_steps, &tm, None));
+            drop_columns(&mut dmg, c.global_keep.as_ref());
+            parts.push(dmg);
         }
         let dcat = vstack(&parts.iter().collect::<Vec<_>>());
         let tf = tg.take_module(&self.fc);
@@ -467,7 +476,9 @@ impl<T: Real> MagailPolicy<T> {
         }
         let mut dg = None;
         if let (Some(gm), Some(tr)) = (self.global.as_mut(), c.global.as_ref()) {
-            let dms = split_steps(&rows(&dcat, off, l), c.steps, c.batch);
+            let mut dmg = rows(&dcat, off, l);
+            drop_columns(&mut dmg, c.global_keep.as_ref());
+            let dms = split_steps(&dmg, c.steps, c.batch);
             let mut d =
                 want_dg.then(|| DMatrix::zeros(self.global_mem.nrows(), self.global_mem.ncols()));
             let g = gm.backward_seq(tr, Some(&self.global_mem), &dms, None, d.as_mut());
@@ -1428,6 +1439,52 @@ mod tests {
             eprintln!("GRADCHECK MA-GAIL {name}: {err:e}");
             assert!(err < 1e-6, "{name}: rel err {err:e}");
         }
+    }
+
+    /// BC's global-read dropout: a frame whose read is dropped acts as if M^G were all zeros
+    /// (a read of zero slots is zero), the others as without dropout; the gradient and the
+    /// tangents of the dropped-read forward match finite differences.
+    #[test]
+    fn dropped_global_reads_enter_as_zeros_and_keep_exact_gradients() {
+        let cfg = micro(PolicyKind::Magail);
+        let mut p = Policy::<f64>::new(&cfg);
+        nonzero_global(&mut p);
+        let (steps, batch) = (4, 2);
+        let (b, act, w) = data(&cfg, steps, batch, 31);
+        let keep: Vec<bool> = (0..steps * batch).map(|j| j % 3 != 1).collect();
+        let dropped = b.clone().with_global_keep(keep.clone());
+        let (full, _) = p.forward(&b);
+        let (part, cache) = p.forward(&dropped);
+        let mut blank = p.clone();
+        if let Some(g) = blank.global_memory_mut() {
+            g.fill(0.0);
+        }
+        let (zero, _) = blank.forward(&b);
+        for (j, k) in keep.iter().enumerate() {
+            let want = if *k { full.column(j) } else { zero.column(j) };
+            assert_eq!(part.column(j), want, "column {j} (kept: {k})");
+        }
+        assert_ne!(full, zero, "the read matters in this fixture");
+        let mut a = p.clone();
+        let (_, g) = weighted_log_prob_grad(&mut a, &dropped, &act, &w);
+        let theta = p.flat_params();
+        let mut probe = p.clone();
+        let num = numeric(&theta, 1e-5, |t| {
+            probe.set_flat_params(t).expect("len");
+            log_prob(&probe, &dropped, &act)
+                .iter()
+                .zip(&w)
+                .map(|(l, wi)| l * wi)
+                .sum()
+        });
+        let err = rel_err(&g, &num);
+        let mut rng = Rng::new(4);
+        let v: Vec<f64> = (0..p.num_params()).map(|_| rng.normal()).collect();
+        let exact = p.jvp(&dropped, &cache, &v);
+        let cd = crate::policy::central_difference_jvp(&p, &dropped, &v);
+        let e_jvp = rel_err(exact.as_slice(), cd.as_slice());
+        eprintln!("GRADCHECK MA-GAIL with dropped global reads: grad {err:e} J v {e_jvp:e}");
+        assert!(err < 1e-6 && e_jvp < 1e-6, "grad {err:e} jvp {e_jvp:e}");
     }
 
     #[test]

@@ -23,6 +23,9 @@ pub struct SeqBatch<T: Real> {
     pub batch: usize,
     /// Latent code per sequence (code_dim × batch).
     pub code: Option<DMatrix<T>>,
+    /// Per column, whether the MA-GAIL policy's global read m^G enters the augmented state
+    /// (false: it enters as zeros — BC's global-read dropout). None: every frame reads.
+    pub global_keep: Option<Vec<bool>>,
 }
 
 impl<T: Real> SeqBatch<T> {
@@ -39,6 +42,7 @@ impl<T: Real> SeqBatch<T> {
             steps,
             batch,
             code: None,
+            global_keep: None,
         }
     }
     /// The same batch in another precision (each value through `U::c` of its f64 value).
@@ -49,12 +53,20 @@ impl<T: Real> SeqBatch<T> {
             steps: self.steps,
             batch: self.batch,
             code: self.code.as_ref().map(to),
+            global_keep: self.global_keep.clone(),
         }
     }
 
     /// Attach a per-sequence code.
     pub fn with_code(mut self, code: DMatrix<T>) -> Self {
         self.code = Some(code);
+        self
+    }
+    /// Drop the global read on the columns where `keep` is false. Panics unless `keep` has
+    /// one entry per column (a programming error).
+    pub fn with_global_keep(mut self, keep: Vec<bool>) -> Self {
+        assert_eq!(keep.len(), self.len(), "SeqBatch: one global_keep entry per column");
+        self.global_keep = Some(keep);
         self
     }
     /// One episode (batch = 1) from frames in time order.
