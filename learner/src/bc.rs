@@ -607,7 +607,11 @@ mod tests {
         let cfg = ModelConfig::tiny();
         let dim = cfg.obs.dim();
         let data = linear_episodes(dim, 12, 12, &mut Rng::new(19));
-        let parts = || sharded(&[0, 1, 2, 3], &[0; 4], 2, |e, c| episode_batch(&data, e, 0, c));
+        let parts = || {
+            sharded(&[0, 1, 2, 3], &[0; 4], 2, |e, c| {
+                episode_batch(&data, e, 0, c)
+            })
+        };
         let mut rng = Rng::new(3);
         let untouched = rng.state();
         let none = drop_global_reads(parts(), 0.0, &mut rng);
@@ -620,11 +624,20 @@ mod tests {
             .collect();
         assert_eq!(keep.len(), 4 * 12);
         let dropped = keep.iter().filter(|k| !**k).count();
-        assert!((5..=25).contains(&dropped), "{dropped} of 48 dropped at p = 0.3");
+        assert!(
+            (5..=25).contains(&dropped),
+            "{dropped} of 48 dropped at p = 0.3"
+        );
         let again = drop_global_reads(parts(), 0.3, &mut Rng::new(3));
         assert_eq!(
-            again.iter().map(|(sb, _)| sb.global_keep.clone()).collect::<Vec<_>>(),
-            marked.iter().map(|(sb, _)| sb.global_keep.clone()).collect::<Vec<_>>()
+            again
+                .iter()
+                .map(|(sb, _)| sb.global_keep.clone())
+                .collect::<Vec<_>>(),
+            marked
+                .iter()
+                .map(|(sb, _)| sb.global_keep.clone())
+                .collect::<Vec<_>>()
         );
         let run = |p: f64, precision: Precision| {
             let mut policy = Policy::<f64>::new(&cfg);
@@ -648,7 +661,10 @@ mod tests {
             assert_ne!(theta0, theta5, "{precision:?}: dropout is another run");
             assert_eq!(run(0.5, precision), (v5.clone(), theta5), "{precision:?}");
             for v in [&v0, &v5] {
-                assert!(v.iter().all(|x| x.is_finite()) && v[2] < v[0], "{precision:?} {v:?}");
+                assert!(
+                    v.iter().all(|x| x.is_finite()) && v[2] < v[0],
+                    "{precision:?} {v:?}"
+                );
             }
         }
     }

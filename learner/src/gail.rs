@@ -520,10 +520,17 @@ mod tests {
         };
         let gru = run(&cfg, &start);
         cfg.bc.global_read_dropout = 0.5;
-        assert_eq!(run(&cfg, &start), gru, "a GRU policy has no global read to drop");
-        let mut ma = TrainConfig::preset("tiny")
-            .expect("tiny")
-            .for_algo(crate::config::Algo::MaGail, false, false, false);
+        assert_eq!(
+            run(&cfg, &start),
+            gru,
+            "a GRU policy has no global read to drop"
+        );
+        let mut ma = TrainConfig::preset("tiny").expect("tiny").for_algo(
+            crate::config::Algo::MaGail,
+            false,
+            false,
+            false,
+        );
         ma.gail.bc_steps = Some(3);
         let mut policy = Policy::<f64>::new(&ma.model);
         if let Some(g) = policy.global_memory_mut() {

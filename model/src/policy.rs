@@ -65,7 +65,11 @@ impl<T: Real> SeqBatch<T> {
     /// Drop the global read on the columns where `keep` is false. Panics unless `keep` has
     /// one entry per column (a programming error).
     pub fn with_global_keep(mut self, keep: Vec<bool>) -> Self {
-        assert_eq!(keep.len(), self.len(), "SeqBatch: one global_keep entry per column");
+        assert_eq!(
+            keep.len(),
+            self.len(),
+            "SeqBatch: one global_keep entry per column"
+        );
         self.global_keep = Some(keep);
         self
     }
