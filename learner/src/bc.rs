@@ -504,6 +504,36 @@ mod tests {
         ExpertData { episodes }
     }
 
+    /// Three epochs of BC on `data` (minibatches of 2 episodes, a sixth held out, no log σ
+    /// refit) from the seeded `cfg` policy, with `tweak` applied to that config: the report,
+    /// θ and the global memory it ends with.
+    fn three_epochs(
+        cfg: &ModelConfig,
+        data: &ExpertData,
+        precision: Precision,
+        tweak: impl Fn(&mut BcConfig),
+    ) -> (BcReport, Vec<f64>, Option<DMatrix<f64>>) {
+        let dim = cfg.obs.dim();
+        let mut policy = Policy::<f64>::new(cfg);
+        policy.set_normalizer(Normalizer::identity(dim));
+        let mut bc = BcConfig {
+            epochs: 3,
+            lr: 0.01,
+            batch_episodes: 2,
+            val_fraction: 1.0 / 6.0,
+            patience: 3,
+            refit_log_std: false,
+            ..BcConfig::default()
+        };
+        tweak(&mut bc);
+        let report = behavioural_cloning(&mut policy, data, &bc, precision, 9, |_| {});
+        (
+            report,
+            policy.flat_params(),
+            policy.global_memory().cloned(),
+        )
+    }
+
     /// `min_epochs` keeps early stopping from ending BC before that many epochs, and changes
     /// nothing once they have run: with lr = 0 an MLP's validation loss never improves after
     /// epoch 0, so patience 0 stops after two epochs; `min_epochs = 4` runs four and still
@@ -640,20 +670,9 @@ mod tests {
                 .collect::<Vec<_>>()
         );
         let run = |p: f64, precision: Precision| {
-            let mut policy = Policy::<f64>::new(&cfg);
-            policy.set_normalizer(Normalizer::identity(dim));
-            let bc = BcConfig {
-                epochs: 3,
-                lr: 0.01,
-                batch_episodes: 2,
-                val_fraction: 1.0 / 6.0,
-                patience: 3,
-                refit_log_std: false,
-                global_read_dropout: p,
-                ..BcConfig::default()
-            };
-            let report = behavioural_cloning(&mut policy, &data, &bc, precision, 9, |_| {});
-            (report.val_nll, policy.flat_params())
+            let (report, theta, _) =
+                three_epochs(&cfg, &data, precision, |bc| bc.global_read_dropout = p);
+            (report.val_nll, theta)
         };
         for precision in [Precision::F64, Precision::F32] {
             let (v0, theta0) = run(0.0, precision);
@@ -676,24 +695,7 @@ mod tests {
         let dim = cfg.obs.dim();
         let data = linear_episodes(dim, 12, 12, &mut Rng::new(17));
         let run = |reuse: usize, precision: Precision| {
-            let mut policy = Policy::<f64>::new(&cfg);
-            policy.set_normalizer(Normalizer::identity(dim));
-            let bc = BcConfig {
-                epochs: 3,
-                lr: 0.01,
-                batch_episodes: 2,
-                val_fraction: 1.0 / 6.0,
-                patience: 3,
-                refit_log_std: false,
-                global_build_reuse: reuse,
-                ..BcConfig::default()
-            };
-            let report = behavioural_cloning(&mut policy, &data, &bc, precision, 9, |_| {});
-            (
-                report,
-                policy.flat_params(),
-                policy.global_memory().cloned(),
-            )
+            three_epochs(&cfg, &data, precision, |bc| bc.global_build_reuse = reuse)
         };
         for precision in [Precision::F64, Precision::F32] {
             let (exact, theta1, mem1) = run(1, precision);

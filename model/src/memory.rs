@@ -1333,13 +1333,20 @@ mod tests {
         );
     }
 
-    #[test]
-    fn shared_mode_gradients_including_memory_content() {
-        let mut rng = Rng::new(52);
+    /// A module, inputs and a shared memory of 9 slots for 3 sequences of 6 steps (l = 4).
+    fn shared_fixture(seed: u64) -> (MemoryModule<f64>, Setup, DMatrix<f64>) {
+        let mut rng = Rng::new(seed);
         let (l, k, b, n) = (4, 9, 3, 6);
         let module = MemoryModule::<f64>::new(l, &mut rng);
         let s = setup(l, k, b, n, &mut rng);
         let gm = rand(l, k, &mut rng);
+        (module, s, gm)
+    }
+
+    #[test]
+    fn shared_mode_gradients_including_memory_content() {
+        let (module, s, gm) = shared_fixture(52);
+        let (l, k, b, n) = (4, 9, 3, 6);
         let loss = |m: &MemoryModule<f64>, gm: &DMatrix<f64>| {
             let tr = m.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Shared(gm), n);
             tr.outputs
@@ -1376,11 +1383,8 @@ mod tests {
     /// inputs) match finite differences although the caller asks for a window of n steps.
     #[test]
     fn stateless_shared_reads_depend_on_the_current_input_only() {
-        let mut rng = Rng::new(54);
+        let (module, s, gm) = shared_fixture(54);
         let (l, k, b, n) = (4, 9, 3, 6);
-        let module = MemoryModule::<f64>::new(l, &mut rng);
-        let s = setup(l, k, b, n, &mut rng);
-        let gm = rand(l, k, &mut rng);
         let stateless = |m: &MemoryModule<f64>, xs: &[DMatrix<f64>], gm: &DMatrix<f64>| {
             m.forward_seq(xs, &Ctrl::zeros(l, b), MemMode::SharedStateless(gm), n)
         };
