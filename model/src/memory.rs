@@ -1333,6 +1333,15 @@ mod tests {
         );
     }
 
+    /// Σ_t ⟨outputs_t, rs_t⟩: a loss whose gradient w.r.t. output t is rs_t.
+    fn weighted_sum(outputs: &[DMatrix<f64>], rs: &[DMatrix<f64>]) -> f64 {
+        outputs
+            .iter()
+            .zip(rs)
+            .map(|(o, r)| o.component_mul(r).sum())
+            .sum()
+    }
+
     /// A module, inputs and a shared memory of 9 slots for 3 sequences of 6 steps (l = 4).
     fn shared_fixture(seed: u64) -> (MemoryModule<f64>, Setup, DMatrix<f64>) {
         let mut rng = Rng::new(seed);
@@ -1349,11 +1358,7 @@ mod tests {
         let (l, k, b, n) = (4, 9, 3, 6);
         let loss = |m: &MemoryModule<f64>, gm: &DMatrix<f64>| {
             let tr = m.forward_seq(&s.xs, &Ctrl::zeros(l, b), MemMode::Shared(gm), n);
-            tr.outputs
-                .iter()
-                .zip(&s.rs)
-                .map(|(o, r)| o.component_mul(r).sum())
-                .sum::<f64>()
+            weighted_sum(&tr.outputs, &s.rs)
         };
         let err = check_params(
             &module,
@@ -1404,12 +1409,7 @@ mod tests {
             );
         }
         let loss = |m: &MemoryModule<f64>, xs: &[DMatrix<f64>], gm: &DMatrix<f64>| {
-            stateless(m, xs, gm)
-                .outputs
-                .iter()
-                .zip(&s.rs)
-                .map(|(o, r)| o.component_mul(r).sum())
-                .sum::<f64>()
+            weighted_sum(&stateless(m, xs, gm).outputs, &s.rs)
         };
         let err = check_params(
             &module,
