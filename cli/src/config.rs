@@ -94,6 +94,11 @@ mod tests {
         assert_eq!(cfg.model.global_demos, Some(8));
         assert_eq!((cfg.bc.patience, cfg.bc.min_epochs), (2, Some(4)));
         assert_eq!(cfg.bc.global_build_reuse, 1);
+        assert_eq!(cfg.bc.global_read_dropout, 0.0);
+        assert_eq!(
+            cfg.model.global_read,
+            magail_model::config::GlobalRead::Recurrent
+        );
         assert_eq!(cfg.gail.bc_batch_episodes, Some(4));
         assert_eq!(
             cfg.selection.start,
@@ -120,6 +125,12 @@ mod tests {
         std::fs::write(&p, "[sim]\nlanes = 0\n").expect("write");
         let e = format!("{:#}", load("quick", Some(&p)).expect_err("zero lanes"));
         assert!(e.contains("lanes"), "{e}");
+        std::fs::write(&p, "[model]\nglobal_read = \"sometimes\"\n").expect("write");
+        let e = format!("{:#}", load("quick", Some(&p)).expect_err("unknown read"));
+        assert!(e.contains("global_read") || e.contains("sometimes"), "{e}");
+        std::fs::write(&p, "[bc]\nglobal_read_dropout = 1.5\n").expect("write");
+        let e = format!("{:#}", load("quick", Some(&p)).expect_err("not a share"));
+        assert!(e.contains("bc.global_read_dropout"), "{e}");
         std::fs::write(&p, "[model]\nglobal_demo = 8\n").expect("write");
         let e = format!(
             "{:#}",
