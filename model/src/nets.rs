@@ -1375,15 +1375,20 @@ mod tests {
     /// FD check of Σ w log π over every parameter (exact BPTT since W = steps).
     fn logp_gradcheck(p: &Policy<f64>, steps: usize, batch: usize) -> f64 {
         let (b, act, w) = data(p.config(), steps, batch, 77);
+        logp_gradcheck_on(p, &b, &act, &w)
+    }
+
+    /// [`logp_gradcheck`] on a given batch, actions and weights.
+    fn logp_gradcheck_on(p: &Policy<f64>, b: &SeqBatch<f64>, act: &DMatrix<f64>, w: &[f64]) -> f64 {
         let mut a = p.clone();
-        let (_, g) = weighted_log_prob_grad(&mut a, &b, &act, &w);
+        let (_, g) = weighted_log_prob_grad(&mut a, b, act, w);
         let theta = p.flat_params();
         let mut probe = p.clone();
         let num = numeric(&theta, 1e-5, |t| {
             probe.set_flat_params(t).expect("len");
-            log_prob(&probe, &b, &act)
+            log_prob(&probe, b, act)
                 .iter()
-                .zip(&w)
+                .zip(w)
                 .map(|(l, wi)| l * wi)
                 .sum()
         });
@@ -1465,19 +1470,7 @@ mod tests {
             assert_eq!(part.column(j), want, "column {j} (kept: {k})");
         }
         assert_ne!(full, zero, "the read matters in this fixture");
-        let mut a = p.clone();
-        let (_, g) = weighted_log_prob_grad(&mut a, &dropped, &act, &w);
-        let theta = p.flat_params();
-        let mut probe = p.clone();
-        let num = numeric(&theta, 1e-5, |t| {
-            probe.set_flat_params(t).expect("len");
-            log_prob(&probe, &dropped, &act)
-                .iter()
-                .zip(&w)
-                .map(|(l, wi)| l * wi)
-                .sum()
-        });
-        let err = rel_err(&g, &num);
+        let err = logp_gradcheck_on(&p, &dropped, &act, &w);
         let mut rng = Rng::new(4);
         let v: Vec<f64> = (0..p.num_params()).map(|_| rng.normal()).collect();
         let exact = p.jvp(&dropped, &cache, &v);
