@@ -38,6 +38,7 @@ pub mod params;
 pub mod policy;
 pub mod real;
 pub mod snapshot;
+mod spin_pair;
 mod thin_gemm;
 pub mod trunk;
 

@@ -20,6 +20,7 @@ use crate::lstm::{Lstm, LstmCache};
 use crate::params::{Module, Param, visit_child, visit_child_mut};
 use crate::real::Real;
 use crate::rng::Rng;
+use crate::spin_pair::{Pair, with_pair};
 use nalgebra::DMatrix;
 
 /// Read and write controllers of one memory module.
@@ -724,7 +725,8 @@ impl<T: Real> BuildTrace<T> {
 /// split at a multiple of 8 (the thin kernels' row tiles) for the scores, the softmax's
 /// exponentials and the write; the read's rows split likewise; the softmax's max and sum stay
 /// whole-column operations. Why: the build is one recurrent pass that the shards of a BC step
-/// wait for, and on two cores it was a third of a BC epoch on one of them.
+/// wait for, and on two cores it was a third of a BC epoch on one of them. The halves run on a
+/// [`Pair`] that stays for the whole build ([`crate::spin_pair`]).
 struct BuildHalves<T: Real> {
     /// First slot of the second half; `None` runs every step serially (one thread, no thin
     /// kernels, or too few slots to be worth a fork).
@@ -771,6 +773,7 @@ impl<T: Real> BuildHalves<T> {
         q: &DMatrix<T>,
         alpha: &mut DMatrix<T>,
         m: &mut DMatrix<T>,
+        pair: &Pair<'_>,
     ) {
         let Some(split) = self.split else {
             attend_into(mem, q, alpha, m);
@@ -805,7 +808,7 @@ impl<T: Real> BuildHalves<T> {
                 *v = crate::attention::max_slice(col);
             }
         };
-        rayon::join(
+        pair.join(
             || score_half(bounds[0], s0, m0),
             || score_half(bounds[1], s1, m1),
         );
@@ -823,7 +826,7 @@ impl<T: Real> BuildHalves<T> {
                 T::exp_inplace(col);
             }
         };
-        rayon::join(|| exp_half(bounds[0], s0), || exp_half(bounds[1], s1));
+        pair.join(|| exp_half(bounds[0], s0), || exp_half(bounds[1], s1));
         for (b, col) in alpha.as_mut_slice().chunks_exact_mut(k).enumerate() {
             col[..split].copy_from_slice(&s0[b * split..(b + 1) * split]);
             col[split..].copy_from_slice(&s1[b * (k - split)..(b + 1) * (k - split)]);
@@ -857,7 +860,7 @@ impl<T: Real> BuildHalves<T> {
             crate::thin_gemm::gemm(zero, out, &thin);
         };
         let [r0, r1] = &mut self.reads;
-        rayon::join(|| read_half((0, rsplit), r0), || read_half((rsplit, l), r1));
+        pair.join(|| read_half((0, rsplit), r0), || read_half((rsplit, l), r1));
         for (b, col) in m.as_mut_slice().chunks_exact_mut(l).enumerate() {
             col[..rsplit].copy_from_slice(&r0[b * rsplit..(b + 1) * rsplit]);
             col[rsplit..].copy_from_slice(&r1[b * (l - rsplit)..(b + 1) * (l - rsplit)]);
@@ -872,6 +875,7 @@ impl<T: Real> BuildHalves<T> {
         alpha: &DMatrix<T>,
         h: &DMatrix<T>,
         keep: &mut [T],
+        pair: &Pair<'_>,
     ) -> bool {
         let (l, k) = mem.shape();
         let n = alpha.ncols();
@@ -888,7 +892,7 @@ impl<T: Real> BuildHalves<T> {
             write_weights_of_slots(alpha, first, w, keep);
             crate::thin_gemm::scale_and_add_outer(mem, l, keep, h.as_slice(), w, n);
         };
-        rayon::join(
+        pair.join(
             || write_half(0, mem0, keep0, w0),
             || write_half(split, mem1, keep1, w1),
         );
@@ -992,16 +996,18 @@ pub fn build_from_prefix_traced<T: Real>(
     let mut ctrl = prefix.ctrl.clone();
     let mut scratch = BuildScratch::new(l, k, n_demos);
     let mut tr = BuildTrace::empty(prefix.first, w, prefix.first, n_demos * w);
-    for t in 0..w {
-        for b in 0..n_demos {
-            scratch
-                .x
-                .column_mut(b)
-                .copy_from(&e_window.column(b * w + t));
+    with_pair(scratch.halves.split.is_some(), |pair| {
+        for t in 0..w {
+            for b in 0..n_demos {
+                scratch
+                    .x
+                    .column_mut(b)
+                    .copy_from(&e_window.column(b * w + t));
+            }
+            scratch.traced_step(module, &mem, &mut ctrl, &mut tr, pair);
+            scratch.write(&mut mem, &ctrl, pair);
         }
-        scratch.traced_step(module, &mem, &mut ctrl, &mut tr);
-        scratch.write(&mut mem, &ctrl);
-    }
+    });
     (mem, tr)
 }
 
@@ -1038,13 +1044,14 @@ impl<T: Real> BuildScratch<T> {
         mem: &DMatrix<T>,
         ctrl: &mut Ctrl<T>,
         tr: &mut BuildTrace<T>,
+        pair: &Pair<'_>,
     ) {
         tr.mems.push(mem.clone());
         let (h, c, rc) = module.read.step(&self.x, &ctrl.h_r, &ctrl.c_r);
         ctrl.h_r = h;
         ctrl.c_r = c;
         self.halves
-            .attend(mem, &ctrl.h_r, &mut self.alpha, &mut self.m);
+            .attend(mem, &ctrl.h_r, &mut self.alpha, &mut self.m, pair);
         let (h, c, wc) = module.write.step(&self.m, &ctrl.h_w, &ctrl.c_w);
         ctrl.h_w = h;
         ctrl.c_w = c;
@@ -1056,7 +1063,13 @@ impl<T: Real> BuildScratch<T> {
     }
 
     /// The controllers' step on `self.x`, in place and unrecorded.
-    fn untraced_step(&mut self, module: &MemoryModule<T>, mem: &DMatrix<T>, ctrl: &mut Ctrl<T>) {
+    fn untraced_step(
+        &mut self,
+        module: &MemoryModule<T>,
+        mem: &DMatrix<T>,
+        ctrl: &mut Ctrl<T>,
+        pair: &Pair<'_>,
+    ) {
         module.read.step_inplace(
             &self.x,
             &mut ctrl.h_r,
@@ -1065,7 +1078,7 @@ impl<T: Real> BuildScratch<T> {
             &mut self.tc,
         );
         self.halves
-            .attend(mem, &ctrl.h_r, &mut self.alpha, &mut self.m);
+            .attend(mem, &ctrl.h_r, &mut self.alpha, &mut self.m, pair);
         module.write.step_inplace(
             &self.m,
             &mut ctrl.h_w,
@@ -1076,12 +1089,12 @@ impl<T: Real> BuildScratch<T> {
     }
 
     /// The step's composed write of the write controller's output into `mem`.
-    fn write(&mut self, mem: &mut DMatrix<T>, ctrl: &Ctrl<T>) {
+    fn write(&mut self, mem: &mut DMatrix<T>, ctrl: &Ctrl<T>, pair: &Pair<'_>) {
         let (l, k) = mem.shape();
         let n_demos = self.alpha.ncols();
         if self
             .halves
-            .write(mem, &self.alpha, &ctrl.h_w, &mut self.keep)
+            .write(mem, &self.alpha, &ctrl.h_w, &mut self.keep, pair)
         {
             return;
         }
@@ -1131,25 +1144,27 @@ fn build_traced<T: Real>(
     let mut scratch = BuildScratch::new(l, k, n_demos);
     let mut tr = BuildTrace::empty(first_traced, len, 0, k);
     let mut prefix = None;
-    for t in 0..len {
-        for b in 0..n_demos {
-            scratch.x.column_mut(b).copy_from(&e.column(b * len + t));
-        }
-        if t >= first_traced {
-            if keep_prefix && t == first_traced && t > 0 {
-                prefix = Some(BuildPrefix {
-                    mem: mem.clone(),
-                    ctrl: ctrl.clone(),
-                    first: first_traced,
-                    len,
-                });
+    with_pair(scratch.halves.split.is_some(), |pair| {
+        for t in 0..len {
+            for b in 0..n_demos {
+                scratch.x.column_mut(b).copy_from(&e.column(b * len + t));
             }
-            scratch.traced_step(module, &mem, &mut ctrl, &mut tr);
-        } else {
-            scratch.untraced_step(module, &mem, &mut ctrl);
+            if t >= first_traced {
+                if keep_prefix && t == first_traced && t > 0 {
+                    prefix = Some(BuildPrefix {
+                        mem: mem.clone(),
+                        ctrl: ctrl.clone(),
+                        first: first_traced,
+                        len,
+                    });
+                }
+                scratch.traced_step(module, &mem, &mut ctrl, &mut tr, pair);
+            } else {
+                scratch.untraced_step(module, &mem, &mut ctrl, pair);
+            }
+            scratch.write(&mut mem, &ctrl, pair);
         }
-        scratch.write(&mut mem, &ctrl);
-    }
+    });
     (mem, tr, prefix)
 }
 
