@@ -1014,8 +1014,13 @@ pub fn build_from_prefix_traced<T: Real>(
 /// Working buffers of one build's lockstep steps.
 struct BuildScratch<T: Real> {
     x: DMatrix<T>,
+    /// The next frame's inputs, for its read controller step run beside this one's write
+    /// controller step (untraced steps).
+    x_next: DMatrix<T>,
     z: DMatrix<T>,
     tc: DMatrix<T>,
+    z_next: DMatrix<T>,
+    tc_next: DMatrix<T>,
     alpha: DMatrix<T>,
     m: DMatrix<T>,
     wgt: DMatrix<T>,
@@ -1027,8 +1032,11 @@ impl<T: Real> BuildScratch<T> {
     fn new(l: usize, k: usize, n_demos: usize) -> Self {
         BuildScratch {
             x: DMatrix::zeros(l, n_demos),
+            x_next: DMatrix::zeros(l, n_demos),
             z: DMatrix::zeros(4 * l, n_demos),
             tc: DMatrix::zeros(l, n_demos),
+            z_next: DMatrix::zeros(4 * l, n_demos),
+            tc_next: DMatrix::zeros(l, n_demos),
             alpha: DMatrix::zeros(k, n_demos),
             m: DMatrix::zeros(l, n_demos),
             wgt: DMatrix::zeros(k, n_demos),
@@ -1062,14 +1070,8 @@ impl<T: Real> BuildScratch<T> {
         tr.mws.push(ctrl.h_w.clone());
     }
 
-    /// The controllers' step on `self.x`, in place and unrecorded.
-    fn untraced_step(
-        &mut self,
-        module: &MemoryModule<T>,
-        mem: &DMatrix<T>,
-        ctrl: &mut Ctrl<T>,
-        pair: &Pair<'_>,
-    ) {
+    /// The read controller's step on `self.x`, in place and unrecorded.
+    fn untraced_read(&mut self, module: &MemoryModule<T>, ctrl: &mut Ctrl<T>) {
         module.read.step_inplace(
             &self.x,
             &mut ctrl.h_r,
@@ -1077,14 +1079,32 @@ impl<T: Real> BuildScratch<T> {
             &mut self.z,
             &mut self.tc,
         );
+    }
+
+    /// The rest of an untraced step whose read controller has run: attend, then the write
+    /// controller's step — beside the next frame's read controller step on `self.x_next` when
+    /// `read_next` (the read chain never looks at the memory, so the two are independent and
+    /// each keeps its serial bits).
+    fn untraced_attend_and_write_ctrl(
+        &mut self,
+        module: &MemoryModule<T>,
+        mem: &DMatrix<T>,
+        ctrl: &mut Ctrl<T>,
+        read_next: bool,
+        pair: &Pair<'_>,
+    ) {
         self.halves
             .attend(mem, &ctrl.h_r, &mut self.alpha, &mut self.m, pair);
-        module.write.step_inplace(
-            &self.m,
-            &mut ctrl.h_w,
-            &mut ctrl.c_w,
-            &mut self.z,
-            &mut self.tc,
+        let Ctrl { h_r, c_r, h_w, c_w } = ctrl;
+        let (m, z, tc) = (&self.m, &mut self.z, &mut self.tc);
+        let (x_next, z_next, tc_next) = (&self.x_next, &mut self.z_next, &mut self.tc_next);
+        pair.join(
+            || module.write.step_inplace(m, h_w, c_w, z, tc),
+            || {
+                if read_next {
+                    module.read.step_inplace(x_next, h_r, c_r, z_next, tc_next);
+                }
+            },
         );
     }
 
@@ -1144,6 +1164,9 @@ fn build_traced<T: Real>(
     let mut scratch = BuildScratch::new(l, k, n_demos);
     let mut tr = BuildTrace::empty(first_traced, len, 0, k);
     let mut prefix = None;
+    // Whether the read controller has already stepped on frame t (run beside frame t − 1's
+    // write controller).
+    let mut read_done = false;
     with_pair(scratch.halves.split.is_some(), |pair| {
         for t in 0..len {
             for b in 0..n_demos {
@@ -1160,7 +1183,22 @@ fn build_traced<T: Real>(
                 }
                 scratch.traced_step(module, &mem, &mut ctrl, &mut tr, pair);
             } else {
-                scratch.untraced_step(module, &mem, &mut ctrl, pair);
+                if !read_done {
+                    scratch.untraced_read(module, &mut ctrl);
+                }
+                // The next frame's read runs here too unless that frame is traced (its step
+                // records its own read) — the prefix then holds the state entering it.
+                let read_next = t + 1 < first_traced;
+                if read_next {
+                    for b in 0..n_demos {
+                        scratch
+                            .x_next
+                            .column_mut(b)
+                            .copy_from(&e.column(b * len + t + 1));
+                    }
+                }
+                scratch.untraced_attend_and_write_ctrl(module, &mem, &mut ctrl, read_next, pair);
+                read_done = read_next;
             }
             scratch.write(&mut mem, &ctrl, pair);
         }
