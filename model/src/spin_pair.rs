@@ -100,24 +100,12 @@ impl Pair<'_> {
         sh.state.store(OFFERED, Ordering::Release);
         // A panic in `a` must not unwind past `job` while the helper may be running it.
         let ra = catch_unwind(AssertUnwindSafe(a));
-        if sh
+        let taken = sh
             .state
             .compare_exchange(OFFERED, EMPTY, Ordering::Acquire, Ordering::Acquire)
-            .is_ok()
-        {
-            let ra = ra.unwrap_or_else(|payload| resume_unwind(payload));
-            // Not taken: run it here.
-            #[allow(unsafe_code)]
-            // SAFETY: the helper can no longer take it; `job` lives on this frame.
-            unsafe {
-                execute::<B, RB>(job_ref.data)
-            };
-            return match job.result.into_inner() {
-                Some(rb) => (ra, rb),
-                None => unreachable!("a joined half ran without a result"),
-            };
-        } else {
-            // Taken: it is running on the helper, which marks it DONE (Release) when finished.
+            .is_err();
+        if taken {
+            // It is running on the helper, which marks it DONE (Release) when finished.
             while sh.state.load(Ordering::Acquire) != DONE {
                 std::hint::spin_loop();
             }
@@ -128,7 +116,14 @@ impl Pair<'_> {
             }
         }
         let ra = ra.unwrap_or_else(|payload| resume_unwind(payload));
-        // The helper ran `b` to completion without panicking, so it stored a result.
+        if !taken {
+            #[allow(unsafe_code)]
+            // SAFETY: the helper can no longer take it; `job` lives on this frame.
+            unsafe {
+                execute::<B, RB>(job_ref.data)
+            };
+        }
+        // `b` ran to completion on one thread or the other, so it stored a result.
         match job.result.into_inner() {
             Some(rb) => (ra, rb),
             None => unreachable!("a joined half ran without a result"),
