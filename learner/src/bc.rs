@@ -501,7 +501,10 @@ mod tests {
                 }
             })
             .collect();
-        ExpertData { episodes }
+        ExpertData {
+            episodes,
+            memory: Vec::new(),
+        }
     }
 
     /// Three epochs of BC on `data` (minibatches of 2 episodes, a sixth held out, no log σ
@@ -927,7 +930,10 @@ mod tests {
                 }
             })
             .collect();
-        let data = ExpertData { episodes };
+        let data = ExpertData {
+            episodes,
+            memory: Vec::new(),
+        };
         let idx: Vec<usize> = (0..40).collect();
         let mut r = Rng::new(1);
         let log_std = refit_log_std(&mut policy, &data, &idx, 8, 0, &mut r);
@@ -984,7 +990,10 @@ mod tests {
                 }
             })
             .collect();
-        let data = ExpertData { episodes };
+        let data = ExpertData {
+            episodes,
+            memory: Vec::new(),
+        };
         let mut policy = Policy::<f64>::new(&cfg);
         policy.set_normalizer(Normalizer::identity(73));
         let bc = BcConfig {

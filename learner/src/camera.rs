@@ -286,5 +286,6 @@ pub fn cached_expert_data(
         .collect();
     Ok(ExpertData {
         episodes: episodes.into_iter().collect::<Result<_, _>>()?,
+        memory: Vec::new(),
     })
 }

@@ -611,6 +611,36 @@ impl SelectionConfig {
     }
 }
 
+/// `[global_memory]`: what MA-GAIL's global memory M^G is written from. Unset (the paper's):
+/// the training demonstrations. With `layouts`, expert demos driven on those tracks and used
+/// for nothing else: the policy then never reads a memory of the track it drives, in training
+/// as on a held-out track, and cannot learn to look up "what the experts did at this corner".
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GlobalMemoryConfig {
+    /// Track layouts of the memory's demos (names as `[sim] layout`); each demo drives one,
+    /// chosen by its seed. Empty: the training demos.
+    pub layouts: Vec<String>,
+    /// Memory demos per expert style (0: the training run's `demos_per_style`).
+    pub demos_per_style: usize,
+}
+
+impl GlobalMemoryConfig {
+    /// Nothing set: not written into `config.json`.
+    pub fn is_unset(&self) -> bool {
+        self.layouts.is_empty() && self.demos_per_style == 0
+    }
+
+    /// The world the memory's demos drive: `sim` on `layouts`, or `None` when unset.
+    pub fn world(&self, sim: &SimConfig) -> Option<SimConfig> {
+        let (first, rest) = self.layouts.split_first()?;
+        let mut world = sim.clone();
+        world.layout = first.clone();
+        world.layouts = rest.to_vec();
+        Some(world)
+    }
+}
+
 /// Everything one training run is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -654,6 +684,9 @@ pub struct TrainConfig {
     /// run's config.json is unchanged) = the features observation.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub camera: Option<CameraConfig>,
+    /// What MA-GAIL's global memory is written from; not written when unset.
+    #[serde(skip_serializing_if = "GlobalMemoryConfig::is_unset")]
+    pub global_memory: GlobalMemoryConfig,
 }
 
 impl Default for TrainConfig {
@@ -682,6 +715,7 @@ impl TrainConfig {
             seed: 0,
             hide_features: Vec::new(),
             camera: None,
+            global_memory: GlobalMemoryConfig::default(),
         }
     }
 
@@ -800,6 +834,7 @@ impl TrainConfig {
             // How M^G is read means nothing to a policy without one: one config file serves
             // every method of a report, the /M^G ablation included.
             self.model.global_read = GlobalRead::Recurrent;
+            self.global_memory = GlobalMemoryConfig::default();
         }
         if let (Some(cam), Some(_)) = (&self.camera, algo.policy_kind()) {
             let spec = TrunkSpec {
@@ -836,11 +871,55 @@ impl TrainConfig {
             return Ok(());
         }
         let (k, len) = (self.model.global_slots, self.sim.episode_frames);
-        let demos = self.demos_per_style * magail_sim::Style::ALL.len();
+        let styles = magail_sim::Style::ALL.len();
+        let memory = &self.global_memory;
+        if !memory.is_unset() && memory.layouts.is_empty() {
+            return Err(
+                "global_memory.demos_per_style is set but global_memory.layouts is empty: name \
+                 the tracks the memory's demos drive (or drop the section to write M^G from the \
+                 training demos)"
+                    .into(),
+            );
+        }
+        if let Some(world) = memory.world(&self.sim) {
+            world
+                .build_tracks()
+                .map_err(|e| format!("global_memory.layouts: {e}"))?;
+            if self.camera.is_some() {
+                return Err(
+                    "global_memory.layouts works with the features observation only \
+                     (a camera run would need its trunk's outputs on the memory's tracks)"
+                        .into(),
+                );
+            }
+        }
+        let demos = self.demos_per_style * styles;
         // Behavioural cloning builds M^G from its training split only (the held-out demos
-        // must not sit in the memory it validates with), so that split must fill it.
-        let held_out = crate::data::validation_count(demos, self.bc.val_fraction);
-        let training = demos - held_out;
+        // must not sit in the memory it validates with), so that split must fill it — or,
+        // with `[global_memory] layouts`, the memory's own demos must.
+        let (held_out, training) = if memory.layouts.is_empty() {
+            let held_out = crate::data::validation_count(demos, self.bc.val_fraction);
+            (held_out, demos - held_out)
+        } else {
+            (0, self.memory_demos_per_style() * styles)
+        };
+        let too_few = |needs: String, key: &str| {
+            if memory.layouts.is_empty() {
+                format!(
+                    "{needs}, and behavioural cloning trains on {training} (demos_per_style = \
+                     {} × {styles} styles, less the {held_out} that bc.val_fraction = {} holds \
+                     out): raise demos_per_style or lower {key}",
+                    self.demos_per_style, self.bc.val_fraction
+                )
+            } else {
+                format!(
+                    "{needs}, and global_memory.layouts has {training} (global_memory.\
+                     demos_per_style = {} × {styles} styles): raise global_memory.\
+                     demos_per_style or lower {key}",
+                    self.memory_demos_per_style()
+                )
+            }
+        };
         if let Some(n) = self.model.global_demos {
             if n == 0 || !k.is_multiple_of(n) {
                 return Err(format!(
@@ -858,14 +937,9 @@ impl TrainConfig {
                 ));
             }
             if n > training {
-                return Err(format!(
-                    "model.global_demos = {n} needs {n} demonstrations, and behavioural cloning \
-                     trains on {training} (demos_per_style = {} × {} styles, less the {held_out} \
-                     that bc.val_fraction = {} holds out): raise demos_per_style or lower \
-                     global_demos",
-                    self.demos_per_style,
-                    magail_sim::Style::ALL.len(),
-                    self.bc.val_fraction
+                return Err(too_few(
+                    format!("model.global_demos = {n} needs {n} demonstrations"),
+                    "global_demos",
                 ));
             }
             return Ok(());
@@ -880,16 +954,22 @@ impl TrainConfig {
                  demos, so use a multiple of {len} (or at most {len})"
             ));
         }
-        Err(format!(
-            "model.global_slots = {k} needs {} demonstrations of {len} frames, and \
-             behavioural cloning trains on {training} (demos_per_style = {} × {} styles, less \
-             the {held_out} that bc.val_fraction = {} holds out): raise demos_per_style or \
-             lower global_slots",
-            k / len,
-            self.demos_per_style,
-            magail_sim::Style::ALL.len(),
-            self.bc.val_fraction
+        Err(too_few(
+            format!(
+                "model.global_slots = {k} needs {} demonstrations of {len} frames",
+                k / len
+            ),
+            "global_slots",
         ))
+    }
+
+    /// Memory demos per style under `[global_memory] layouts` (its own count, or the
+    /// training run's).
+    pub fn memory_demos_per_style(&self) -> usize {
+        match self.global_memory.demos_per_style {
+            0 => self.demos_per_style,
+            n => n,
+        }
     }
 
     /// The observation indices `hide_features` names (a group name covers the group).
@@ -1436,5 +1516,57 @@ mod tests {
         );
         let e = with(16).expect_err("16 demos of 11");
         assert!(e.contains("trains on 11"), "{e}");
+    }
+
+    /// `[global_memory]` is read from TOML, written to config.json only when set, dropped for
+    /// methods without a global memory, and refused with a reason when it cannot fill M^G.
+    #[test]
+    fn global_memory_layouts_are_optional_checked_and_only_for_a_global_memory() {
+        let tiny = || TrainConfig::preset("tiny").expect("tiny");
+        let written = serde_json::to_string(&tiny()).expect("json");
+        assert!(!written.contains("global_memory"), "{written}");
+        let mut c: TrainConfig = toml::from_str(
+            "[global_memory]\nlayouts = [\"oval\", \"generated:3\"]\ndemos_per_style = 2\n",
+        )
+        .expect("toml");
+        c.model = tiny().model;
+        c.sim.episode_frames = tiny().sim.episode_frames;
+        let world = c.global_memory.world(&c.sim).expect("a memory world");
+        assert_eq!((world.layout.as_str(), world.layouts.len()), ("oval", 1));
+        assert_eq!(c.memory_demos_per_style(), 2);
+        let ma = c.clone().for_algo(Algo::MaGail, false, false, false);
+        assert_eq!(ma.validate_resolved(), Ok(()));
+        assert!(
+            serde_json::to_string(&ma)
+                .expect("json")
+                .contains("generated:3")
+        );
+        for (algo, no_global) in [(Algo::GailGru, false), (Algo::MaGail, true)] {
+            let other = c.clone().for_algo(algo, false, false, no_global);
+            assert!(other.global_memory.is_unset(), "{}", algo.name());
+        }
+        // tiny's 32 slots hold two 16-frame demos; one per style would be 3, none would not do
+        let mut few = ma.clone();
+        few.model.global_slots = 4 * 16;
+        few.global_memory.demos_per_style = 1;
+        let e = few.validate_resolved().expect_err("4 demos of 3");
+        assert!(
+            e.contains("global_memory.layouts has 3")
+                && e.contains("global_memory.demos_per_style"),
+            "{e}"
+        );
+        let mut bad = ma.clone();
+        bad.global_memory.layouts = vec!["nowhere".into()];
+        let e = bad.validate_resolved().expect_err("unknown layout");
+        assert!(
+            e.contains("global_memory.layouts") && e.contains("nowhere"),
+            "{e}"
+        );
+        let mut no_layouts = ma;
+        no_layouts.global_memory.layouts.clear();
+        let e = no_layouts
+            .validate_resolved()
+            .expect_err("a count without layouts");
+        assert!(e.contains("global_memory.layouts is empty"), "{e}");
     }
 }

@@ -16,6 +16,10 @@ pub struct ExpertEpisode {
 #[derive(Clone, Debug)]
 pub struct ExpertData {
     pub episodes: Vec<ExpertEpisode>,
+    /// Demonstrations MA-GAIL's global memory is written from instead of `episodes`
+    /// (`[global_memory] layouts`: demos driven on other tracks). Empty (the default): M^G is
+    /// written from the training demos. They are never trained or validated on.
+    pub memory: Vec<ExpertEpisode>,
 }
 
 impl ExpertData {
@@ -33,7 +37,16 @@ impl ExpertData {
                 }
             })
             .collect();
-        ExpertData { episodes }
+        ExpertData {
+            episodes,
+            memory: Vec::new(),
+        }
+    }
+
+    /// The same data, with M^G written from `memory`'s demos instead of the training ones.
+    pub fn with_memory_demos(mut self, memory: &DemoSet) -> ExpertData {
+        self.memory = ExpertData::from_demos(memory).episodes;
+        self
     }
 
     /// Every observation as one matrix (obs_dim × all frames).
@@ -69,15 +82,23 @@ impl ExpertData {
     /// shorter than its demo starts at a seeded random frame, so every part of a demo can
     /// reach the memory.
     /// Behavioural cloning passes its training split as `pool`, so the demos it validates on
-    /// never sit in the memory the policy reads.
+    /// never sit in the memory the policy reads. With memory demos of their own
+    /// ([`ExpertData::memory`]) the draw is from all of them and `pool` is not used.
     pub fn global_batch_of(
         &self,
         pool: &[usize],
         model: &ModelConfig,
         rng: &mut Rng,
     ) -> (DMatrix<f64>, usize) {
+        let every_memory_demo: Vec<usize>;
+        let (source, pool) = if self.memory.is_empty() {
+            (&self.episodes, pool)
+        } else {
+            every_memory_demo = (0..self.memory.len()).collect();
+            (&self.memory, every_memory_demo.as_slice())
+        };
         let slots = model.global_slots;
-        let len = self.episodes.first().map_or(1, |e| e.obs.ncols()).max(1);
+        let len = source.first().map_or(1, |e| e.obs.ncols()).max(1);
         let n = model
             .global_demos
             .unwrap_or(slots / len)
@@ -86,10 +107,10 @@ impl ExpertData {
         let per = slots / n;
         let mut picks = pool.to_vec();
         shuffle(&mut picks, rng);
-        let dim = self.episodes.first().map_or(0, |e| e.obs.nrows());
+        let dim = source.first().map_or(0, |e| e.obs.nrows());
         let mut out = DMatrix::zeros(dim, per * n);
         for (k, &i) in picks.iter().take(n).enumerate() {
-            let e = &self.episodes[i].obs;
+            let e = &source[i].obs;
             let start = if random_windows && e.ncols() > per {
                 rng.below(e.ncols() - per + 1)
             } else {
@@ -144,6 +165,7 @@ mod tests {
                     style: d % 3,
                 })
                 .collect(),
+            memory: Vec::new(),
         }
     }
 
@@ -205,5 +227,33 @@ mod tests {
         }
         // 4-frame windows of 10-frame demos start anywhere in 0..=6, the last frames included
         assert_eq!(starts, (0..=6).collect(), "window starts");
+    }
+
+    /// With memory demos of their own, every global batch is drawn from them (all of them,
+    /// whatever pool BC passes) and never from the training demos.
+    #[test]
+    fn memory_demos_replace_the_training_demos_in_every_global_batch() {
+        let mut data = labelled(6, 10);
+        data.memory = labelled(10, 10)
+            .episodes
+            .into_iter()
+            .skip(6)
+            .collect::<Vec<_>>();
+        let mut model = ModelConfig::tiny();
+        model.global_slots = 20;
+        let mut drawn = std::collections::BTreeSet::new();
+        for seed in 0..30 {
+            let (gobs, n) = data.global_batch_of(&[0, 1], &model, &mut Rng::new(seed));
+            assert_eq!((n, gobs.ncols()), (2, 20));
+            drawn.extend(windows(&gobs, n).into_iter().map(|(d, _)| d));
+            let (every, _) = data.global_batch(&model, &mut Rng::new(seed));
+            assert_eq!(every, gobs, "the pool is not used");
+        }
+        // labelled demo d has frames 1000 d + t: memory demos are 6..=9
+        assert_eq!(
+            drawn,
+            (6..=9).collect(),
+            "every memory demo, no training demo"
+        );
     }
 }

@@ -95,7 +95,10 @@ pub fn synthetic_expert_data(
             style: i % 3,
         })
         .collect();
-    ExpertData { episodes }
+    ExpertData {
+        episodes,
+        memory: Vec::new(),
+    }
 }
 
 /// Runs `f` on a rayon pool of `threads` threads (the learner's parallel work follows it).

@@ -33,6 +33,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+/// Mixed into the run's seed for `[global_memory] layouts`' demos, so that they are never the
+/// training demos' episodes.
+const MEMORY_DEMO_SEEDS: u64 = 0x6D65_6D6F_7279_0000;
+
 pub use crate::error::TrainError;
 
 /// What to train and where.
@@ -240,6 +244,22 @@ pub fn setup(
             )));
         }
         _ => (ExpertData::from_demos(&demos), None),
+    };
+    let data = match cfg.global_memory.world(&cfg.sim) {
+        Some(world) => {
+            progress(Progress::Stage("demonstrations for the global memory"));
+            // Seeded apart from the training demos, and regenerated (not saved): they are a
+            // function of the config and the seed, and cheap beside training.
+            let memory = generate(
+                &world,
+                &Style::ALL,
+                cfg.memory_demos_per_style(),
+                cfg.seed ^ MEMORY_DEMO_SEEDS,
+                |_| {},
+            )?;
+            data.with_memory_demos(&memory)
+        }
+        None => data,
     };
 
     progress(Progress::Stage("expert reference"));
@@ -990,6 +1010,47 @@ mod tests {
             no_global_memory: false,
             resume: false,
         }
+    }
+
+    /// `[global_memory] layouts`: setup drives the memory's demos on those tracks (seeded,
+    /// apart from the training demos), and the memory MA-GAIL pretrains with is written from
+    /// them, so it is another memory than the default's.
+    #[test]
+    fn a_global_memory_from_other_layouts_is_written_from_their_demos() {
+        let base = tempfile::tempdir().expect("tmp");
+        let mut cfg = TrainConfig::preset("tiny").expect("tiny");
+        cfg.global_memory.layouts = vec!["oval".into()];
+        cfg.global_memory.demos_per_style = 2;
+        let o = opts(Algo::MaGail, &base.path().join("mem"));
+        let s = setup(cfg.clone(), &o, &mut |_| {}).expect("setup");
+        assert_eq!(s.data.memory.len(), 2 * Style::ALL.len());
+        for m in &s.data.memory {
+            assert!(
+                s.data.episodes.iter().all(|e| e.obs != m.obs),
+                "a memory demo is a training demo"
+            );
+        }
+        let again = setup(cfg.clone(), &o, &mut |_| {}).expect("setup again");
+        assert!(
+            s.data
+                .memory
+                .iter()
+                .zip(&again.data.memory)
+                .all(|(a, b)| a.obs == b.obs),
+            "seeded"
+        );
+        let default = setup(
+            TrainConfig::preset("tiny").expect("tiny"),
+            &opts(Algo::MaGail, &base.path().join("default")),
+            &mut |_| {},
+        )
+        .expect("setup default");
+        assert!(default.data.memory.is_empty());
+        let memory_of = |s: &Setup, dir: &str| {
+            let (p, _) = pretrain(s, &base.path().join(dir), &mut |_| {}).expect("bc");
+            p.global_memory().cloned().expect("an M^G")
+        };
+        assert_ne!(memory_of(&s, "mem"), memory_of(&default, "default"));
     }
 
     /// `[model] global_read = "stateless"` reaches the policy MA-GAIL trains, its checkpoints
