@@ -104,6 +104,10 @@ mod tests {
             cfg.selection.start,
             Some(magail_sim::StartPosition::BeforeMerge)
         );
+        assert!(cfg.global_memory.is_unset());
+        // and a user who copies it can train MA-GAIL with it
+        let resolved = cfg.for_algo(magail_learner::config::Algo::MaGail, false, false, false);
+        assert_eq!(resolved.validate_resolved(), Ok(()));
     }
 
     #[test]
