@@ -70,6 +70,85 @@ pub struct EvalArgs {
     /// is then `https://...`).
     #[arg(long, requires = "remote")]
     pub tls_ca: Option<PathBuf>,
+    /// MA-GAIL: rewrite the policy's global memory from expert demos driven on these tracks
+    /// (comma-separated layouts, e.g. the one it is about to drive) before evaluating. The
+    /// weights are unchanged, but the world is then not held out from the memory; the report
+    /// says so.
+    #[arg(long, value_delimiter = ',', conflicts_with = "remote")]
+    pub memory_layouts: Vec<String>,
+    /// With --memory-layouts: demos per expert style (seeded from --seed, never an
+    /// evaluation episode).
+    #[arg(long, default_value_t = 8, requires = "memory_layouts")]
+    pub memory_demos_per_style: usize,
+}
+
+/// What `--memory-layouts` wrote the global memory from.
+#[derive(Debug, serde::Serialize)]
+struct RewrittenMemory {
+    layouts: Vec<String>,
+    demos: usize,
+    written_from: usize,
+}
+
+/// Rewrites an MA-GAIL policy's M^G from `per_style` expert demos per style driven on
+/// `layouts` in `sim`'s world (traffic, frames, speed limit), as training builds it.
+fn rewrite_global_memory(
+    policy: &mut magail_model::Policy<f64>,
+    sim: &magail_sim::SimConfig,
+    layouts: &[String],
+    per_style: usize,
+    seed: u64,
+) -> Result<RewrittenMemory> {
+    use magail_learner::config::GlobalMemoryConfig;
+    if policy.global_memory().is_none() {
+        bail!(
+            "--memory-layouts needs an MA-GAIL policy with a global memory; this {:?} policy has none",
+            policy.config().kind
+        );
+    }
+    let cfg = policy.config().clone();
+    let frames_per_demo = sim.episode_frames.max(1);
+    let needed = cfg
+        .global_demos
+        .unwrap_or((cfg.global_slots / frames_per_demo).max(1));
+    let styles = magail_sim::Style::ALL.len();
+    if per_style == 0 || per_style * styles < needed {
+        bail!(
+            "--memory-demos-per-style {per_style} gives {} demos, and this policy's memory is \
+             written from {needed} ({} slots of {frames_per_demo}-frame demos)",
+            per_style * styles,
+            cfg.global_slots
+        );
+    }
+    if cfg.global_slots / needed > frames_per_demo {
+        bail!(
+            "this policy's memory needs windows of {} frames, longer than this world's \
+             {frames_per_demo}-frame episodes",
+            cfg.global_slots / needed
+        );
+    }
+    let world = GlobalMemoryConfig {
+        layouts: layouts.to_vec(),
+        demos_per_style: per_style,
+    }
+    .world(sim)
+    .ok_or_else(|| anyhow!("--memory-layouts names no layout"))?;
+    let demos = magail_sim::demo::generate(
+        &world,
+        &magail_sim::Style::ALL,
+        per_style,
+        seed ^ magail_learner::train::MEMORY_DEMO_SEEDS,
+        |_| {},
+    )
+    .with_context(|| format!("--memory-layouts {}", layouts.join(",")))?;
+    let data = magail_learner::data::ExpertData::from_demos(&demos);
+    let (frames, n) = data.global_batch(&cfg, &mut magail_model::Rng::new(seed ^ 0x61));
+    policy.rebuild_global(&frames, n);
+    Ok(RewrittenMemory {
+        layouts: layouts.to_vec(),
+        demos: demos.episodes.len(),
+        written_from: n,
+    })
 }
 
 /// `magail eval --remote`: the client of the learner's Evaluate RPC.
@@ -197,8 +276,25 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let bytes = std::fs::read(&ckpt).with_context(|| format!("cannot read {}", ckpt.display()))?;
     let snap = Snapshot::from_bytes(&bytes)
         .with_context(|| format!("{} is not a valid checkpoint", ckpt.display()))?;
-    let model = LoadedAgent::from_snapshot(&snap)
+    let mut model = LoadedAgent::from_snapshot(&snap)
         .with_context(|| format!("{}: cannot load its {}", ckpt.display(), snap.kind))?;
+    let memory = match (&mut model, args.memory_layouts.is_empty()) {
+        (_, true) => None,
+        (LoadedAgent::Policy(p), false) => Some(rewrite_global_memory(
+            p,
+            &sim,
+            &args.memory_layouts,
+            args.memory_demos_per_style,
+            args.seed,
+        )?),
+        (LoadedAgent::Baseline(_), false) => {
+            bail!(
+                "--memory-layouts needs an MA-GAIL policy; {} is a {}",
+                ckpt.display(),
+                snap.kind
+            )
+        }
+    };
     let track = Arc::new(sim.build_tracks()?);
     let seeds = eval_seeds(args.seed, args.episodes);
     tracing::info!(checkpoint = %ckpt.display(), scenario = %args.scenario, episodes = args.episodes, "evaluating {} version {}", snap.kind, snap.version);
@@ -232,6 +328,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
             .collect::<Vec<_>>()
             .join(", ")
     );
+    if let Some(m) = &memory {
+        println!(
+            "  global memory rewritten from {} of {} expert demos on {}: this world is not held out from the memory",
+            m.written_from,
+            m.demos,
+            m.layouts.join(", ")
+        );
+    }
     for r in [&report, &experts] {
         let e = &r.emergent;
         println!(
@@ -240,7 +344,10 @@ pub fn run(args: EvalArgs) -> Result<()> {
         );
     }
     if let Some(path) = args.json {
-        let v = serde_json::json!({ "scenario": args.scenario, "world": describe_world(&sim), "actions": actions.name(), "checkpoint": ckpt, "policy": report, "experts": experts });
+        let mut v = serde_json::json!({ "scenario": args.scenario, "world": describe_world(&sim), "actions": actions.name(), "checkpoint": ckpt, "policy": report, "experts": experts });
+        if let Some(m) = &memory {
+            v["global_memory"] = serde_json::json!(m);
+        }
         std::fs::write(&path, serde_json::to_string_pretty(&v)?)
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
@@ -264,5 +371,52 @@ fn world(args: &EvalArgs) -> World {
         speed_limit: args.speed_limit,
         frames: None,
         start: args.start,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use magail_learner::config::Algo;
+
+    fn tiny(algo: Algo) -> (magail_model::Policy<f64>, magail_sim::SimConfig) {
+        let cfg = TrainConfig::preset("tiny")
+            .expect("tiny")
+            .for_algo(algo, false, false, false);
+        (magail_model::Policy::new(&cfg.model), cfg.sim)
+    }
+
+    /// `--memory-layouts` writes M^G from seeded demos of the named tracks (the same seed, the
+    /// same memory), and refuses what cannot fill it or has no memory, naming the option.
+    #[test]
+    fn memory_layouts_rewrite_the_global_memory_from_those_tracks_demos() {
+        let (mut policy, sim) = tiny(Algo::MaGail);
+        let before = policy.global_memory().cloned().expect("an M^G");
+        let oval = ["oval".to_string()];
+        let m = rewrite_global_memory(&mut policy, &sim, &oval, 1, 7).expect("rewrite");
+        assert_eq!(
+            (m.demos, m.written_from),
+            (3, 2),
+            "tiny: 32 slots of 16-frame demos"
+        );
+        let oval_memory = policy.global_memory().cloned().expect("an M^G");
+        assert_ne!(oval_memory, before);
+        rewrite_global_memory(&mut policy, &sim, &oval, 1, 7).expect("again");
+        assert_eq!(policy.global_memory(), Some(&oval_memory), "seeded");
+        let circuit = ["circuit".to_string()];
+        rewrite_global_memory(&mut policy, &sim, &circuit, 1, 7).expect("circuit");
+        assert_ne!(policy.global_memory(), Some(&oval_memory), "another track");
+
+        let e = rewrite_global_memory(&mut policy, &sim, &oval, 0, 7).expect_err("no demos");
+        assert!(e.to_string().contains("--memory-demos-per-style 0"), "{e}");
+        let nowhere = ["nowhere".to_string()];
+        let e = rewrite_global_memory(&mut policy, &sim, &nowhere, 1, 7).expect_err("layout");
+        assert!(
+            format!("{e:#}").contains("--memory-layouts nowhere"),
+            "{e:#}"
+        );
+        let (mut gru, _) = tiny(Algo::GailGru);
+        let e = rewrite_global_memory(&mut gru, &sim, &oval, 1, 7).expect_err("no memory");
+        assert!(e.to_string().contains("needs an MA-GAIL policy"), "{e}");
     }
 }

@@ -33,9 +33,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-/// Mixed into the run's seed for `[global_memory] layouts`' demos, so that they are never the
-/// training demos' episodes.
-const MEMORY_DEMO_SEEDS: u64 = 0x6D65_6D6F_7279_0000;
+/// Mixed into the run's seed for `[global_memory] layouts`' demos (and `magail eval
+/// --memory-layouts`'), so that they are never the training demos' episodes.
+pub const MEMORY_DEMO_SEEDS: u64 = 0x6D65_6D6F_7279_0000;
 
 pub use crate::error::TrainError;
 
