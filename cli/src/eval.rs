@@ -108,9 +108,7 @@ fn rewrite_global_memory(
     }
     let cfg = policy.config().clone();
     let frames_per_demo = sim.episode_frames.max(1);
-    let needed = cfg
-        .global_demos
-        .unwrap_or((cfg.global_slots / frames_per_demo).max(1));
+    let needed = magail_learner::data::global_demos_for(&cfg, frames_per_demo);
     let styles = magail_sim::Style::ALL.len();
     if per_style == 0 || per_style * styles < needed {
         bail!(
@@ -127,20 +125,13 @@ fn rewrite_global_memory(
             cfg.global_slots / needed
         );
     }
-    let world = GlobalMemoryConfig {
+    let demos = GlobalMemoryConfig {
         layouts: layouts.to_vec(),
         demos_per_style: per_style,
     }
-    .world(sim)
+    .demos(sim, per_style, seed)
+    .with_context(|| format!("--memory-layouts {}", layouts.join(",")))?
     .ok_or_else(|| anyhow!("--memory-layouts names no layout"))?;
-    let demos = magail_sim::demo::generate(
-        &world,
-        &magail_sim::Style::ALL,
-        per_style,
-        seed ^ magail_learner::train::MEMORY_DEMO_SEEDS,
-        |_| {},
-    )
-    .with_context(|| format!("--memory-layouts {}", layouts.join(",")))?;
     let data = magail_learner::data::ExpertData::from_demos(&demos);
     let (frames, n) = data.global_batch(&cfg, &mut magail_model::Rng::new(seed ^ 0x61));
     policy.rebuild_global(&frames, n);

@@ -639,6 +639,29 @@ impl GlobalMemoryConfig {
         world.layouts = rest.to_vec();
         Some(world)
     }
+
+    /// The memory's demos in `sim`'s world on `layouts` (`None` when unset): `per_style` per
+    /// expert style, seeded from `seed` apart from the training demos of a run of that seed.
+    pub fn demos(
+        &self,
+        sim: &SimConfig,
+        per_style: usize,
+        seed: u64,
+    ) -> Result<Option<magail_sim::demo::DemoSet>, magail_sim::SimError> {
+        /// Mixed into the seed so that memory demos are never a training demo's episode.
+        const MEMORY_DEMO_SEEDS: u64 = 0x6D65_6D6F_7279_0000;
+        let Some(world) = self.world(sim) else {
+            return Ok(None);
+        };
+        magail_sim::demo::generate(
+            &world,
+            &magail_sim::Style::ALL,
+            per_style,
+            seed ^ MEMORY_DEMO_SEEDS,
+            |_| {},
+        )
+        .map(Some)
+    }
 }
 
 /// Everything one training run is configured by.

@@ -98,11 +98,8 @@ impl ExpertData {
             (&self.memory, every_memory_demo.as_slice())
         };
         let slots = model.global_slots;
-        let len = source.first().map_or(1, |e| e.obs.ncols()).max(1);
-        let n = model
-            .global_demos
-            .unwrap_or(slots / len)
-            .clamp(1, pool.len().max(1));
+        let len = source.first().map_or(1, |e| e.obs.ncols());
+        let n = global_demos_for(model, len).clamp(1, pool.len().max(1));
         let random_windows = model.global_demos.is_some();
         let per = slots / n;
         let mut picks = pool.to_vec();
@@ -122,6 +119,14 @@ impl ExpertData {
         }
         (out, n)
     }
+}
+
+/// How many demos of `frames` frames a global memory of `model` is written from:
+/// `model.global_demos`, or as many whole demos as fill its slots (at least one).
+pub fn global_demos_for(model: &ModelConfig, frames: usize) -> usize {
+    model
+        .global_demos
+        .unwrap_or((model.global_slots / frames.max(1)).max(1))
 }
 
 /// How many of `episodes` demos [`ExpertData::split`] holds out at `val_fraction` (at least

@@ -33,10 +33,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-/// Mixed into the run's seed for `[global_memory] layouts`' demos (and `magail eval
-/// --memory-layouts`'), so that they are never the training demos' episodes.
-pub const MEMORY_DEMO_SEEDS: u64 = 0x6D65_6D6F_7279_0000;
-
 pub use crate::error::TrainError;
 
 /// What to train and where.
@@ -245,20 +241,16 @@ pub fn setup(
         }
         _ => (ExpertData::from_demos(&demos), None),
     };
-    let data = match cfg.global_memory.world(&cfg.sim) {
-        Some(world) => {
-            progress(Progress::Stage("demonstrations for the global memory"));
-            // Seeded apart from the training demos, and regenerated (not saved): they are a
-            // function of the config and the seed, and cheap beside training.
-            let memory = generate(
-                &world,
-                &Style::ALL,
-                cfg.memory_demos_per_style(),
-                cfg.seed ^ MEMORY_DEMO_SEEDS,
-                |_| {},
-            )?;
-            data.with_memory_demos(&memory)
-        }
+    if !cfg.global_memory.is_unset() {
+        progress(Progress::Stage("demonstrations for the global memory"));
+    }
+    // Regenerated, not saved: they are a function of the config and the seed, and cheap
+    // beside training.
+    let data = match cfg
+        .global_memory
+        .demos(&cfg.sim, cfg.memory_demos_per_style(), cfg.seed)?
+    {
+        Some(memory) => data.with_memory_demos(&memory),
         None => data,
     };
 
