@@ -141,95 +141,93 @@ mod x86 {
     use std::arch::x86_64::*;
     use std::hint::black_box;
 
-    // Each loop: acc ← acc·a + b on CHAINS registers, a slightly below 1 so nothing overflows
-    // or goes subnormal. The inputs are opaque and differ per chain (else the compiler merges
-    // the chains, or folds the loop away at the fixed point), and the lanes' sum comes back.
-    #[target_feature(enable = "avx2,fma")]
-    pub fn fma256_f32(iters: u64) -> f32 {
-        let (a, b) = (
-            _mm256_set1_ps(black_box(0.999_999)),
-            _mm256_set1_ps(black_box(1e-6)),
-        );
-        let mut acc: [_; CHAINS_256] =
-            std::array::from_fn(|i| _mm256_set1_ps(black_box(1.0 + i as f32 * 1e-3)));
-        for _ in 0..iters {
-            for x in acc.iter_mut() {
-                *x = _mm256_fmadd_ps(*x, a, b);
+    // Each loop: acc ← acc·a + b on `chains` registers, a slightly below 1 so nothing
+    // overflows or goes subnormal. The inputs are opaque and differ per chain (else the
+    // compiler merges the chains, or folds the loop away at the fixed point), and the lanes'
+    // sum comes back.
+    macro_rules! fma_loop {
+        ($name:ident, $features:literal, $elem:ty, $chains:expr,
+         $set1:ident, $fmadd:ident, $add:ident, $zero:ident, $lane_sum:path) => {
+            #[target_feature(enable = $features)]
+            pub fn $name(iters: u64) -> $elem {
+                let (a, b) = ($set1(black_box(0.999_999)), $set1(black_box(1e-6)));
+                let mut acc: [_; $chains] =
+                    std::array::from_fn(|i| $set1(black_box(1.0 + i as $elem * 1e-3)));
+                for _ in 0..iters {
+                    for x in acc.iter_mut() {
+                        *x = $fmadd(*x, a, b);
+                    }
+                }
+                $lane_sum(acc.iter().fold($zero(), |s, x| $add(s, *x)))
             }
-        }
+        };
+    }
+
+    fma_loop!(
+        fma256_f32,
+        "avx2,fma",
+        f32,
+        CHAINS_256,
+        _mm256_set1_ps,
+        _mm256_fmadd_ps,
+        _mm256_add_ps,
+        _mm256_setzero_ps,
+        lanes256_ps
+    );
+    fma_loop!(
+        fma256_f64,
+        "avx2,fma",
+        f64,
+        CHAINS_256,
+        _mm256_set1_pd,
+        _mm256_fmadd_pd,
+        _mm256_add_pd,
+        _mm256_setzero_pd,
+        lanes256_pd
+    );
+    fma_loop!(
+        fma512_f32,
+        "avx512f",
+        f32,
+        CHAINS_512,
+        _mm512_set1_ps,
+        _mm512_fmadd_ps,
+        _mm512_add_ps,
+        _mm512_setzero_ps,
+        _mm512_reduce_add_ps
+    );
+    fma_loop!(
+        fma512_f64,
+        "avx512f",
+        f64,
+        CHAINS_512,
+        _mm512_set1_pd,
+        _mm512_fmadd_pd,
+        _mm512_add_pd,
+        _mm512_setzero_pd,
+        _mm512_reduce_add_pd
+    );
+
+    #[target_feature(enable = "avx2")]
+    fn lanes256_ps(v: __m256) -> f32 {
         let mut lanes = [0f32; 8];
-        let total = acc
-            .iter()
-            .fold(_mm256_setzero_ps(), |s, x| _mm256_add_ps(s, *x));
         // SAFETY: `lanes` holds 8 f32, the width of the unaligned store.
         #[allow(unsafe_code)]
         unsafe {
-            _mm256_storeu_ps(lanes.as_mut_ptr(), total)
+            _mm256_storeu_ps(lanes.as_mut_ptr(), v)
         };
         lanes.iter().sum()
     }
 
-    #[target_feature(enable = "avx2,fma")]
-    pub fn fma256_f64(iters: u64) -> f64 {
-        let (a, b) = (
-            _mm256_set1_pd(black_box(0.999_999)),
-            _mm256_set1_pd(black_box(1e-6)),
-        );
-        let mut acc: [_; CHAINS_256] =
-            std::array::from_fn(|i| _mm256_set1_pd(black_box(1.0 + i as f64 * 1e-3)));
-        for _ in 0..iters {
-            for x in acc.iter_mut() {
-                *x = _mm256_fmadd_pd(*x, a, b);
-            }
-        }
+    #[target_feature(enable = "avx2")]
+    fn lanes256_pd(v: __m256d) -> f64 {
         let mut lanes = [0f64; 4];
-        let total = acc
-            .iter()
-            .fold(_mm256_setzero_pd(), |s, x| _mm256_add_pd(s, *x));
         // SAFETY: `lanes` holds 4 f64, the width of the unaligned store.
         #[allow(unsafe_code)]
         unsafe {
-            _mm256_storeu_pd(lanes.as_mut_ptr(), total)
+            _mm256_storeu_pd(lanes.as_mut_ptr(), v)
         };
         lanes.iter().sum()
-    }
-
-    #[target_feature(enable = "avx512f")]
-    pub fn fma512_f32(iters: u64) -> f32 {
-        let (a, b) = (
-            _mm512_set1_ps(black_box(0.999_999)),
-            _mm512_set1_ps(black_box(1e-6)),
-        );
-        let mut acc: [_; CHAINS_512] =
-            std::array::from_fn(|i| _mm512_set1_ps(black_box(1.0 + i as f32 * 1e-3)));
-        for _ in 0..iters {
-            for x in acc.iter_mut() {
-                *x = _mm512_fmadd_ps(*x, a, b);
-            }
-        }
-        let total = acc
-            .iter()
-            .fold(_mm512_setzero_ps(), |s, x| _mm512_add_ps(s, *x));
-        _mm512_reduce_add_ps(total)
-    }
-
-    #[target_feature(enable = "avx512f")]
-    pub fn fma512_f64(iters: u64) -> f64 {
-        let (a, b) = (
-            _mm512_set1_pd(black_box(0.999_999)),
-            _mm512_set1_pd(black_box(1e-6)),
-        );
-        let mut acc: [_; CHAINS_512] =
-            std::array::from_fn(|i| _mm512_set1_pd(black_box(1.0 + i as f64 * 1e-3)));
-        for _ in 0..iters {
-            for x in acc.iter_mut() {
-                *x = _mm512_fmadd_pd(*x, a, b);
-            }
-        }
-        let total = acc
-            .iter()
-            .fold(_mm512_setzero_pd(), |s, x| _mm512_add_pd(s, *x));
-        _mm512_reduce_add_pd(total)
     }
 }
 
