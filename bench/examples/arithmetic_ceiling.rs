@@ -208,27 +208,24 @@ mod x86 {
         _mm512_reduce_add_pd
     );
 
-    #[target_feature(enable = "avx2")]
-    fn lanes256_ps(v: __m256) -> f32 {
-        let mut lanes = [0f32; 8];
-        // SAFETY: `lanes` holds 8 f32, the width of the unaligned store.
-        #[allow(unsafe_code)]
-        unsafe {
-            _mm256_storeu_ps(lanes.as_mut_ptr(), v)
+    // The sum of a 256-bit vector's lanes (AVX-512 has its own reduction intrinsics).
+    macro_rules! lane_sum {
+        ($name:ident, $vector:ty, $elem:ty, $lanes:literal, $store:ident) => {
+            #[target_feature(enable = "avx2")]
+            fn $name(v: $vector) -> $elem {
+                let mut lanes = [0 as $elem; $lanes];
+                // SAFETY: `lanes` holds as many elements as the vector, the unaligned store's width.
+                #[allow(unsafe_code)]
+                unsafe {
+                    $store(lanes.as_mut_ptr(), v)
+                };
+                lanes.iter().sum()
+            }
         };
-        lanes.iter().sum()
     }
 
-    #[target_feature(enable = "avx2")]
-    fn lanes256_pd(v: __m256d) -> f64 {
-        let mut lanes = [0f64; 4];
-        // SAFETY: `lanes` holds 4 f64, the width of the unaligned store.
-        #[allow(unsafe_code)]
-        unsafe {
-            _mm256_storeu_pd(lanes.as_mut_ptr(), v)
-        };
-        lanes.iter().sum()
-    }
+    lane_sum!(lanes256_ps, __m256, f32, 8, _mm256_storeu_ps);
+    lane_sum!(lanes256_pd, __m256d, f64, 4, _mm256_storeu_pd);
 }
 
 /// GFLOP/s of `C = A B` (A m×k, B k×n) through `linalg::gemm` on one thread, best of the
