@@ -26,7 +26,7 @@ pub enum DemosCommand {
         /// Frames per demo (overrides the config).
         #[arg(long)]
         frames: Option<usize>,
-        /// Track layout (overrides the config): circuit, oval, technical, generated:SEED.
+        /// Track layout (overrides the config): circuit, oval, technical, generated:SEED, tight:SEED.
         #[arg(long)]
         layout: Option<String>,
         /// Base seed; demo seeds are derived from it and never collide with evaluation seeds.

@@ -32,7 +32,7 @@ pub struct EvalArgs {
     /// locally and with --remote.
     #[arg(long, default_value = "default")]
     pub scenario: String,
-    /// Track layout: circuit, oval, technical or generated:SEED (any seed: a new track).
+    /// Track layout: circuit, oval, technical, generated:SEED or tight:SEED (any seed: a new track).
     #[arg(long)]
     pub layout: Option<String>,
     /// Number of traffic cars (0..=200).

@@ -19,7 +19,7 @@ pub const FRAME_DT: f64 = 0.1;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SimConfig {
-    /// Track layout: `circuit`, `oval`, `technical` or `generated:SEED`.
+    /// Track layout: `circuit`, `oval`, `technical` `generated:SEED` or `tight:SEED`.
     pub layout: String,
     /// More layouts for the episodes to drive (a training mix): each episode drives one of
     /// `layout` and these, chosen by its seed. Empty (the default): every episode drives

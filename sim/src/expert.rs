@@ -540,7 +540,14 @@ mod tests {
 
     #[test]
     fn experts_keep_clean_on_other_layouts() {
-        for layout in ["oval", "technical", "generated:3", "generated:8"] {
+        for layout in [
+            "oval",
+            "technical",
+            "generated:3",
+            "generated:8",
+            "tight:1",
+            "tight:2",
+        ] {
             let cfg = SimConfig {
                 layout: layout.into(),
                 ..SimConfig::default()

@@ -45,7 +45,7 @@ pub fn scenario(base: &SimConfig, name: &str) -> Result<SimConfig, String> {
 pub struct World {
     /// A name from [`SCENARIOS`]; `None` = `default`.
     pub scenario: Option<String>,
-    /// Track layout: `circuit`, `oval`, `technical` or `generated:SEED`.
+    /// Track layout: `circuit`, `oval`, `technical` `generated:SEED` or `tight:SEED`.
     pub layout: Option<String>,
     pub traffic_cars: Option<usize>,
     /// Speed limit, m/s.

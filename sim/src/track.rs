@@ -173,7 +173,7 @@ pub struct Track {
     ramp_ends: [(f64, f64, f64, f64); 2],
 }
 
-/// Names accepted by [`Track::named`] (besides `generated:SEED`).
+/// Names accepted by [`Track::named`] (besides `generated:SEED` and `tight:SEED`).
 pub const LAYOUT_NAMES: [&str; 3] = ["circuit", "oval", "technical"];
 
 /// Builder that appends pieces and checks the circuit closes.
@@ -204,11 +204,10 @@ impl TrackBuilder {
 }
 
 impl Track {
-    /// One of the built-in layouts, or `generated:SEED` for the seeded generator.
     /// Whether `name` is a layout [`Track::named`] builds, without building it.
     pub fn check_layout(name: &str) -> Result<(), String> {
-        let ok = match name.strip_prefix("generated:") {
-            Some(seed) => seed.parse::<u64>().is_ok(),
+        let ok = match seeded_layout(name) {
+            Some((_, seed)) => seed.parse::<u64>().is_ok(),
             None => LAYOUT_NAMES.contains(&name),
         };
         if ok {
@@ -221,13 +220,17 @@ impl Track {
         }
     }
 
+    /// One of the built-in layouts, or `FAMILY:SEED` for a seeded family.
     pub fn named(name: &str, lanes: usize, lane_width: f64) -> Result<Track, SimError> {
-        if let Some(seed) = name.strip_prefix("generated:") {
+        if let Some((family, seed)) = seeded_layout(name) {
             let seed: u64 = seed.parse().map_err(|_| SimError::UnknownLayout {
                 name: name.to_string(),
                 known: known_layouts(),
             })?;
-            return Track::generated(seed, lanes, lane_width);
+            return match family {
+                SeededLayout::Generated => Track::generated(seed, lanes, lane_width),
+                SeededLayout::Tight => Track::tight(seed, lanes, lane_width),
+            };
         }
         let mut b = TrackBuilder::new();
         let merge = match name {
@@ -320,6 +323,41 @@ impl Track {
         b.arc(r[2], 90.0).straight(left + extra).arc(r[3], 90.0);
         Track::from_pieces(
             &format!("generated:{seed}"),
+            &b.pieces,
+            merge,
+            lanes,
+            lane_width,
+        )
+    }
+
+    /// A seeded rounded rectangle whose four corners are all tight (radius 35–120 m) and whose
+    /// sides vary (the first straight 350–700 m): a training mix of these shows the policy
+    /// corners of many radii at many distances from the start, where `circuit` has one tight
+    /// corner at one place (`generated:SEED` corners are 40–180 m, after ≥ 600 m).
+    pub fn tight(seed: u64, lanes: usize, lane_width: f64) -> Result<Track, SimError> {
+        let mut rng = Rng::new(seed ^ 0x7469_6768_7400_0000);
+        let r: [f64; 4] = std::array::from_fn(|_| rng.range(35.0, 120.0));
+        let bottom = rng.range(350.0, 700.0);
+        let right = rng.range(200.0, 450.0);
+        // Closing the rectangle: the top and left sides follow from the others (both ≥ 30 m
+        // since every radius is ≤ 120 m and the bottom and right sides are ≥ 350 and 200 m).
+        let top = bottom + r[0] + r[3] - r[1] - r[2];
+        let left = right + r[0] + r[1] - r[2] - r[3];
+        let mut b = TrackBuilder::new();
+        b.straight(bottom)
+            .arc(r[0], 90.0)
+            .straight(right)
+            .arc(r[1], 90.0)
+            .straight(top)
+            .arc(r[2], 90.0)
+            .straight(left)
+            .arc(r[3], 90.0);
+        let merge = MergeZone {
+            start: 60.0,
+            end: 310.0,
+        };
+        Track::from_pieces(
+            &format!("tight:{seed}"),
             &b.pieces,
             merge,
             lanes,
@@ -614,8 +652,25 @@ impl Track {
 
 fn known_layouts() -> String {
     let mut s = LAYOUT_NAMES.join(", ");
-    s.push_str(", generated:SEED");
+    s.push_str(", generated:SEED, tight:SEED");
     s
+}
+
+/// The seeded layout families, named `FAMILY:SEED`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum SeededLayout {
+    Generated,
+    Tight,
+}
+
+/// `name`'s family and its (unparsed) seed, if `name` is `FAMILY:SEED`.
+fn seeded_layout(name: &str) -> Option<(SeededLayout, &str)> {
+    [
+        ("generated:", SeededLayout::Generated),
+        ("tight:", SeededLayout::Tight),
+    ]
+    .into_iter()
+    .find_map(|(prefix, family)| name.strip_prefix(prefix).map(|seed| (family, seed)))
 }
 
 /// Spacing of a [`SpeedProfile`]'s points along the loop (m).
@@ -752,6 +807,46 @@ mod tests {
     }
 
     #[test]
+    fn tight_layouts_close_with_tight_corners_at_varied_distances() {
+        let mut first_corners = Vec::new();
+        for seed in 0..40 {
+            let t = Track::named(&format!("tight:{seed}"), 3, 4.0).expect("tight track closes");
+            assert!(
+                t.segments.iter().any(|s| s.ramp),
+                "tight:{seed} has no ramp"
+            );
+            let corners: Vec<&Segment> = t.segments.iter().filter(|s| s.curvature != 0.0).collect();
+            assert_eq!(corners.len(), 4, "tight:{seed}: four 90° corners");
+            for c in &corners {
+                let radius = 1.0 / c.curvature.abs();
+                assert!(
+                    (35.0..120.0).contains(&radius),
+                    "tight:{seed}: radius {radius}"
+                );
+                assert!(c.curvature > 0.0, "tight:{seed}: every corner turns left");
+            }
+            assert!(
+                (350.0..700.0).contains(&corners[0].s0),
+                "tight:{seed}: first corner at {} m",
+                corners[0].s0
+            );
+            first_corners.push((corners[0].s0, corners[0].curvature));
+        }
+        first_corners.sort_by(|a, b| a.0.total_cmp(&b.0));
+        first_corners.dedup();
+        assert_eq!(
+            first_corners.len(),
+            40,
+            "40 seeds give 40 distinct first corners"
+        );
+        // Each family draws from its own stream: the same seed is another track.
+        let g = Track::named("generated:5", 3, 4.0).expect("generated");
+        let t = Track::named("tight:5", 3, 4.0).expect("tight");
+        assert_ne!(g.length, t.length);
+        assert_eq!(t.name, "tight:5");
+    }
+
+    #[test]
     fn bad_tracks_are_clear_errors() {
         let e = Track::named("circuit", 0, 4.0).expect_err("zero lanes");
         assert!(e.to_string().contains("at least one lane"), "{e}");
@@ -760,6 +855,14 @@ mod tests {
         assert!(msg.contains("monza") && msg.contains("circuit"), "{msg}");
         let e = Track::named("generated:x", 3, 4.0).expect_err("bad seed");
         assert!(e.to_string().contains("generated:x"));
+        let e = Track::named("tight:-1", 3, 4.0).expect_err("bad seed");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("tight:-1") && msg.contains("tight:SEED"),
+            "{msg}"
+        );
+        assert!(Track::check_layout("tight:7").is_ok());
+        assert!(Track::check_layout("tight:").is_err());
         let e = Track::named("oval", 3, f64::NAN).expect_err("nan width");
         assert!(e.to_string().contains("lane width"), "{e}");
     }
