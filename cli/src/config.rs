@@ -111,6 +111,37 @@ mod tests {
     }
 
     #[test]
+    fn the_tight_mix_example_loads_and_drives_half_its_episodes_on_the_circuit() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../docs/examples/tight-mix.toml"
+        );
+        let cfg = load("quick", Some(Path::new(path))).expect("docs/examples/tight-mix.toml loads");
+        let layouts: Vec<&str> = cfg.sim.all_layouts().collect();
+        assert_eq!(layouts.len(), 10, "{layouts:?}");
+        assert_eq!(layouts.iter().filter(|l| **l == "circuit").count(), 5);
+        assert!(
+            layouts
+                .iter()
+                .all(|l| *l == "circuit" || l.starts_with("tight:"))
+        );
+        assert!(
+            !layouts.contains(&"technical"),
+            "technical must stay held out"
+        );
+        let tracks = cfg.sim.build_tracks().expect("every listed track builds");
+        let on_circuit = (0..2000u64)
+            .filter(|&seed| tracks.for_episode(seed).name == "circuit")
+            .count();
+        assert!(
+            (900..1100).contains(&on_circuit),
+            "{on_circuit} of 2000 on the circuit"
+        );
+        let resolved = cfg.for_algo(magail_learner::config::Algo::MaGail, false, false, false);
+        assert_eq!(resolved.validate_resolved(), Ok(()));
+    }
+
+    #[test]
     fn bad_configs_are_named() {
         let dir = tempfile::tempdir().expect("tmp");
         let p = dir.path().join("c.toml");
