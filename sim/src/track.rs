@@ -652,7 +652,9 @@ impl Track {
 
 fn known_layouts() -> String {
     let mut s = LAYOUT_NAMES.join(", ");
-    s.push_str(", generated:SEED, tight:SEED");
+    for (prefix, _) in SEEDED_LAYOUTS {
+        s.push_str(&format!(", {prefix}SEED"));
+    }
     s
 }
 
@@ -663,14 +665,17 @@ enum SeededLayout {
     Tight,
 }
 
+/// Each seeded family's name prefix: parsing and the "known layouts" message both read it.
+const SEEDED_LAYOUTS: [(&str, SeededLayout); 2] = [
+    ("generated:", SeededLayout::Generated),
+    ("tight:", SeededLayout::Tight),
+];
+
 /// `name`'s family and its (unparsed) seed, if `name` is `FAMILY:SEED`.
 fn seeded_layout(name: &str) -> Option<(SeededLayout, &str)> {
-    [
-        ("generated:", SeededLayout::Generated),
-        ("tight:", SeededLayout::Tight),
-    ]
-    .into_iter()
-    .find_map(|(prefix, family)| name.strip_prefix(prefix).map(|seed| (family, seed)))
+    SEEDED_LAYOUTS
+        .into_iter()
+        .find_map(|(prefix, family)| name.strip_prefix(prefix).map(|seed| (family, seed)))
 }
 
 /// Spacing of a [`SpeedProfile`]'s points along the loop (m).
