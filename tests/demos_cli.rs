@@ -693,3 +693,91 @@ fn a_multi_seed_report_aggregates_each_seed_and_is_resumable() {
         "{t}"
     );
 }
+
+/// `[eval] layout`: a run trained on a mix (`[sim] layouts`) is measured on the one track it
+/// names — `eval.json` says so, `magail eval --run` drives that track by default and
+/// reproduces the run's own scores, and its scenarios start from it.
+#[test]
+fn an_eval_layout_is_the_world_a_run_is_measured_in_and_eval_drives_it() {
+    let dir = tempfile::tempdir().expect("tmp");
+    std::fs::write(
+        dir.path().join("mix.toml"),
+        "[sim]\nlayouts = [\"oval\"]\n[eval]\nlayout = \"technical\"\n",
+    )
+    .expect("toml");
+    let args = [
+        "train",
+        "--algo",
+        "sg",
+        "--preset",
+        "tiny",
+        "--run-dir",
+        "r",
+        "--config",
+        "mix.toml",
+    ];
+    let out = magail(&args, dir.path());
+    assert!(out.status.success(), "{}", text(&out));
+    let json = |path: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.path().join(path)).expect(path)).expect(path)
+    };
+    let run = json("r/eval.json");
+    let world = run["world"].as_str().expect("world");
+    assert!(world.starts_with("technical layout"), "{world}");
+    let out = magail(
+        &["eval", "--run", "r", "--episodes", "3", "--json", "e.json"],
+        dir.path(),
+    );
+    let t = text(&out);
+    assert!(
+        out.status.success() && t.contains("technical layout"),
+        "{t}"
+    );
+    let again = json("e.json");
+    assert_eq!(
+        again["experts"], run["experts"],
+        "the same expert reference"
+    );
+    assert_eq!(again["policy"]["emergent"], run["eval"]["emergent"]);
+    let out = magail(
+        &[
+            "eval",
+            "--run",
+            "r",
+            "--episodes",
+            "1",
+            "--scenario",
+            "dense",
+        ],
+        dir.path(),
+    );
+    let t = text(&out);
+    assert!(
+        out.status.success() && t.contains("technical layout, 40 traffic cars"),
+        "{t}"
+    );
+    std::fs::write(
+        dir.path().join("bad.toml"),
+        "[eval]\nlayout = \"atlantis\"\n",
+    )
+    .expect("toml");
+    let out = magail(
+        &[
+            "train",
+            "--algo",
+            "sg",
+            "--preset",
+            "tiny",
+            "--run-dir",
+            "b",
+            "--config",
+            "bad.toml",
+        ],
+        dir.path(),
+    );
+    let t = text(&out);
+    assert!(
+        !out.status.success() && t.contains("eval.layout") && t.contains("atlantis"),
+        "{t}"
+    );
+}

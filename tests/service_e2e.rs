@@ -534,6 +534,20 @@ fn launch_tiny_on_a_layout_mix_with_two_actors_completes() {
     );
 }
 
+/// `[eval] layout` with the distributed actors: they drive the training mix, and the run is
+/// measured on the named track.
+#[test]
+fn launch_tiny_on_a_mix_measured_on_one_track_completes() {
+    let (_dir, run) = launch_tiny(&["--config", "@MIX-TECHNICAL@"]);
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["eval"]["layout"], "technical", "{cfg}");
+    let eval: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+    let world = eval["world"].as_str().unwrap();
+    assert!(world.starts_with("technical layout"), "{world}");
+}
+
 /// The camera observation over the wire: actors encode the raster with the frozen trunk the
 /// snapshots carry, and the learner accepts their camera-trunk episodes.
 #[test]
@@ -700,9 +714,20 @@ fn launch_tiny(extra: &[&str]) -> (tempfile::TempDir, std::path::PathBuf) {
     let mix = dir.path().join("mix.toml");
     std::fs::write(&mix, "[sim]\nlayouts = [\"oval\", \"generated:4\"]\n").unwrap();
     let mix = mix.to_string_lossy().into_owned();
+    let measured = dir.path().join("mix-technical.toml");
+    std::fs::write(
+        &measured,
+        "[sim]\nlayouts = [\"oval\", \"generated:4\"]\n[eval]\nlayout = \"technical\"\n",
+    )
+    .unwrap();
+    let measured = measured.to_string_lossy().into_owned();
     let extra: Vec<&str> = extra
         .iter()
-        .map(|a| if *a == "@MIX@" { mix.as_str() } else { a })
+        .map(|a| match *a {
+            "@MIX@" => mix.as_str(),
+            "@MIX-TECHNICAL@" => measured.as_str(),
+            other => other,
+        })
         .collect();
     let mut args = vec![
         "launch",

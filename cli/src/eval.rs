@@ -27,7 +27,8 @@ pub struct EvalArgs {
     /// Base seed of the evaluation seeds (never a demo or training seed).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Scenario: default (the training world), oval, technical, dense, fast-traffic; then
+    /// Scenario: default (the run's evaluation world: its training world, on its `[eval]
+    /// layout` when it names one), oval, technical, dense, fast-traffic; then
     /// --layout, --traffic-cars and --speed-limit override what it sets. The same names
     /// locally and with --remote.
     #[arg(long, default_value = "default")]
@@ -255,11 +256,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
                 None if selected.is_file() => selected,
                 None => newest_checkpoint(dir)?,
             };
-            (ckpt, cfg.sim, cfg.eval_actions)
+            (ckpt, cfg.evaluation_world(), cfg.eval_actions)
         }
         (None, Some(path)) => {
             let cfg = TrainConfig::default();
-            (path.clone(), cfg.sim, cfg.eval_actions)
+            (path.clone(), cfg.evaluation_world(), cfg.eval_actions)
         }
         (None, None) => bail!("give --run DIR, --checkpoint FILE or --remote URL"),
     };

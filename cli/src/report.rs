@@ -144,13 +144,14 @@ fn report_one(
         );
         results.push(train_or_reuse(m, &m.config(cfg, preset), &out, &demos)?);
     }
-    let track = Arc::new(cfg.sim.build_tracks()?);
+    let world = cfg.evaluation_world();
+    let track = Arc::new(world.build_tracks()?);
     let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
     // The experts' own episodes on the evaluation seeds, for the histograms and traces.
     let mut expert_episodes = Vec::with_capacity(seeds.len() * 3);
     for &seed in &seeds {
         for style in Style::ALL {
-            let ep = reference_episode(&cfg.sim.evaluation_world(), &track, style, seed)?;
+            let ep = reference_episode(&world, &track, style, seed)?;
             expert_episodes.push((
                 style,
                 EvalEpisode {
@@ -175,7 +176,7 @@ fn report_one(
         &out.join("figures"),
         &results,
         &expert_episodes,
-        &cfg.sim.evaluation_world(),
+        &world,
         &track,
     )?;
     let md = report_markdown(preset, commit, cfg, &results, &tables, &figs, &out);

@@ -595,16 +595,6 @@ impl SelectionConfig {
         self.every == 0 && self.enabled.is_none()
     }
 
-    /// The world the validation episodes drive: the held-out evaluation's (`sim`'s
-    /// [`SimConfig::evaluation_world`]), started where `start` says.
-    pub fn validation_world(&self, sim: &SimConfig) -> SimConfig {
-        let mut world = sim.evaluation_world();
-        if let Some(start) = self.start {
-            world.start = start;
-        }
-        world
-    }
-
     /// Whether the policy after `iteration` of `total` iterations is a candidate.
     pub fn due(&self, iteration: usize, total: usize) -> bool {
         !self.is_off() && (iteration.is_multiple_of(self.every) || iteration == total)
@@ -664,6 +654,26 @@ impl GlobalMemoryConfig {
     }
 }
 
+/// `[eval]`: the world the run is measured in — its held-out evaluation (`eval.json`,
+/// `eval-frames.csv`, the report's tables and the experts' reference runs), model selection's
+/// validation episodes, and the base of `magail eval --run`'s scenarios. Unset: the training
+/// world (`[sim]`), as the paper measures. With `layout`, a run can train on a mix of tracks
+/// (`[sim] layouts`) and be measured, and its iterate chosen, on one of them.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalWorldConfig {
+    /// Track layout every evaluation and validation episode drives (names as `[sim] layout`);
+    /// everything else is the training world's.
+    pub layout: Option<String>,
+}
+
+impl EvalWorldConfig {
+    /// Nothing set: not written into `config.json`.
+    pub fn is_unset(&self) -> bool {
+        self.layout.is_none()
+    }
+}
+
 /// Everything one training run is configured by.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -710,6 +720,9 @@ pub struct TrainConfig {
     /// What MA-GAIL's global memory is written from; not written when unset.
     #[serde(skip_serializing_if = "GlobalMemoryConfig::is_unset")]
     pub global_memory: GlobalMemoryConfig,
+    /// `[eval]`: the world the run is measured in; not written when unset.
+    #[serde(skip_serializing_if = "EvalWorldConfig::is_unset")]
+    pub eval: EvalWorldConfig,
 }
 
 impl Default for TrainConfig {
@@ -739,6 +752,7 @@ impl TrainConfig {
             hide_features: Vec::new(),
             camera: None,
             global_memory: GlobalMemoryConfig::default(),
+            eval: EvalWorldConfig::default(),
         }
     }
 
@@ -791,6 +805,26 @@ impl TrainConfig {
             _ => return None,
         }
         Some(c)
+    }
+
+    /// The world the run is measured in: the training world as the evaluation protocol
+    /// drives it ([`SimConfig::evaluation_world`]), on `[eval] layout` when set.
+    pub fn evaluation_world(&self) -> SimConfig {
+        let mut world = self.sim.evaluation_world();
+        if let Some(layout) = &self.eval.layout {
+            world.set_layout(layout);
+        }
+        world
+    }
+
+    /// The world model selection's validation episodes drive: the evaluation world, started
+    /// where `[selection] start` says.
+    pub fn validation_world(&self) -> SimConfig {
+        let mut world = self.evaluation_world();
+        if let Some(start) = self.selection.start {
+            world.start = start;
+        }
+        world
     }
 
     /// The observation this config trains on.
@@ -1026,6 +1060,11 @@ impl TrainConfig {
     /// Checks the combination of values, naming the first bad one.
     pub fn validate(&self) -> Result<(), String> {
         self.sim.validate().map_err(|e| e.to_string())?;
+        if self.eval.layout.is_some() {
+            self.evaluation_world()
+                .build_tracks()
+                .map_err(|e| format!("eval.layout: {e}"))?;
+        }
         let g = &self.gail;
         if g.batch_episodes == 0 || g.iterations > 1_000_000 {
             return Err("gail.batch_episodes must be positive".into());
@@ -1188,7 +1227,7 @@ mod tests {
         let cfg = TrainConfig::preset("quick").expect("quick");
         assert_eq!(cfg.selection.start, None);
         assert_eq!(
-            cfg.selection.validation_world(&cfg.sim),
+            cfg.validation_world(),
             cfg.sim.evaluation_world(),
             "unset: the held-out evaluation's world"
         );
@@ -1197,7 +1236,7 @@ mod tests {
         let parsed: TrainConfig =
             toml::from_str("[selection]\nstart = \"anywhere\"\n").expect("toml");
         assert_eq!(parsed.selection.start, Some(StartPosition::Anywhere));
-        let world = parsed.selection.validation_world(&parsed.sim);
+        let world = parsed.validation_world();
         assert_eq!(world.start, StartPosition::Anywhere);
         assert_eq!(
             SimConfig {
@@ -1213,6 +1252,49 @@ mod tests {
         let err = toml::from_str::<TrainConfig>("[selection]\nstart = \"somewhere\"\n")
             .expect_err("an unknown start");
         assert!(err.to_string().contains("somewhere"), "{err}");
+    }
+
+    #[test]
+    fn an_eval_layout_moves_only_the_measured_worlds_layout_and_is_written_only_when_set() {
+        let quick = TrainConfig::preset("quick").expect("quick");
+        assert!(quick.eval.is_unset());
+        assert_eq!(quick.evaluation_world(), quick.sim.evaluation_world());
+        let json = |c: &TrainConfig| serde_json::to_string(c).expect("json");
+        assert!(
+            !json(&quick).contains("\"eval\""),
+            "unset: not in config.json"
+        );
+        let text = "[sim]\nlayouts = [\"oval\", \"tight:3\"]\ntraffic_cars = 9\n\
+                    [selection]\nstart = \"anywhere\"\n[eval]\nlayout = \"technical\"\n";
+        let mix: TrainConfig = toml::from_str(text).expect("toml");
+        mix.validate().expect("valid");
+        let world = mix.evaluation_world();
+        assert_eq!(world.all_layouts().collect::<Vec<_>>(), ["technical"]);
+        assert_eq!(world.start, StartPosition::BeforeMerge);
+        assert_eq!(world.traffic_cars, 9, "the rest is the training world's");
+        let mut expected = mix.sim.evaluation_world();
+        expected.set_layout("technical");
+        assert_eq!(world, expected, "only the layout moves");
+        assert_eq!(
+            mix.validation_world(),
+            SimConfig {
+                start: StartPosition::Anywhere,
+                ..world
+            },
+            "validation drives the measured world, started where [selection] says"
+        );
+        assert_eq!(mix.sim.layouts.len(), 2, "training still drives the mix");
+        let back: TrainConfig = serde_json::from_str(&json(&mix)).expect("read back");
+        assert_eq!(back.eval, mix.eval);
+        let bad: TrainConfig = toml::from_str("[eval]\nlayout = \"atlantis\"\n").expect("toml");
+        let err = bad.validate().expect_err("an unknown layout");
+        assert!(
+            err.contains("eval.layout") && err.contains("atlantis"),
+            "{err}"
+        );
+        let err = toml::from_str::<TrainConfig>("[eval]\nlayouts = [\"oval\"]\n")
+            .expect_err("an unknown key");
+        assert!(err.to_string().contains("layouts"), "{err}");
     }
 
     #[test]

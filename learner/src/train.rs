@@ -139,6 +139,10 @@ pub struct Setup {
     pub cfg: TrainConfig,
     pub data: ExpertData,
     pub track: Arc<magail_sim::Tracks>,
+    /// The world the run is measured in (`TrainConfig::evaluation_world`) and its tracks (the
+    /// training tracks themselves unless `[eval] layout` names another).
+    pub eval_world: magail_sim::SimConfig,
+    pub eval_track: Arc<magail_sim::Tracks>,
     /// Held-out evaluation seeds (disjoint from demo and training seeds).
     pub seeds: Vec<u64>,
     /// The experts' frames on `seeds` (all styles).
@@ -155,7 +159,7 @@ pub struct Setup {
 /// The validation episodes model selection scores candidates on, and the experts' frames there.
 #[derive(Debug)]
 pub struct Validation {
-    /// `[selection]`'s validation world (`SelectionConfig::validation_world`).
+    /// `[selection]`'s validation world (`TrainConfig::validation_world`).
     pub world: magail_sim::SimConfig,
     pub seeds: Vec<u64>,
     pub reference: Vec<Vec<magail_sim::FrameInfo>>,
@@ -255,16 +259,22 @@ pub fn setup(
     };
 
     progress(Progress::Stage("expert reference"));
+    let eval_world = cfg.evaluation_world();
+    let eval_track = if cfg.eval.is_unset() {
+        Arc::clone(&track)
+    } else {
+        Arc::new(eval_world.build_tracks()?)
+    };
     let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
-    let reference = expert_frames(&cfg.sim.evaluation_world(), &track, &seeds)?;
+    let reference = expert_frames(&eval_world, &eval_track, &seeds)?;
     let experts = score("experts", &reference, &reference);
     let validation = if opts.algo.is_gail() && !cfg.selection.is_off() {
         progress(Progress::Stage(
             "expert reference on the validation episodes",
         ));
         let seeds = validation_seeds(cfg.seed, cfg.selection.episodes);
-        let world = cfg.selection.validation_world(&cfg.sim);
-        let reference = expert_frames(&world, &track, &seeds)?;
+        let world = cfg.validation_world();
+        let reference = expert_frames(&world, &eval_track, &seeds)?;
         let experts_km = score("experts", &reference, &reference)
             .emergent
             .distance_km;
@@ -282,6 +292,8 @@ pub fn setup(
         cfg,
         data,
         track,
+        eval_world,
+        eval_track,
         seeds,
         reference,
         experts,
@@ -367,7 +379,7 @@ pub fn finish(
         iterations,
         eval,
         experts: setup.experts.clone(),
-        world: magail_sim::scenario::describe(&setup.cfg.sim.evaluation_world()),
+        world: magail_sim::scenario::describe(&setup.eval_world),
         selection,
         seconds: setup.started.elapsed().as_secs_f64(),
     };
@@ -601,8 +613,8 @@ fn evaluate_on_held_out(
         name,
         agent,
         setup.cfg.eval_actions,
-        &setup.cfg.sim.evaluation_world(),
-        &setup.track,
+        &setup.eval_world,
+        &setup.eval_track,
         &setup.seeds,
         &setup.reference,
     )?)
@@ -807,7 +819,7 @@ fn consider(
         Agent::Policy(&state.policy),
         setup.cfg.eval_actions,
         &validation.world,
-        &setup.track,
+        &setup.eval_track,
         &validation.seeds,
         &validation.reference,
     )?;
@@ -1412,7 +1424,7 @@ mod tests {
         let resolved = cfg.clone().for_algo(Algo::MaGail, false, false, false);
         let track = Arc::new(resolved.sim.build_tracks().expect("track"));
         let seeds = validation_seeds(resolved.seed, 4);
-        let anywhere = resolved.selection.validation_world(&resolved.sim);
+        let anywhere = resolved.validation_world();
         assert_eq!(anywhere.start, magail_sim::StartPosition::Anywhere);
         let protocol = resolved.sim.evaluation_world();
         let score = |world: &magail_sim::SimConfig, policy: &Policy<f64>, c: &ValidationScore| {
@@ -1439,6 +1451,78 @@ mod tests {
         }
         assert_eq!(sel.candidates.len(), 3);
         assert!(moved > 0, "the protocol's start scores them the same");
+    }
+
+    /// `[eval] layout`: a run that trains on a mix is measured, and its iterate chosen, on the
+    /// named track — the experts' reference, `eval.json`'s policy score and the validation
+    /// scores all reproduce there, computed independently — while its demos still drive the mix.
+    #[test]
+    fn an_eval_layout_measures_and_selects_on_that_track_and_trains_on_the_mix() {
+        let base = tempfile::tempdir().expect("tmp");
+        let mut mix = TrainConfig::preset("tiny").expect("tiny");
+        mix.sim.layouts = vec!["oval".into()];
+        mix.gail.iterations = 2;
+        mix.selection.every = 1;
+        mix.selection.episodes = 3;
+        let mut cfg = mix.clone();
+        cfg.eval.layout = Some("technical".into());
+        let o = opts(Algo::MaGail, &base.path().join("run"));
+        let summary = train(cfg.clone(), &o, &mut |_| {}).expect("run");
+        assert!(summary.world.contains("technical"), "{}", summary.world);
+
+        let mut technical = magail_sim::SimConfig::default();
+        technical.set_layout("technical");
+        let world = magail_sim::SimConfig {
+            traffic_cars: cfg.sim.traffic_cars,
+            episode_frames: cfg.sim.episode_frames,
+            ..technical.evaluation_world()
+        };
+        let resolved = cfg.clone().for_algo(Algo::MaGail, false, false, false);
+        assert_eq!(resolved.evaluation_world(), world);
+        let track = Arc::new(world.build_tracks().expect("track"));
+        let seeds = eval_seeds(cfg.seed, cfg.eval_episodes);
+        let reference = expert_frames(&world, &track, &seeds).expect("experts");
+        let value = |r: &EvalReport| serde_json::to_value(r.emergent).expect("json");
+        assert_eq!(
+            value(&summary.experts),
+            value(&score("experts", &reference, &reference))
+        );
+        let selected = std::fs::read(o.run_dir.join(SELECTED_POLICY)).expect("a chosen policy");
+        let policy: Policy<f64> = Snapshot::from_bytes(&selected)
+            .expect("snapshot")
+            .load_policy()
+            .expect("policy");
+        let (there, _) = drive(&policy, cfg.eval_actions, &world, &track, &seeds);
+        assert_eq!(
+            value(&there),
+            value(&summary.eval),
+            "eval.json drove technical"
+        );
+        let sel = summary.selection.expect("a selection summary");
+        let chosen = &sel.chosen;
+        let val_seeds = validation_seeds(cfg.seed, 3);
+        let (report, experts_km) = drive(&policy, cfg.eval_actions, &world, &track, &val_seeds);
+        assert_eq!(
+            &ValidationScore::new(chosen.iteration, chosen.version, &report.emergent),
+            chosen,
+            "validated on technical"
+        );
+        assert_eq!(sel.min_distance_km, cfg.selection.min_distance * experts_km);
+
+        let demos = |c: TrainConfig, dir: &str| {
+            let s =
+                setup(c, &opts(Algo::MaGail, &base.path().join(dir)), &mut |_| {}).expect("setup");
+            s.data
+                .episodes
+                .iter()
+                .map(|e| e.obs.clone())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(
+            demos(cfg, "a"),
+            demos(mix, "b"),
+            "the demos still drive the mix"
+        );
     }
 
     /// In-process actors that remember what was published to them.

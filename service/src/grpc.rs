@@ -365,7 +365,7 @@ impl LearnerService {
             };
             let sim = spec
                 .world
-                .apply(&shared.cfg.sim)
+                .apply(&shared.cfg.evaluation_world())
                 .map_err(|e| Status::invalid_argument(format!("world: {e}")))?;
             let track = if sim.all_layouts().eq(shared.cfg.sim.all_layouts()) {
                 Arc::clone(&shared.track)
