@@ -705,18 +705,23 @@ fn an_eval_layout_is_the_world_a_run_is_measured_in_and_eval_drives_it() {
         "[sim]\nlayouts = [\"oval\"]\n[eval]\nlayout = \"technical\"\n",
     )
     .expect("toml");
-    let args = [
-        "train",
-        "--algo",
-        "sg",
-        "--preset",
-        "tiny",
-        "--run-dir",
-        "r",
-        "--config",
-        "mix.toml",
-    ];
-    let out = magail(&args, dir.path());
+    let train = |run: &str, config: &str| {
+        magail(
+            &[
+                "train",
+                "--algo",
+                "sg",
+                "--preset",
+                "tiny",
+                "--run-dir",
+                run,
+                "--config",
+                config,
+            ],
+            dir.path(),
+        )
+    };
+    let out = train("r", "mix.toml");
     assert!(out.status.success(), "{}", text(&out));
     let json = |path: &str| -> serde_json::Value {
         serde_json::from_slice(&std::fs::read(dir.path().join(path)).expect(path)).expect(path)
@@ -761,20 +766,7 @@ fn an_eval_layout_is_the_world_a_run_is_measured_in_and_eval_drives_it() {
         "[eval]\nlayout = \"atlantis\"\n",
     )
     .expect("toml");
-    let out = magail(
-        &[
-            "train",
-            "--algo",
-            "sg",
-            "--preset",
-            "tiny",
-            "--run-dir",
-            "b",
-            "--config",
-            "bad.toml",
-        ],
-        dir.path(),
-    );
+    let out = train("b", "bad.toml");
     let t = text(&out);
     assert!(
         !out.status.success() && t.contains("eval.layout") && t.contains("atlantis"),
