@@ -111,7 +111,7 @@ mod tests {
     }
 
     #[test]
-    fn the_tight_mix_example_loads_and_drives_half_its_episodes_on_the_circuit() {
+    fn the_tight_mix_example_trains_half_its_episodes_on_the_circuit_and_is_measured_there() {
         let path = concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../docs/examples/tight-mix.toml"
@@ -128,6 +128,11 @@ mod tests {
         assert!(
             !layouts.contains(&"technical"),
             "technical must stay held out"
+        );
+        assert_eq!(
+            cfg.evaluation_world().all_layouts().collect::<Vec<_>>(),
+            ["circuit"],
+            "measured on the circuit alone"
         );
         let tracks = cfg.sim.build_tracks().expect("every listed track builds");
         let on_circuit = (0..2000u64)
