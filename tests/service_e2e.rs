@@ -548,6 +548,61 @@ fn launch_tiny_on_a_mix_measured_on_one_track_completes() {
     assert!(world.starts_with("technical layout"), "{world}");
 }
 
+/// `[eval] layout` reaches the service: the learner's Evaluate call drives the run's
+/// evaluation world by default, and its scenarios start from that track.
+#[tokio::test(flavor = "current_thread")]
+async fn the_learner_evaluates_on_the_runs_eval_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("mix-technical.toml"),
+        "[sim]\nlayouts = [\"oval\"]\n[eval]\nlayout = \"technical\"\n",
+    )
+    .unwrap();
+    let mut learner = Proc::spawn(
+        "learner",
+        &[
+            "learner",
+            "--preset",
+            "tiny",
+            "--iterations",
+            "1",
+            "--run-dir",
+            "run",
+            "--config",
+            "mix-technical.toml",
+            "--listen",
+            "127.0.0.1:0",
+        ],
+        dir.path(),
+        Some(TOKEN),
+    );
+    let addr = learner.wait_line("listening on ", Duration::from_secs(30));
+    let mut c = client(&addr, Some(TOKEN)).await;
+    wait_status(
+        &mut c,
+        Duration::from_secs(40),
+        "version 1 published",
+        |s| s.policy_version == 1,
+    )
+    .await;
+    let world = |scenario: &str| v1::EvaluateRequest {
+        episodes: 1,
+        seed: 9,
+        scenario: scenario.into(),
+        frames: 20,
+        ..Default::default()
+    };
+    let ev = c.evaluate(world("")).await.unwrap().into_inner();
+    assert!(ev.world.starts_with("technical layout"), "{}", ev.world);
+    let ev = c.evaluate(world("dense")).await.unwrap().into_inner();
+    assert!(
+        ev.world.starts_with("technical layout, 40 traffic cars"),
+        "{}",
+        ev.world
+    );
+    learner.terminate();
+}
+
 /// The camera observation over the wire: actors encode the raster with the frozen trunk the
 /// snapshots carry, and the learner accepts their camera-trunk episodes.
 #[test]
