@@ -24,22 +24,11 @@ fn slow_config(dir: &Path) {
     .unwrap();
 }
 
+/// A tiny learner with `slow.toml` (`slow_config`).
 fn learner_args<'a>(iterations: &'a str, listen: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
-    let mut v = vec![
-        "learner",
-        "--preset",
-        "tiny",
-        "--config",
-        "slow.toml",
-        "--iterations",
-        iterations,
-        "--run-dir",
-        "run",
-        "--listen",
-        listen,
-    ];
-    v.extend_from_slice(extra);
-    v
+    let mut slow = vec!["--config", "slow.toml"];
+    slow.extend_from_slice(extra);
+    tiny_learner_args(iterations, listen, &slow)
 }
 
 fn actor(name: &'static str, url: &str, dir: &Path) -> Proc {

@@ -560,19 +560,7 @@ async fn the_learner_evaluates_on_the_runs_eval_layout() {
     .unwrap();
     let mut learner = Proc::spawn(
         "learner",
-        &[
-            "learner",
-            "--preset",
-            "tiny",
-            "--iterations",
-            "1",
-            "--run-dir",
-            "run",
-            "--config",
-            "mix-technical.toml",
-            "--listen",
-            "127.0.0.1:0",
-        ],
+        &tiny_learner_args("1", "127.0.0.1:0", &["--config", "mix-technical.toml"]),
         dir.path(),
         Some(TOKEN),
     );

@@ -14,6 +14,28 @@ use magail_proto::{Ending, TrajectoryBuilder, TrajectoryHeader};
 
 pub const TOKEN: &str = "e2e-token";
 
+/// Arguments of a `magail learner` on the tiny preset: `iterations` GAIL iterations into the
+/// run directory `run`, listening on `listen` (loopback), then `extra`.
+pub fn tiny_learner_args<'a>(
+    iterations: &'a str,
+    listen: &'a str,
+    extra: &[&'a str],
+) -> Vec<&'a str> {
+    let mut v = vec![
+        "learner",
+        "--preset",
+        "tiny",
+        "--iterations",
+        iterations,
+        "--run-dir",
+        "run",
+        "--listen",
+        listen,
+    ];
+    v.extend_from_slice(extra);
+    v
+}
+
 /// A child process that is killed (and reaped) when dropped, with its output collected.
 pub struct Proc {
     pub name: &'static str,
