@@ -362,6 +362,8 @@ pub fn claims(kl: &SeedTable, emergent: &SeedTable) -> String {
 }
 
 /// Distance and off-road frames, one dot per seed per method, the experts' mean as a line.
+/// Methods run down the vertical axis so their names stay horizontal and legible (the
+/// bitmap backend's font cannot rotate text).
 fn seed_dots(path: &Path, t: &SeedTable) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
     crate::figures::ensure_font().map_err(|e| e.to_string())?;
     let panels = [
@@ -369,7 +371,11 @@ fn seed_dots(path: &Path, t: &SeedTable) -> Result<(), Box<dyn std::error::Error
         ("Off-road frames", "off-road frames per trajectory"),
     ];
     let methods: Vec<usize> = (0..t.rows.len() - t.reference_rows).collect();
-    let root = BitMapBackend::new(path, (1200, 520)).into_drawing_area();
+    let n = methods.len();
+    // The first method on top: row k of `methods` is drawn at height n - 1 - k.
+    let height_of = |k: usize| (n - 1 - k) as f64;
+    let image_height = (90 + 34 * n.max(1)) as u32;
+    let root = BitMapBackend::new(path, (1200, image_height)).into_drawing_area();
     root.fill(&WHITE)?;
     let areas = root.split_evenly((1, 2));
     let reference = t.rows.len() - t.reference_rows;
@@ -394,40 +400,35 @@ fn seed_dots(path: &Path, t: &SeedTable) -> Result<(), Box<dyn std::error::Error
         let mut chart = ChartBuilder::on(area)
             .caption(caption, (crate::figures::FONT, 18))
             .margin(10)
-            .x_label_area_size(150)
-            .y_label_area_size(55)
-            .build_cartesian_2d(-0.5..(methods.len() as f64 - 0.5), lo..hi)?;
+            .x_label_area_size(30)
+            .y_label_area_size(215)
+            .build_cartesian_2d(lo..hi, -0.5..(n as f64 - 0.5))?;
         let labels: Vec<String> = methods.iter().map(|&i| t.rows[i].0.clone()).collect();
         chart
             .configure_mesh()
-            .disable_x_mesh()
-            .x_labels(methods.len().max(1))
-            .x_label_formatter(&|x| {
-                let k = x.round();
-                if (x - k).abs() < 1e-6 && k >= 0.0 {
-                    labels.get(k as usize).cloned().unwrap_or_default()
+            .disable_y_mesh()
+            .y_labels(n.max(1))
+            .y_label_formatter(&|y| {
+                let h = y.round();
+                if (y - h).abs() < 1e-6 && h >= 0.0 && (h as usize) < n {
+                    labels[n - 1 - h as usize].clone()
                 } else {
                     String::new()
                 }
             })
-            .x_label_style(
-                (crate::figures::FONT, 11)
-                    .into_font()
-                    .transform(FontTransform::Rotate90),
-            )
             .label_style((crate::figures::FONT, 12))
             .draw()?;
         if reference < t.rows.len() {
             let e = t.stats(reference, j).0;
             chart.draw_series(LineSeries::new(
-                [(-0.5, e), (methods.len() as f64 - 0.5, e)],
+                [(e, -0.5), (e, n as f64 - 0.5)],
                 BLACK.stroke_width(1),
             ))?;
         }
         for (k, &i) in methods.iter().enumerate() {
             let base = t.rows[i].0.trim_end_matches(BC_START);
             let c = colours.get(base).copied().unwrap_or(RGBColor(128, 128, 0));
-            let n = t.rows[i].1.len().max(1) as f64;
+            let seeds = t.rows[i].1.len().max(1) as f64;
             chart.draw_series(
                 t.rows[i]
                     .1
@@ -435,8 +436,8 @@ fn seed_dots(path: &Path, t: &SeedTable) -> Result<(), Box<dyn std::error::Error
                     .enumerate()
                     .filter(|(_, s)| s[j].is_finite())
                     .map(|(q, s)| {
-                        let x = k as f64 + 0.3 * (q as f64 / n - 0.5);
-                        Circle::new((x, s[j]), 4, c.filled())
+                        let y = height_of(k) + 0.3 * (q as f64 / seeds - 0.5);
+                        Circle::new((s[j], y), 4, c.filled())
                     }),
             )?;
         }
