@@ -36,6 +36,7 @@ pub fn load(preset: &str, file: Option<&Path>) -> Result<RunConfig> {
             toml::Value::Table(toml::Table::try_from(&cam)?),
         );
     }
+    one_named_track(&mut merged, &overrides);
     merge(&mut merged, overrides);
     let cfg: RunConfig = toml::Value::Table(merged)
         .try_into()
@@ -44,6 +45,28 @@ pub fn load(preset: &str, file: Option<&Path>) -> Result<RunConfig> {
         bail!("invalid configuration in {}: {e}", path.display());
     }
     Ok(cfg)
+}
+
+/// A file that names `[sim] layout` means that track: the preset's training mix (`[sim]
+/// layouts`) and evaluation track (`[eval] layout`) give way unless the file sets them too, so
+/// `layout = "oval"` over the quick preset trains on the oval alone and is measured there.
+fn one_named_track(base: &mut toml::Table, over: &toml::Table) {
+    let sets = |table: &str, key: &str| {
+        over.get(table)
+            .and_then(toml::Value::as_table)
+            .is_some_and(|t| t.contains_key(key))
+    };
+    if !sets("sim", "layout") {
+        return;
+    }
+    if !sets("sim", "layouts")
+        && let Some(toml::Value::Table(sim)) = base.get_mut("sim")
+    {
+        sim.insert("layouts".into(), toml::Value::Array(Vec::new()));
+    }
+    if !sets("eval", "layout") {
+        base.remove("eval");
+    }
 }
 
 /// Deep-merges `over` into `base`: tables merge key by key, everything else is replaced.
@@ -89,7 +112,8 @@ mod tests {
         std::fs::write(&p, block).expect("write");
         let cfg = load("quick", Some(&p)).expect("the README's config loads");
         assert_eq!(cfg.sim.layout, "generated:12");
-        assert!(cfg.sim.layouts.is_empty());
+        assert!(cfg.sim.layouts.is_empty(), "that track alone");
+        assert_eq!(cfg.eval.layout.as_deref(), Some("circuit"));
         assert_eq!(cfg.gail.bc_steps, Some(20));
         assert_eq!(cfg.model.global_demos, Some(8));
         assert_eq!((cfg.bc.patience, cfg.bc.min_epochs), (2, Some(4)));
@@ -142,8 +166,50 @@ mod tests {
             (900..1100).contains(&on_circuit),
             "{on_circuit} of 2000 on the circuit"
         );
+        assert_eq!(
+            cfg,
+            load("quick", None).expect("quick"),
+            "the example spells out the quick preset's world"
+        );
         let resolved = cfg.for_algo(magail_learner::config::Algo::MaGail, false, false, false);
         assert_eq!(resolved.validate_resolved(), Ok(()));
+    }
+
+    #[test]
+    fn naming_a_track_trains_and_measures_on_that_track_alone() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let with = |text: &str| {
+            let p = dir.path().join("c.toml");
+            std::fs::write(&p, text).expect("write");
+            load("quick", Some(&p)).expect("load")
+        };
+        let oval = with("[sim]\nlayout = \"oval\"\n");
+        assert_eq!(oval.sim.all_layouts().collect::<Vec<_>>(), ["oval"]);
+        assert_eq!(
+            oval.evaluation_world().all_layouts().collect::<Vec<_>>(),
+            ["oval"]
+        );
+        let own_mix = with("[sim]\nlayout = \"oval\"\nlayouts = [\"tight:7\"]\n");
+        assert_eq!(
+            own_mix.sim.all_layouts().collect::<Vec<_>>(),
+            ["oval", "tight:7"]
+        );
+        assert!(own_mix.eval.is_unset(), "measured on its own mix");
+        let measured = with("[sim]\nlayout = \"oval\"\n[eval]\nlayout = \"technical\"\n");
+        assert_eq!(measured.eval.layout.as_deref(), Some("technical"));
+        let traffic_only = with("[sim]\ntraffic_cars = 30\n");
+        assert_eq!(
+            traffic_only.sim.all_layouts().count(),
+            10,
+            "the preset's mix stays"
+        );
+        assert_eq!(traffic_only.eval.layout.as_deref(), Some("circuit"));
+        let tiny = {
+            let p = dir.path().join("t.toml");
+            std::fs::write(&p, "[sim]\nlayout = \"oval\"\n").expect("write");
+            load("tiny", Some(&p)).expect("load")
+        };
+        assert_eq!(tiny.sim.all_layouts().collect::<Vec<_>>(), ["oval"]);
     }
 
     #[test]

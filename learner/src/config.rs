@@ -720,8 +720,9 @@ pub struct TrainConfig {
     /// What MA-GAIL's global memory is written from; not written when unset.
     #[serde(skip_serializing_if = "GlobalMemoryConfig::is_unset")]
     pub global_memory: GlobalMemoryConfig,
-    /// `[eval]`: the world the run is measured in; not written when unset.
-    #[serde(skip_serializing_if = "EvalWorldConfig::is_unset")]
+    /// `[eval]`: the world the run is measured in; not written when unset, and absent means
+    /// unset (not the quick preset's circuit), so such a file reads back as written.
+    #[serde(default, skip_serializing_if = "EvalWorldConfig::is_unset")]
     pub eval: EvalWorldConfig,
 }
 
@@ -732,6 +733,17 @@ impl Default for TrainConfig {
 }
 
 pub const PRESETS: [&str; 3] = ["tiny", "quick", "paper"];
+
+/// The quick preset's training mix, after `[sim] layout = "circuit"`: half the episodes (demos
+/// and rollouts) drive the circuit, the other half five tracks of four tight corners each
+/// (`tight:SEED`: 35–120 m, the first 350–700 m out), one track per episode by its seed. The
+/// circuit's one tight corner always comes at the same place; with corners at many distances
+/// the policies keep ≈ 85 % of the experts' distance on the held-out `technical` track instead
+/// of ≈ 62 %, for ≈ 3 points less on the circuit (RESULTS.md, sessions 31–33).
+pub const TIGHT_MIX: [&str; 9] = [
+    "circuit", "circuit", "circuit", "circuit", "tight:1", "tight:2", "tight:3", "tight:4",
+    "tight:5",
+];
 
 impl TrainConfig {
     fn base(model: ModelConfig) -> TrainConfig {
@@ -795,6 +807,9 @@ impl TrainConfig {
                 c.gail.value_epochs = 10;
                 // Every other iterate, as in the 5-seed study that chose it (RESULTS.md).
                 c.selection.every = 2;
+                // Trained on the tight mix, measured (and its iterate chosen) on the circuit.
+                c.sim.layouts = TIGHT_MIX.map(String::from).to_vec();
+                c.eval.layout = Some("circuit".into());
             }
             "paper" => {
                 c.gail.iterations = 300;
@@ -1228,7 +1243,7 @@ mod tests {
         assert_eq!(cfg.selection.start, None);
         assert_eq!(
             cfg.validation_world(),
-            cfg.sim.evaluation_world(),
+            cfg.evaluation_world(),
             "unset: the held-out evaluation's world"
         );
         let json = |c: &TrainConfig| serde_json::to_string(c).expect("json");
@@ -1243,7 +1258,7 @@ mod tests {
                 start: StartPosition::BeforeMerge,
                 ..world
             },
-            parsed.sim.evaluation_world(),
+            parsed.evaluation_world(),
             "nothing else moves"
         );
         let mut anywhere = cfg.clone();
@@ -1255,15 +1270,57 @@ mod tests {
     }
 
     #[test]
-    fn an_eval_layout_moves_only_the_measured_worlds_layout_and_is_written_only_when_set() {
+    fn the_quick_preset_trains_on_the_tight_mix_and_is_measured_on_the_circuit() {
         let quick = TrainConfig::preset("quick").expect("quick");
-        assert!(quick.eval.is_unset());
-        assert_eq!(quick.evaluation_world(), quick.sim.evaluation_world());
+        quick.validate().expect("valid");
+        let trained: Vec<&str> = quick.sim.all_layouts().collect();
+        assert_eq!(trained.len(), 10);
+        assert_eq!(
+            trained.iter().filter(|l| **l == "circuit").count(),
+            5,
+            "half"
+        );
+        for k in 1..=5 {
+            assert!(
+                trained.contains(&format!("tight:{k}").as_str()),
+                "tight:{k}"
+            );
+        }
+        assert!(!trained.contains(&"technical"), "technical stays held out");
+        let measured = quick.evaluation_world();
+        assert_eq!(measured.all_layouts().collect::<Vec<_>>(), ["circuit"]);
+        assert_eq!(quick.validation_world().all_layouts().count(), 1);
+        let back: TrainConfig =
+            serde_json::from_str(&serde_json::to_string(&quick).expect("json")).expect("read");
+        assert_eq!(
+            back, quick,
+            "config.json carries the mix and the evaluation track"
+        );
+        for other in ["tiny", "paper"] {
+            let c = TrainConfig::preset(other).expect(other);
+            assert!(
+                c.sim.layouts.is_empty() && c.eval.is_unset(),
+                "{other}: one track"
+            );
+        }
+    }
+
+    #[test]
+    fn an_eval_layout_moves_only_the_measured_worlds_layout_and_is_written_only_when_set() {
+        let tiny = TrainConfig::preset("tiny").expect("tiny");
+        assert!(tiny.eval.is_unset());
+        assert_eq!(tiny.evaluation_world(), tiny.sim.evaluation_world());
         let json = |c: &TrainConfig| serde_json::to_string(c).expect("json");
         assert!(
-            !json(&quick).contains("\"eval\""),
+            !json(&tiny).contains("\"eval\""),
             "unset: not in config.json"
         );
+        let back: TrainConfig = serde_json::from_str(&json(&tiny)).expect("read back");
+        assert!(
+            back.eval.is_unset(),
+            "absent reads back unset, not as the quick preset's circuit"
+        );
+        assert_eq!(back, tiny);
         let text = "[sim]\nlayouts = [\"oval\", \"tight:3\"]\ntraffic_cars = 9\n\
                     [selection]\nstart = \"anywhere\"\n[eval]\nlayout = \"technical\"\n";
         let mix: TrainConfig = toml::from_str(text).expect("toml");
