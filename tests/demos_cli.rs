@@ -164,6 +164,34 @@ fn bad_layout_and_bad_config_are_clear_errors() {
         "{t}"
     );
     assert!(!dir.path().join("gs").exists(), "no run directory on error");
+    // a zero embedding width used to panic inside nalgebra; a NaN critic step size trained
+    for (toml, key) in [
+        ("[model]\nembed_dim = 0\n", "embed_dim must be positive"),
+        ("[gail]\ncritic_lr = nan\n", "gail.critic_lr"),
+    ] {
+        std::fs::write(dir.path().join("zero.toml"), toml).expect("write");
+        let o = magail(
+            &[
+                "train",
+                "--algo",
+                "ma-gail",
+                "--preset",
+                "tiny",
+                "--config",
+                "zero.toml",
+                "--run-dir",
+                "zero",
+            ],
+            dir.path(),
+        );
+        let t = text(&o);
+        assert!(!o.status.success() && t.contains(key), "{t}");
+        assert!(!t.contains("panicked"), "{t}");
+        assert!(
+            !dir.path().join("zero").exists(),
+            "no run directory on error"
+        );
+    }
 }
 
 // `magail launch` (learner + actors) is tested in service_e2e.rs.

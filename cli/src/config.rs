@@ -243,6 +243,15 @@ mod tests {
             load("quick", Some(&p)).expect_err("misspelt model key")
         );
         assert!(e.contains("global_demo"), "{e}");
+        for (text, key) in [
+            ("[model]\nglobal_slots = 0\n", "model: global_slots"),
+            ("[gail]\ncritic_lr = nan\n", "gail.critic_lr"),
+            ("[bc]\ngrad_clip = 0.0\n", "bc.grad_clip"),
+        ] {
+            std::fs::write(&p, text).expect("write");
+            let e = format!("{:#}", load("quick", Some(&p)).expect_err(key));
+            assert!(e.contains(key) && e.contains("c.toml"), "{e}");
+        }
         assert!(load("huge", None).is_err());
     }
 

@@ -1174,6 +1174,77 @@ impl TrainConfig {
                 self.selection.episodes
             ));
         }
+        self.validate_knobs()?;
+        self.model.validate().map_err(|e| format!("model: {e}"))
+    }
+
+    /// Every count, step size and weight in its range, by key. Why: a zero count or a NaN,
+    /// negative or zero step size used to train a whole run that meant nothing (a critic of
+    /// `critic_lr = nan`, BC with `grad_clip = 0` zeroing every gradient, a negative
+    /// `trpo.damping` breaking conjugate gradient) and report it like any other.
+    fn validate_knobs(&self) -> Result<(), String> {
+        let (g, bc, trpo) = (&self.gail, &self.bc, &self.trpo);
+        let counts = [
+            ("gail.n_critic", g.n_critic),
+            ("gail.critic_batch", g.critic_batch),
+            ("gail.value_epochs", g.value_epochs),
+            ("gail.expert_episodes", g.expert_episodes),
+            ("gail.lockstep", g.lockstep),
+            ("gail.codes", g.codes),
+            ("gail.shard_episodes", g.shard_episodes),
+            ("bc.batch_episodes", bc.batch_episodes),
+            ("bc.frame_batch", bc.frame_batch),
+            ("trpo.cg_iters", trpo.cg_iters),
+        ];
+        if let Some((key, v)) = counts.iter().find(|(_, v)| *v == 0) {
+            return Err(format!("{key} must be at least 1 (got {v})"));
+        }
+        let step_sizes = [
+            ("gail.critic_lr", g.critic_lr),
+            ("gail.value_lr", g.value_lr),
+            ("bc.lr", bc.lr),
+        ];
+        if let Some((key, v)) = step_sizes
+            .iter()
+            .find(|(_, v)| !(*v > 0.0 && v.is_finite()))
+        {
+            return Err(format!("{key} must be a positive step size (got {v})"));
+        }
+        let weights = [
+            ("gail.weight_clip", g.weight_clip, "0 = no clipping"),
+            ("gail.grad_penalty", g.grad_penalty, "0 = off"),
+            ("gail.lambda_ra", g.lambda_ra, "0 = the /RA ablation"),
+            ("gail.lambda_info", g.lambda_info, "0 = off"),
+            ("trpo.damping", trpo.damping, "0 = none"),
+        ];
+        if let Some((key, v, zero)) = weights
+            .iter()
+            .find(|(_, v, _)| !(*v >= 0.0 && v.is_finite()))
+        {
+            return Err(format!(
+                "{key} must be finite and at least 0 ({zero}; got {v})"
+            ));
+        }
+        if bc.grad_clip.is_nan() || bc.grad_clip <= 0.0 {
+            return Err(format!(
+                "bc.grad_clip must be a positive gradient norm, or inf for none (got {})",
+                bc.grad_clip
+            ));
+        }
+        if !(g.fvp_fraction > 0.0 && g.fvp_fraction <= 1.0) {
+            return Err(format!(
+                "gail.fvp_fraction must be within (0, 1]: the share of shards the Fisher-vector \
+                 products use (got {})",
+                g.fvp_fraction
+            ));
+        }
+        if !(trpo.kl_slack >= 1.0 && trpo.kl_slack.is_finite()) {
+            return Err(format!(
+                "trpo.kl_slack must be finite and at least 1: a step within trpo.max_kl is always \
+                 accepted (got {})",
+                trpo.kl_slack
+            ));
+        }
         Ok(())
     }
 }
@@ -1352,6 +1423,81 @@ mod tests {
         let err = toml::from_str::<TrainConfig>("[eval]\nlayouts = [\"oval\"]\n")
             .expect_err("an unknown key");
         assert!(err.to_string().contains("layouts"), "{err}");
+    }
+
+    /// Every count, step size and weight, and the model's sizes, are refused out of range by
+    /// their key — before this each of these trained a whole run silently (or, for a zero
+    /// memory or embedding width, panicked inside nalgebra) — while the edge values that mean
+    /// something (a zero weight = off, `grad_clip = inf` = no clipping, `kl_slack = 1`) pass.
+    #[test]
+    fn every_count_step_size_and_weight_is_refused_out_of_range_by_its_key() {
+        type Edit = fn(&mut TrainConfig);
+        let bad: &[(&str, Edit)] = &[
+            ("gail.n_critic", |c| c.gail.n_critic = 0),
+            ("gail.critic_batch", |c| c.gail.critic_batch = 0),
+            ("gail.value_epochs", |c| c.gail.value_epochs = 0),
+            ("gail.expert_episodes", |c| c.gail.expert_episodes = 0),
+            ("gail.lockstep", |c| c.gail.lockstep = 0),
+            ("gail.codes", |c| c.gail.codes = 0),
+            ("gail.shard_episodes", |c| c.gail.shard_episodes = 0),
+            ("bc.batch_episodes", |c| c.bc.batch_episodes = 0),
+            ("bc.frame_batch", |c| c.bc.frame_batch = 0),
+            ("trpo.cg_iters", |c| c.trpo.cg_iters = 0),
+            ("gail.critic_lr", |c| c.gail.critic_lr = -1.0),
+            ("gail.critic_lr", |c| c.gail.critic_lr = f64::NAN),
+            ("gail.value_lr", |c| c.gail.value_lr = f64::INFINITY),
+            ("bc.lr", |c| c.bc.lr = 0.0),
+            ("gail.weight_clip", |c| c.gail.weight_clip = -0.1),
+            ("gail.grad_penalty", |c| c.gail.grad_penalty = -1.0),
+            ("gail.lambda_ra", |c| c.gail.lambda_ra = f64::NAN),
+            ("gail.lambda_info", |c| c.gail.lambda_info = -1.0),
+            ("trpo.damping", |c| c.trpo.damping = -1.0),
+            ("bc.grad_clip", |c| c.bc.grad_clip = 0.0),
+            ("bc.grad_clip", |c| c.bc.grad_clip = f64::NAN),
+            ("gail.fvp_fraction", |c| c.gail.fvp_fraction = 0.0),
+            ("gail.fvp_fraction", |c| c.gail.fvp_fraction = 2.0),
+            ("trpo.kl_slack", |c| c.trpo.kl_slack = 0.5),
+            ("model: global_slots", |c| c.model.global_slots = 0),
+            ("model: local_slots", |c| c.model.local_slots = 0),
+            ("model: embed_dim", |c| c.model.embed_dim = 0),
+            ("model: bptt_window", |c| c.model.bptt_window = 0),
+            ("model: critic_hidden", |c| {
+                c.model.critic_hidden = vec![16, 0]
+            }),
+            ("model: value_hidden", |c| c.model.value_hidden = vec![0]),
+            ("model: posterior_hidden", |c| {
+                c.model.posterior_hidden = vec![0]
+            }),
+            ("model: init_log_std", |c| c.model.init_log_std = f64::NAN),
+        ];
+        for name in PRESETS {
+            let base = TrainConfig::preset(name).expect("preset");
+            assert_eq!(base.validate(), Ok(()), "{name}");
+            for (key, edit) in bad {
+                let mut cfg = base.clone();
+                edit(&mut cfg);
+                let err = cfg.validate().expect_err(key);
+                assert!(err.contains(key), "{name}, {key}: {err}");
+            }
+        }
+        let fine: &[Edit] = &[
+            |c| c.gail.weight_clip = 0.0,
+            |c| c.gail.grad_penalty = 0.0,
+            |c| c.gail.lambda_ra = 0.0,
+            |c| c.trpo.damping = 0.0,
+            |c| c.bc.grad_clip = f64::INFINITY,
+            |c| c.gail.fvp_fraction = 1.0,
+            |c| c.trpo.kl_slack = 1.0,
+            |c| c.gail.value_batch = 0,
+            |c| c.gail.global_refresh = 0,
+            |c| c.trpo.backtracks = 0,
+            |c| c.bc.epochs = 0,
+        ];
+        for edit in fine {
+            let mut cfg = TrainConfig::preset("quick").expect("quick");
+            edit(&mut cfg);
+            assert_eq!(cfg.validate(), Ok(()));
+        }
     }
 
     #[test]
@@ -1667,7 +1813,7 @@ mod tests {
         }
         let e = with(3).expect_err("32 slots in 3 windows");
         assert!(
-            e.contains("model.global_demos = 3") && e.contains("global_slots = 32"),
+            e.contains("global_demos = 3") && e.contains("global_slots = 32"),
             "{e}"
         );
         assert!(with(0).is_err(), "no demos");

@@ -290,13 +290,24 @@ impl ModelConfig {
                 "camera {height}x{width} is too small for the conv encoder (min 4x4)"
             ));
         }
-        if self
-            .enc_hidden
-            .iter()
-            .chain(&self.head_hidden)
-            .any(|h| *h == 0)
-        {
-            return Err("hidden widths must be positive".into());
+        for (key, widths) in [
+            ("enc_hidden", &self.enc_hidden),
+            ("head_hidden", &self.head_hidden),
+            ("critic_hidden", &self.critic_hidden),
+            ("value_hidden", &self.value_hidden),
+            ("posterior_hidden", &self.posterior_hidden),
+        ] {
+            if widths.contains(&0) {
+                return Err(format!(
+                    "{key}: hidden widths must be positive (got {widths:?})"
+                ));
+            }
+        }
+        if !self.init_log_std.is_finite() {
+            return Err(format!(
+                "init_log_std must be finite (got {})",
+                self.init_log_std
+            ));
         }
         match self.num_params() {
             Some(_) => Ok(()),
