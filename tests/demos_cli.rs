@@ -140,36 +140,18 @@ fn bad_layout_and_bad_config_are_clear_errors() {
         !dir.path().join("x.bin").exists(),
         "nothing written on error"
     );
-    // a global memory that cannot hold whole demonstrations is refused before anything runs
-    std::fs::write(dir.path().join("gs.toml"), "[sim]\nepisode_frames = 10\n").expect("write");
-    let o = magail(
-        &[
-            "train",
-            "--algo",
-            "ma-gail",
-            "--preset",
-            "tiny",
-            "--config",
-            "gs.toml",
-            "--run-dir",
-            "gs",
-        ],
-        dir.path(),
-    );
-    let t = text(&o);
-    assert!(
-        !o.status.success()
-            && t.contains("model.global_slots = 32")
-            && t.contains("sim.episode_frames = 10"),
-        "{t}"
-    );
-    assert!(!dir.path().join("gs").exists(), "no run directory on error");
-    // a zero embedding width used to panic inside nalgebra; a NaN critic step size trained
-    for (toml, key) in [
-        ("[model]\nembed_dim = 0\n", "embed_dim must be positive"),
-        ("[gail]\ncritic_lr = nan\n", "gail.critic_lr"),
+    // Refused before anything runs, by name, without a panic or a run directory: a global
+    // memory that cannot hold whole demonstrations; a zero embedding width (it used to panic
+    // inside nalgebra); a NaN critic step size (it used to train).
+    for (toml, keys) in [
+        (
+            "[sim]\nepisode_frames = 10\n",
+            &["model.global_slots = 32", "sim.episode_frames = 10"][..],
+        ),
+        ("[model]\nembed_dim = 0\n", &["embed_dim must be positive"]),
+        ("[gail]\ncritic_lr = nan\n", &["gail.critic_lr"]),
     ] {
-        std::fs::write(dir.path().join("zero.toml"), toml).expect("write");
+        std::fs::write(dir.path().join("refused.toml"), toml).expect("write");
         let o = magail(
             &[
                 "train",
@@ -178,17 +160,18 @@ fn bad_layout_and_bad_config_are_clear_errors() {
                 "--preset",
                 "tiny",
                 "--config",
-                "zero.toml",
+                "refused.toml",
                 "--run-dir",
-                "zero",
+                "refused",
             ],
             dir.path(),
         );
         let t = text(&o);
-        assert!(!o.status.success() && t.contains(key), "{t}");
+        assert!(!o.status.success(), "{toml} was accepted: {t}");
+        assert!(keys.iter().all(|k| t.contains(k)), "{keys:?}: {t}");
         assert!(!t.contains("panicked"), "{t}");
         assert!(
-            !dir.path().join("zero").exists(),
+            !dir.path().join("refused").exists(),
             "no run directory on error"
         );
     }
