@@ -9,6 +9,7 @@
 //! opt.critic.sq                          RMSprop square averages of the critic
 //! opt.value.m / opt.value.v              Adam moments of the value net
 //! opt.posterior.m / opt.posterior.v      Adam moments of the posterior
+//! opt.bc.m / opt.bc.v                    Adam moments of GAIL's BC steps (`bc_adam = "carried"`)
 //! extra (JSON)                           iteration, version, Adam step counts, the learner
 //!                                        RNG's four xoshiro words and its cached normal
 //! selected.*  (with `[selection]`)       the policy selection chose so far (its policy.*,
@@ -117,6 +118,10 @@ struct Extra {
     posterior_adam_t: Option<u64>,
     rng: [u64; 4],
     rng_spare_normal_bits: Option<u64>,
+    /// The BC steps' Adam step count; absent unless `gail.bc_adam = "carried"` (so other
+    /// checkpoints are unchanged).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    bc_adam_t: Option<u64>,
     /// Absent in `magail train`'s checkpoints (and in those of older builds).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     service: Option<ServiceCounters>,
@@ -164,6 +169,10 @@ pub fn encode_with(
         snap.tensors
             .insert("opt.posterior.v".into(), column(&opt.v));
     }
+    if let Some(opt) = &state.bc_opt {
+        snap.tensors.insert("opt.bc.m".into(), column(&opt.m));
+        snap.tensors.insert("opt.bc.v".into(), column(&opt.v));
+    }
     if let Some(chosen) = &state.selection.chosen {
         let selected = Snapshot::from_policy(&chosen.policy, chosen.score.version);
         for (name, t) in selected.tensors {
@@ -181,6 +190,7 @@ pub fn encode_with(
         version: state.version,
         value_adam_t: state.value_opt.t,
         posterior_adam_t: state.posterior.as_ref().map(|(_, o)| o.t),
+        bc_adam_t: state.bc_opt.as_ref().map(|o| o.t),
         rng,
         rng_spare_normal_bits: spare,
         service: counters.cloned(),
@@ -254,6 +264,22 @@ pub fn decode(bytes: &[u8], cfg: &TrainConfig) -> Result<GailState, CheckpointEr
         _ => {
             return Err(CheckpointError::OtherModel(
                 "the posterior (InfoGAIL) is present in one of the checkpoint and the run only"
+                    .into(),
+            ));
+        }
+    }
+    match (&mut state.bc_opt, extra.bc_adam_t) {
+        (Some(opt), Some(t)) => {
+            let n = opt.m.len();
+            opt.m = take_column(&snap, "opt.bc.m", n)?;
+            opt.v = take_column(&snap, "opt.bc.v", n)?;
+            opt.t = t;
+        }
+        (None, None) => {}
+        _ => {
+            return Err(CheckpointError::OtherModel(
+                "GAIL's BC steps carry their Adam (`gail.bc_adam = \"carried\"`) in one of the \
+                 checkpoint and the run only"
                     .into(),
             ));
         }
@@ -651,6 +677,36 @@ mod tests {
         assert_eq!(q1.flat_params(), q2.flat_params());
         // Encoding the restored state gives the same state.
         same_state(&encode(&r).expect("encode"), &bytes).expect("same state");
+    }
+
+    /// Under `gail.bc_adam = "carried"` the BC steps' Adam travels with the checkpoint; a
+    /// checkpoint and a run that disagree on it are refused by name.
+    #[test]
+    fn a_carried_bc_adam_round_trips_and_a_mismatch_is_refused() {
+        let (plain, fresh_cfg) = state();
+        let mut cfg = fresh_cfg.clone();
+        cfg.gail.bc_adam = crate::config::BcAdam::Carried;
+        let mut s = GailState::new(plain.policy.clone(), &cfg);
+        let opt = s.bc_opt.as_mut().expect("carried");
+        opt.t = 9;
+        opt.m
+            .iter_mut()
+            .enumerate()
+            .for_each(|(i, v)| *v = i as f64 * 1e-4);
+        opt.v.iter_mut().for_each(|v| *v = 0.125);
+        let bytes = encode(&s).expect("encode");
+        let r = decode(&bytes, &cfg).expect("decode");
+        assert_eq!(r.bc_opt, s.bc_opt);
+        same_state(&encode(&r).expect("encode"), &bytes).expect("same state");
+        for (checkpoint, run) in [
+            (&bytes, &fresh_cfg),
+            (&encode(&plain).expect("encode"), &cfg),
+        ] {
+            let e = decode(checkpoint, run).expect_err("mismatch");
+            assert!(e.to_string().contains("bc_adam"), "{e}");
+        }
+        let snap = Snapshot::from_bytes(&encode(&plain).expect("encode")).expect("snapshot");
+        assert!(!snap.tensors.contains_key("opt.bc.m") && !snap.extra.contains("bc_adam"));
     }
 
     /// Two states built separately from the same seed give byte-identical checkpoint files

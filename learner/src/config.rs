@@ -204,6 +204,13 @@ pub struct GailConfig {
     /// this; unset keeps the BC stage's minibatch, so config.json gains the key only when set.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bc_batch_episodes: Option<usize>,
+    /// Where the BC steps' Adam moments live: `fresh` (a new Adam every iteration) or
+    /// `carried` (one Adam for the whole GAIL stage, saved in checkpoints). A fresh Adam's first
+    /// step is `bc_lr · sign(g)` on every coordinate whatever the gradient's size; a carried one
+    /// scales each coordinate by its gradient's history. Written to config.json only when not
+    /// `fresh`.
+    #[serde(skip_serializing_if = "BcAdam::is_fresh")]
+    pub bc_adam: BcAdam,
     /// Which policy actions the critic compares with the experts' recorded commands.
     pub critic_actions: CriticActions,
     pub critic_lr: f64,
@@ -294,6 +301,7 @@ impl Default for GailConfig {
             bc_steps: None,
             bc_lr: None,
             bc_batch_episodes: None,
+            bc_adam: BcAdam::Fresh,
             critic_actions: CriticActions::Executed,
             critic_lr: 5e-5,
             critic_batch: 512,
@@ -316,6 +324,23 @@ impl Default for GailConfig {
             shard_episodes: 2,
             fvp_fraction: 0.5,
         }
+    }
+}
+
+/// Where GAIL's BC steps keep Adam's moments ([`GailConfig::bc_adam`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BcAdam {
+    /// A new Adam every iteration: nothing crosses a TRPO step or a checkpoint.
+    #[default]
+    Fresh,
+    /// One Adam for the whole GAIL stage (`opt.bc.*` in checkpoints).
+    Carried,
+}
+
+impl BcAdam {
+    pub fn is_fresh(&self) -> bool {
+        *self == BcAdam::Fresh
     }
 }
 
@@ -1517,6 +1542,26 @@ mod tests {
         }
         cfg.selection.min_distance = 0.0;
         assert_eq!(cfg.validate(), Ok(()), "0 = no floor");
+    }
+
+    #[test]
+    fn gail_bc_adam_is_fresh_unless_set_and_written_only_when_carried() {
+        let mut cfg = TrainConfig::preset("quick").expect("quick").for_algo(
+            Algo::MaGail,
+            false,
+            false,
+            false,
+        );
+        assert_eq!(cfg.gail.bc_adam, BcAdam::Fresh);
+        let json = |c: &TrainConfig| serde_json::to_string(c).expect("json");
+        assert!(!json(&cfg).contains("bc_adam"), "fresh: not written");
+        let parsed: TrainConfig = toml::from_str("[gail]\nbc_adam = \"carried\"\n").expect("toml");
+        assert_eq!(parsed.gail.bc_adam, BcAdam::Carried);
+        cfg.gail.bc_adam = BcAdam::Carried;
+        assert!(json(&cfg).contains("\"bc_adam\":\"carried\""));
+        let e = toml::from_str::<TrainConfig>("[gail]\nbc_adam = \"kept\"\n")
+            .expect_err("unknown variant");
+        assert!(e.to_string().contains("kept"), "{e}");
     }
 
     #[test]

@@ -16,7 +16,7 @@ use magail_actor::{RolloutOptions, Trajectory};
 use magail_model::Rng;
 use magail_model::config::PolicyKind;
 use magail_model::nets::{Critic, Policy};
-use magail_model::optim::{RmsProp, clip_weights};
+use magail_model::optim::{Adam, RmsProp, clip_weights};
 use magail_model::params::ModuleExt;
 use magail_model::policy::GaussianPolicy;
 use nalgebra::DMatrix;
@@ -240,8 +240,8 @@ pub fn gail_update(
 }
 
 /// `gail.bc_steps` Adam steps of the BC loss on random minibatches of `gail.bc_batch_episodes`
-/// expert episodes (a fresh Adam at `gail.bc_lr`); log σ is left as TRPO set it. Returns the
-/// mean NLL of the steps.
+/// expert episodes (Adam at `gail.bc_lr`: a fresh one, or the run's under `gail.bc_adam =
+/// "carried"`); log σ is left as TRPO set it. Returns the mean NLL of the steps.
 fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig) -> f64 {
     let mut theta = state.policy.flat_params();
     // f64 under either precision, by results: f32 passes land within 2e-5 of the f64 steps
@@ -249,16 +249,32 @@ fn bc_regularisation(state: &mut GailState, data: &ExpertData, cfg: &TrainConfig
     // iteration 1.4× faster, but over 12 paired quick seeds the chosen policies left the road
     // more (+5.6 frames per trajectory [+1.3, +10.1], 2 seeds above 15 against 1) and drove
     // 2.3 points less far (RESULTS.md, sessions 22–23).
-    let nll = bc_steps(&mut state.policy, &mut theta, &mut state.rng, data, cfg);
+    let mut fresh;
+    let opt = match &mut state.bc_opt {
+        Some(carried) => carried,
+        None => {
+            fresh = Adam::new(theta.len(), cfg.gail.bc_lr());
+            &mut fresh
+        }
+    };
+    let nll = bc_steps(
+        &mut state.policy,
+        &mut theta,
+        opt,
+        &mut state.rng,
+        data,
+        cfg,
+    );
     let _ = state.policy.set_flat_params(&theta);
     nll
 }
 
-/// `gail.bc_steps` Adam steps of the BC loss on `theta`, each gradient computed by `policy`
-/// at the current θ; log σ is left alone.
+/// `gail.bc_steps` steps of `opt` on the BC loss at `theta`, each gradient computed by
+/// `policy` at the current θ; log σ is left alone.
 fn bc_steps(
     policy: &mut Policy<f64>,
     theta: &mut [f64],
+    opt: &mut Adam,
     rng: &mut Rng,
     data: &ExpertData,
     cfg: &TrainConfig,
@@ -272,7 +288,6 @@ fn bc_steps(
     } else {
         0.0
     };
-    let mut opt = magail_model::optim::Adam::new(theta.len(), cfg.gail.bc_lr());
     let per = cfg
         .gail
         .bc_batch_episodes(cfg.bc.batch_episodes)
@@ -567,6 +582,40 @@ mod tests {
             "BC steps ran"
         );
         assert_eq!(s32.policy.log_std(), start.policy.log_std());
+    }
+
+    /// `gail.bc_adam = "carried"`: one Adam across iterations, so two iterations of 3 BC steps
+    /// are one run of 6 steps from the same state (the BC steps draw only from the state's
+    /// RNG); a fresh Adam per iteration restarts its moments, and the first iteration is the
+    /// same either way.
+    #[test]
+    fn a_carried_bc_adam_makes_two_iterations_one_adam_run() {
+        let (cfg, data, start) = gru_bc_steps_fixture(3);
+        let mut carried = cfg.clone();
+        carried.gail.bc_adam = crate::config::BcAdam::Carried;
+        let carried_start = GailState::new(start.policy.clone(), &carried);
+        assert!(start.bc_opt.is_none());
+        let iterate = |cfg: &TrainConfig, s: &mut GailState| {
+            bc_regularisation(s, &data, cfg);
+            s.policy.flat_params()
+        };
+        let (mut f, mut c) = (start.clone(), carried_start.clone());
+        let (f1, c1) = (iterate(&cfg, &mut f), iterate(&carried, &mut c));
+        assert_eq!(
+            f1, c1,
+            "the first iteration starts from a fresh Adam either way"
+        );
+        let (f2, c2) = (iterate(&cfg, &mut f), iterate(&carried, &mut c));
+        assert_eq!(c.bc_opt.as_ref().map(|o| o.t), Some(6));
+        let mut six = cfg.clone();
+        six.gail.bc_steps = Some(6);
+        let mut one = start.clone();
+        assert_eq!(
+            iterate(&six, &mut one),
+            c2,
+            "carried: one Adam over both iterations"
+        );
+        assert_ne!(f2, c2, "fresh: the second iteration restarts the moments");
     }
 
     /// `gail.bc_batch_episodes` sets the BC steps' minibatch and nothing else: set to k it

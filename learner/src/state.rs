@@ -3,7 +3,7 @@
 //! the stage's random stream, and what model selection has seen. Checkpoints save exactly
 //! this.
 
-use crate::config::TrainConfig;
+use crate::config::{BcAdam, TrainConfig};
 use crate::selection::Selection;
 use magail_model::Rng;
 use magail_model::config::PolicyKind;
@@ -20,6 +20,8 @@ pub struct GailState {
     pub value: ValueNet<f64>,
     pub value_opt: Adam,
     pub posterior: Option<(Posterior<f64>, Adam)>,
+    /// The BC steps' Adam under `gail.bc_adam = "carried"` (None: a fresh one every iteration).
+    pub bc_opt: Option<Adam>,
     /// Policy version: bumped by every TRPO iteration.
     pub version: u64,
     pub iteration: usize,
@@ -56,7 +58,10 @@ impl GailState {
             let opt = Adam::new(q.num_params(), 1e-3);
             (q, opt)
         });
+        let bc_opt = (cfg.gail.bc_adam == BcAdam::Carried)
+            .then(|| Adam::new(policy.num_params(), cfg.gail.bc_lr()));
         GailState {
+            bc_opt,
             critic_opt: RmsProp::new(critic.num_params(), cfg.gail.critic_lr),
             value_opt: Adam::new(value.num_params(), cfg.gail.value_lr),
             critic,

@@ -1199,16 +1199,41 @@ mod tests {
     fn resume_after_a_crash_continues_exactly() {
         // The camera case also checks that a resumed run re-creates the same frozen trunk.
         // The selection case also checks that the best-so-far travels with the checkpoint.
-        for (algo, obs, select) in [
-            (Algo::MaGail, crate::config::ObsChoice::Features, false),
-            (Algo::InfoGail, crate::config::ObsChoice::Features, false),
-            (Algo::MaGail, crate::config::ObsChoice::Camera, false),
-            (Algo::MaGail, crate::config::ObsChoice::Features, true),
+        // The carried case also checks that the BC steps' Adam travels with the checkpoint.
+        for (algo, obs, select, carried) in [
+            (
+                Algo::MaGail,
+                crate::config::ObsChoice::Features,
+                false,
+                false,
+            ),
+            (
+                Algo::InfoGail,
+                crate::config::ObsChoice::Features,
+                false,
+                false,
+            ),
+            (Algo::MaGail, crate::config::ObsChoice::Camera, false, false),
+            (
+                Algo::MaGail,
+                crate::config::ObsChoice::Features,
+                true,
+                false,
+            ),
+            (
+                Algo::MaGail,
+                crate::config::ObsChoice::Features,
+                false,
+                true,
+            ),
         ] {
             let base = tempfile::tempdir().expect("tmp");
             let mut cfg = TrainConfig::preset("tiny")
                 .expect("tiny")
                 .with_obs(obs, "tiny");
+            if carried {
+                cfg.gail.bc_adam = crate::config::BcAdam::Carried;
+            }
             if select {
                 cfg.selection.every = 1;
                 cfg.selection.episodes = 2;
