@@ -207,8 +207,10 @@ pub struct GailConfig {
     /// Where the BC steps' Adam moments live: `fresh` (a new Adam every iteration) or
     /// `carried` (one Adam for the whole GAIL stage, saved in checkpoints). A fresh Adam's first
     /// step is `bc_lr · sign(g)` on every coordinate whatever the gradient's size; a carried one
-    /// scales each coordinate by its gradient's history. Written to config.json only when not
-    /// `fresh`.
+    /// scales each coordinate by its gradient's history. `fresh` by evidence: carried, the
+    /// steps fit the demos better (lower BC NLL on 5 of 5 quick seeds) but the chosen policies
+    /// left the road +3.8 frames [+1.4, +6.9] more and were further in KL on 4 of 5 (RESULTS.md,
+    /// session 35). Written to config.json only when not `fresh`.
     #[serde(skip_serializing_if = "BcAdam::is_fresh")]
     pub bc_adam: BcAdam,
     /// Which policy actions the critic compares with the experts' recorded commands.
