@@ -832,6 +832,11 @@ impl TrainConfig {
                 c.bc.batch_episodes = 4;
                 c.gail.fvp_fraction = 0.25;
                 c.gail.value_epochs = 10;
+                // 30 rather than 20: selection then chose a later iterate on 6 of 12 MA-GAIL
+                // seeds, +1.3 circuit distance points [+0.2, +2.5], the one seed above 15
+                // off-road frames at 0, for −3.7 [−9.4, +1.2] on `technical` and +5.4 off-road
+                // frames [+1.2, +10.6] in `dense` (RESULTS.md, session 35).
+                c.gail.iterations = 30;
                 // Every other iterate, as in the 5-seed study that chose it (RESULTS.md).
                 c.selection.every = 2;
                 // Trained on the tight mix, measured (and its iterate chosen) on the circuit.
