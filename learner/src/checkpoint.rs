@@ -35,6 +35,7 @@ use crate::gail::GailState;
 use crate::selection::{Chosen, Selection, ValidationScore};
 use magail_model::Rng;
 use magail_model::nets::Policy;
+use magail_model::optim::Adam;
 use magail_model::params::ModuleExt;
 use magail_model::snapshot::{Snapshot, SnapshotError, Tensor};
 use nalgebra::DMatrix;
@@ -217,6 +218,20 @@ fn take_column(snap: &Snapshot, name: &str, len: usize) -> Result<Vec<f64>, Chec
     Ok(t.data.clone())
 }
 
+/// Restores an Adam's moments (`opt.NAME.m`, `opt.NAME.v`, `len` entries each) and step count.
+fn load_adam(
+    snap: &Snapshot,
+    opt: &mut Adam,
+    name: &str,
+    len: usize,
+    steps: u64,
+) -> Result<(), CheckpointError> {
+    opt.m = take_column(snap, &format!("opt.{name}.m"), len)?;
+    opt.v = take_column(snap, &format!("opt.{name}.v"), len)?;
+    opt.t = steps;
+    Ok(())
+}
+
 /// Rebuilds the learner state from verified checkpoint bytes for a run configured by `cfg`
 /// (whose model config must be the checkpoint's).
 pub fn decode(bytes: &[u8], cfg: &TrainConfig) -> Result<GailState, CheckpointError> {
@@ -249,16 +264,11 @@ pub fn decode(bytes: &[u8], cfg: &TrainConfig) -> Result<GailState, CheckpointEr
     snap.load_module("value", &mut state.value)?;
     state.critic_opt.sq = take_column(&snap, "opt.critic.sq", state.critic.num_params())?;
     let nv = state.value.num_params();
-    state.value_opt.m = take_column(&snap, "opt.value.m", nv)?;
-    state.value_opt.v = take_column(&snap, "opt.value.v", nv)?;
-    state.value_opt.t = extra.value_adam_t;
+    load_adam(&snap, &mut state.value_opt, "value", nv, extra.value_adam_t)?;
     match (&mut state.posterior, extra.posterior_adam_t) {
         (Some((q, opt)), Some(t)) => {
             snap.load_module("posterior", q)?;
-            let n = q.num_params();
-            opt.m = take_column(&snap, "opt.posterior.m", n)?;
-            opt.v = take_column(&snap, "opt.posterior.v", n)?;
-            opt.t = t;
+            load_adam(&snap, opt, "posterior", q.num_params(), t)?;
         }
         (None, None) => {}
         _ => {
@@ -271,9 +281,7 @@ pub fn decode(bytes: &[u8], cfg: &TrainConfig) -> Result<GailState, CheckpointEr
     match (&mut state.bc_opt, extra.bc_adam_t) {
         (Some(opt), Some(t)) => {
             let n = opt.m.len();
-            opt.m = take_column(&snap, "opt.bc.m", n)?;
-            opt.v = take_column(&snap, "opt.bc.v", n)?;
-            opt.t = t;
+            load_adam(&snap, opt, "bc", n, t)?;
         }
         (None, None) => {}
         _ => {

@@ -1200,32 +1200,13 @@ mod tests {
         // The camera case also checks that a resumed run re-creates the same frozen trunk.
         // The selection case also checks that the best-so-far travels with the checkpoint.
         // The carried case also checks that the BC steps' Adam travels with the checkpoint.
+        use crate::config::ObsChoice::{Camera, Features};
         for (algo, obs, select, carried) in [
-            (
-                Algo::MaGail,
-                crate::config::ObsChoice::Features,
-                false,
-                false,
-            ),
-            (
-                Algo::InfoGail,
-                crate::config::ObsChoice::Features,
-                false,
-                false,
-            ),
-            (Algo::MaGail, crate::config::ObsChoice::Camera, false, false),
-            (
-                Algo::MaGail,
-                crate::config::ObsChoice::Features,
-                true,
-                false,
-            ),
-            (
-                Algo::MaGail,
-                crate::config::ObsChoice::Features,
-                false,
-                true,
-            ),
+            (Algo::MaGail, Features, false, false),
+            (Algo::InfoGail, Features, false, false),
+            (Algo::MaGail, Camera, false, false),
+            (Algo::MaGail, Features, true, false),
+            (Algo::MaGail, Features, false, true),
         ] {
             let base = tempfile::tempdir().expect("tmp");
             let mut cfg = TrainConfig::preset("tiny")
