@@ -1372,6 +1372,20 @@ mod tests {
         assert!(err.to_string().contains("somewhere"), "{err}");
     }
 
+    /// 30 GAIL iterations at quick for every GAIL method (chosen over 12 paired seeds,
+    /// RESULTS.md session 35); `tiny` and `paper` keep theirs.
+    #[test]
+    fn the_quick_preset_runs_30_gail_iterations_for_every_gail_method() {
+        for algo in [Algo::MaGail, Algo::GailGru, Algo::InfoGail] {
+            let c = TrainConfig::preset("quick")
+                .expect("quick")
+                .for_algo(algo, false, false, false);
+            assert_eq!(c.gail.iterations, 30, "{}", algo.name());
+        }
+        let iterations = |p: &str| TrainConfig::preset(p).expect(p).gail.iterations;
+        assert_eq!((iterations("tiny"), iterations("paper")), (2, 300));
+    }
+
     #[test]
     fn the_quick_preset_trains_on_the_tight_mix_and_is_measured_on_the_circuit() {
         let quick = TrainConfig::preset("quick").expect("quick");
